@@ -1,0 +1,44 @@
+# npslam: every target creates .venv when needed; nothing else is needed on a fresh machine.
+SHELL := /bin/bash
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+SHARED ?= ../shared/data
+
+.PHONY: install run test lint bench reproduce-sim reproduce-office clean
+
+$(STAMP): pyproject.toml
+	@if ! ldconfig -p 2>/dev/null | grep -q libusb-1.0.so.0; then \
+	  if [ "$$(id -u)" = "0" ]; then \
+	    echo "installing libusb-1.0-0 (open3d needs it)"; \
+	    (apt-get install -y -q libusb-1.0-0 >/dev/null 2>&1 || (apt-get update -q >/dev/null && apt-get install -y -q libusb-1.0-0 >/dev/null)); \
+	  else echo "open3d needs libusb-1.0: run  sudo apt-get install -y libusb-1.0-0"; fi; \
+	fi
+	test -x $(PY) || python3 -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e '.[dev]'
+	touch $(STAMP)
+
+install: $(STAMP)
+
+run: $(STAMP)
+	$(VENV)/bin/npslam run --out runs/latest --force
+
+test: $(STAMP)
+	$(PY) -m pytest -q
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check npslam_cli tests
+	$(VENV)/bin/mypy
+
+bench: $(STAMP)
+	$(PY) -m pytest -q benchmarks --benchmark-only
+
+reproduce-sim: $(STAMP)
+	$(PY) -m npslam_cli.reproduce sim --out runs/reproduce-sim
+
+reproduce-office: $(STAMP)
+	$(VENV)/bin/npslam run $(SHARED)/mu2016_stata_objects --out runs/reproduce-office --methods ol,r-slam,np-graph --force
+
+clean:
+	rm -rf runs .pytest_cache .mypy_cache .ruff_cache

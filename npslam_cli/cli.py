@@ -1,0 +1,174 @@
+"""The command line: a thin typer layer over `npslam_cli.pipeline`, and the one error boundary."""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Annotated, Any, Optional  # noqa: UP035
+
+import typer
+from rich.console import Console
+
+from npslam_cli import __version__
+
+app = typer.Typer(
+    name="npslam",
+    help="Object-level SLAM over recorded data with a nonparametric pose graph (Mu et al., IROS 2016).\n\n"
+    "Example: [bold]npslam run --out runs/demo[/bold] simulates the paper's scene and runs every stage.",
+    rich_markup_mode="rich",
+    no_args_is_help=True,
+    add_completion=False,
+)
+out_console = Console()
+err_console = Console(stderr=True)
+
+ConfigOpt = Annotated[Optional[Path], typer.Option("--config", "-c", help="YAML config (see config.yaml in any output)",  # noqa: UP045
+                                                   rich_help_panel="Config")]
+ForceOpt = Annotated[bool, typer.Option("--force", help="replace an existing output folder", rich_help_panel="Output")]
+
+
+def _version(value: bool) -> None:
+    if value:
+        out_console.print(f"npslam {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def main(
+    version: Annotated[bool, typer.Option("--version", callback=_version, is_eager=True, help="print the version")] = False,
+) -> None:
+    """npslam: DP data association + factor graph SLAM with objects."""
+
+
+@contextmanager
+def error_boundary() -> Iterator[None]:
+    """The project's own errors become one line on stderr and exit code 1; others keep their traceback."""
+    from npslam_cli.errors import NpslamError
+
+    try:
+        yield
+    except NpslamError as exc:
+        err_console.print(f"npslam: error: {exc}", markup=False, highlight=False, soft_wrap=True)
+        raise typer.Exit(1) from None
+
+
+def _config(path: Path | None, **sections: dict[str, Any]) -> Any:
+    from npslam_cli.config import load_config
+
+    return load_config(path, sections)
+
+
+@contextmanager
+def _progress() -> Iterator[Callable[[str, int, int], None]]:
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("iter {task.completed}/{task.total}"),
+                  TimeElapsedColumn(), console=err_console, transient=True, disable=not sys.stderr.isatty()) as bar:
+        tasks: dict[str, Any] = {}
+
+        def update(step: str, it: int, total: int) -> None:
+            if "t" not in tasks:
+                tasks["t"] = bar.add_task(step, total=total)
+            bar.update(tasks["t"], description=f"np-graph: {step}", completed=it)
+
+        yield update
+
+
+@app.command("simulate")
+def simulate_cmd(
+    out: Annotated[Path, typer.Argument(help="output folder (a measurement log)")],
+    seed: Annotated[Optional[int], typer.Option(help="random seed")] = None,  # noqa: UP045
+    preset: Annotated[Optional[str], typer.Option(help="paper | hard")] = None,  # noqa: UP045
+    config: ConfigOpt = None,
+    force: ForceOpt = False,
+) -> None:
+    """The paper's simulation as a measurement log with ground truth.
+
+    Example: [bold]npslam simulate runs/sim --seed 3 --preset hard[/bold]
+    """
+    from npslam_cli import pipeline
+    from npslam_cli.report_table import print_log_summary
+
+    with error_boundary():
+        cfg = _config(config, simulate={"seed": seed, "preset": preset})
+        log = pipeline.simulate(cfg, out, force)
+        print_log_summary(out_console, log, out)
+
+
+@app.command("fbf-init")
+def fbf_init_cmd(
+    log: Annotated[Path, typer.Argument(help="measurement log folder (simulate / detect-ingest output) or dataset")],
+    out: Annotated[Path, typer.Argument(help="output folder")],
+    config: ConfigOpt = None,
+    force: ForceOpt = False,
+) -> None:
+    """Frame-by-frame initialization: dead reckoning, one object per detection.
+
+    Example: [bold]npslam fbf-init runs/sim runs/sim-fbf[/bold]
+    """
+    from npslam_cli import pipeline
+    from npslam_cli.report_table import print_map_summary
+
+    with error_boundary():
+        result = pipeline.fbf_init(_config(config), log, out, force)
+        print_map_summary(out_console, {"fbf": result}, out)
+
+
+@app.command("optimize")
+def optimize_cmd(
+    init: Annotated[Path, typer.Argument(help="fbf-init output folder")],
+    out: Annotated[Path, typer.Argument(help="output folder")],
+    method: Annotated[Optional[str], typer.Option(help="np-graph | ol | r-slam | nn | oracle")] = None,  # noqa: UP045
+    log: Annotated[Optional[Path], typer.Option(help="measurement log (default: the one fbf-init used)")] = None,  # noqa: UP045
+    config: ConfigOpt = None,
+    force: ForceOpt = False,
+) -> None:
+    """The nonparametric pose graph (DP association + gtsam) or one of its baselines.
+
+    Example: [bold]npslam optimize runs/sim-fbf runs/sim-np --method np-graph[/bold]
+    """
+    from npslam_cli import pipeline
+    from npslam_cli.report_table import print_map_summary
+
+    with error_boundary():
+        cfg = _config(config, optimize={"method": method})
+        with _progress() as progress:
+            result = pipeline.optimize_run(cfg, init, out, log_dir=log, force=force, progress=progress)
+        print_map_summary(out_console, {cfg.optimize.method: result}, out)
+
+
+@app.command("run")
+def run_cmd(
+    log: Annotated[Optional[Path], typer.Argument(help="measurement log or dataset (default: simulate the paper preset)")] = None,  # noqa: UP045
+    out: Annotated[Path, typer.Option("--out", "-o", help="output folder")] = Path("runs/latest"),
+    methods: Annotated[str, typer.Option(help="comma-separated methods")] = "ol,r-slam,nn,np-graph,oracle",
+    seed: Annotated[Optional[int], typer.Option(help="simulation seed (no LOG)")] = None,  # noqa: UP045
+    preset: Annotated[Optional[str], typer.Option(help="simulation preset (no LOG)")] = None,  # noqa: UP045
+    config: ConfigOpt = None,
+    force: ForceOpt = False,
+) -> None:
+    """All stages: \\[simulate] -> fbf-init -> optimize (each method) -> metrics table.
+
+    Example: [bold]npslam run --out runs/demo[/bold]  (the paper's simulation, every method)
+    """
+    from npslam_cli import pipeline
+    from npslam_cli.report_table import print_metrics
+
+    with error_boundary():
+        cfg = _config(config, simulate={"seed": seed, "preset": preset})
+        wanted = tuple(m.strip() for m in methods.split(",") if m.strip())
+        from npslam_cli.errors import ConfigError
+        from npslam_cli.optimize import METHODS
+
+        unknown = [m for m in wanted if m not in METHODS]
+        if unknown:
+            raise ConfigError(f"--methods: unknown method(s) {', '.join(unknown)} (known: {', '.join(METHODS)})")
+        with _progress() as progress:
+            summary = pipeline.run(cfg, out, log, wanted, force, progress)
+        print_metrics(out_console, summary.metrics, out)
+
+
+if __name__ == "__main__":
+    app()

@@ -1,0 +1,138 @@
+"""One configuration model with a section per stage; YAML in, the resolved config out."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from npslam_cli.errors import ConfigError
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class SimulateConfig(_Section):
+    """The paper's simulation (ALGORITHM.md, 'The paper's simulation')."""
+
+    preset: Literal["paper", "hard"] = "paper"
+    seed: int = 0
+    n_classes: int = Field(5, ge=1)
+    objects_per_class: int = Field(3, ge=1)
+    area: float = Field(10.0, gt=0, description="side of the square area (m)")
+    min_object_separation: float = Field(1.0, ge=0, description="objects are at least this far apart (m)")
+    n_poses: int = Field(850, ge=2)
+    step: float = Field(0.1, gt=0, description="distance between poses (m)")
+    odom_sigma_xy: float = Field(0.02, ge=0, description="odometry noise per step (m)")
+    odom_sigma_theta: float = Field(0.01, ge=0, description="odometry noise per step (rad)")
+    max_range: float = Field(4.5, gt=0)
+    fov_deg: float = Field(70.0, gt=0, le=360)
+    meas_sigma: float = Field(0.1, ge=0, description="position measurement noise (m)")
+    p_detect: float = Field(0.95, ge=0, le=1, description="chance a visible object is detected")
+    # hard preset only
+    p_confuse: float = Field(0.15, ge=0, le=1, description="chance a label is replaced (hard)")
+    p_false_positive: float = Field(0.08, ge=0, le=1, description="false detections per frame (hard)")
+    fp_score_max: float = Field(0.4, ge=0, le=1, description="false positives score below this (hard)")
+
+
+class FbfConfig(_Section):
+    """Frame-by-frame initialization: nothing to tune, kept for the manifest."""
+
+    odometry_source: Literal["log"] = "log"
+
+
+class NoiseConfig(_Section):
+    """Noise sigmas used by the solver when the log does not give them."""
+
+    odom_sigma_xy: float | None = Field(None, gt=0, description="default: the log's dataset.json")
+    odom_sigma_theta: float | None = Field(None, gt=0)
+    meas_sigma: float | None = Field(None, gt=0, description="used when a measurement has no cov")
+    prior_sigma: float = Field(1e-3, gt=0, description="prior on the first pose")
+
+
+class OptimizeConfig(_Section):
+    """The nonparametric pose graph and its baselines (ALGORITHM.md, steps 1-4)."""
+
+    method: Literal["np-graph", "ol", "r-slam", "nn", "oracle"] = "np-graph"
+    dp_concentration: float = Field(1.0, gt=0, description="beta, the DP/CRP concentration")
+    alpha_false: float = Field(0.5, gt=0, description="Dirichlet prior on label 0 (no object)")
+    alpha_class: float = Field(0.1, gt=0, description="Dirichlet prior on each real label")
+    soft_counts: bool = Field(True, description="score q adds q to its label and 1-q to label 0")
+    gate_chi2: float = Field(0.999, gt=0, lt=1, description="chi-square gate probability")
+    covariance: Literal["marginal", "fixed"] = Field(
+        "marginal", description="S_ik from gtsam marginals, or measurement noise only"
+    )
+    one_detection_per_frame: bool = Field(
+        True, description="an object makes at most one detection per frame (mutual exclusion)"
+    )
+    merge_moves: bool = Field(False, description="also try merging whole clusters (split-merge style)")
+    base_measure: Literal["uniform"] = "uniform"
+    base_margin: float = Field(1.0, ge=0, description="margin around the mapped area for p0 (m)")
+    tau: float = Field(0.5, gt=0, lt=1, description="drop objects whose p(label 0) exceeds tau")
+    min_measurements: int = Field(1, ge=1, description="drop objects with fewer measurements")
+    max_iters: int = Field(10, ge=1)
+    max_sweeps: int = Field(20, ge=1, description="association sweeps per iteration")
+    robust_kernel: Literal["cauchy", "huber", "dcs", "gemanmcclure"] = "gemanmcclure"
+    robust_k: float = Field(3.0, gt=0, description="robust kernel parameter (r-slam)")
+    lm_max_iterations: int = Field(100, ge=1)
+    noise: NoiseConfig = Field(default_factory=NoiseConfig)
+
+
+class ReportConfig(_Section):
+    """Metrics and figures."""
+
+    match_gate: float = Field(0.5, gt=0, description="object matching gate (m)")
+    rpe_delta: int = Field(10, ge=1, description="RPE step in frames")
+
+
+class IngestConfig(_Section):
+    """detect-ingest: RGB-D boxes to centroid measurements."""
+
+    format: str | None = None
+    depth_scale: float = Field(5000.0, gt=0)
+    box_margin: float = Field(0.1, ge=0, lt=0.5, description="shrink each box by this fraction")
+    min_points: int = Field(50, ge=1)
+    max_depth: float = Field(6.0, gt=0)
+    min_score: float = Field(0.0, ge=0, le=1)
+
+
+class NpslamConfig(_Section):
+    """The root settings model: one section per stage."""
+
+    simulate: SimulateConfig = Field(default_factory=SimulateConfig)
+    fbf: FbfConfig = Field(default_factory=FbfConfig)
+    optimize: OptimizeConfig = Field(default_factory=OptimizeConfig)
+    report: ReportConfig = Field(default_factory=ReportConfig)
+    ingest: IngestConfig = Field(default_factory=IngestConfig)
+
+
+def load_config(path: Path | None, overrides: dict[str, dict[str, Any]] | None = None) -> NpslamConfig:
+    """Read a YAML config (or the defaults) and apply per-section overrides from the CLI."""
+    data: dict[str, Any] = {}
+    if path is not None:
+        try:
+            loaded = yaml.safe_load(Path(path).read_text())
+        except FileNotFoundError as exc:
+            raise ConfigError(f"{path}: config file not found") from exc
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"{path}: not valid YAML ({exc})") from exc
+        if loaded is not None and not isinstance(loaded, dict):
+            raise ConfigError(f"{path}: the config must be a mapping of sections")
+        data = loaded or {}
+    for section, values in (overrides or {}).items():
+        data.setdefault(section, {})
+        data[section].update({k: v for k, v in values.items() if v is not None})
+    try:
+        return NpslamConfig.model_validate(data)
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        where = ".".join(str(p) for p in err["loc"])
+        raise ConfigError(f"{path or 'config'}: {where}: {err['msg']}") from exc
+
+
+def dump_config(config: NpslamConfig) -> str:
+    """The resolved config as YAML, loadable with --config."""
+    return yaml.safe_dump(config.model_dump(mode="json"), sort_keys=False)

@@ -1,0 +1,138 @@
+"""The gtsam factor graph behind a small wrapper, so association code never touches gtsam types.
+
+Poses are Pose2 (planar logs) or Pose3; objects are Point2 or Point3. A pose-to-object position
+measurement (a centroid in the sensor frame with a Cartesian covariance) becomes a native
+BearingRangeFactor with the covariance carried into bearing/range by first-order propagation.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+import gtsam
+import numpy as np
+
+from npslam_cli.geometry import from_matrices, planar, to_matrices, yaw_of
+
+X = gtsam.symbol_shorthand.X
+L = gtsam.symbol_shorthand.L
+
+_KERNELS = {
+    "cauchy": gtsam.noiseModel.mEstimator.Cauchy,
+    "huber": gtsam.noiseModel.mEstimator.Huber,
+    "dcs": gtsam.noiseModel.mEstimator.DCS,
+    "gemanmcclure": gtsam.noiseModel.mEstimator.GemanMcClure,
+}
+
+
+class PoseGraph:
+    """Poses, objects, odometry and pose-to-object factors; Levenberg-Marquardt; marginals."""
+
+    def __init__(self, planar: bool) -> None:
+        self.planar = planar
+        self.graph = gtsam.NonlinearFactorGraph()
+        self.values = gtsam.Values()
+        self.pose_ids: list[int] = []
+        self.object_ids: list[int] = []
+        self._marginals: gtsam.Marginals | None = None
+
+    # -- variables -------------------------------------------------------------------------
+    def add_pose(self, i: int, pose: np.ndarray) -> None:
+        """A pose variable initialised from a `x y z qx qy qz qw` row."""
+        self.values.insert(X(i), self._pose(pose))
+        self.pose_ids.append(i)
+
+    def add_object(self, k: int, position: np.ndarray) -> None:
+        """An object location variable."""
+        p = np.asarray(position, dtype=float)
+        self.values.insert(L(k), gtsam.Point2(p[0], p[1]) if self.planar else gtsam.Point3(*p[:3]))
+        self.object_ids.append(k)
+
+    def _pose(self, row: np.ndarray) -> gtsam.Pose2 | gtsam.Pose3:
+        row = np.asarray(row, dtype=float)
+        if self.planar:
+            return gtsam.Pose2(row[0], row[1], float(yaw_of(row[None])[0]))
+        return gtsam.Pose3(to_matrices(row[None])[0])
+
+    # -- factors ---------------------------------------------------------------------------
+    def add_prior(self, i: int, pose: np.ndarray, sigma: float) -> None:
+        """Fix the gauge: a tight prior on one pose."""
+        dim = 3 if self.planar else 6
+        noise = gtsam.noiseModel.Isotropic.Sigma(dim, sigma)
+        if self.planar:
+            self.graph.add(gtsam.PriorFactorPose2(X(i), self._pose(pose), noise))
+        else:
+            self.graph.add(gtsam.PriorFactorPose3(X(i), self._pose(pose), noise))
+
+    def add_odometry(self, i: int, j: int, pose_i: np.ndarray, pose_j: np.ndarray,
+                     sigma_xy: float, sigma_theta: float) -> None:
+        """A between-factor for the relative motion from pose i to pose j."""
+        a, b = self._pose(pose_i), self._pose(pose_j)
+        rel = a.between(b)
+        if self.planar:
+            noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([sigma_xy, sigma_xy, sigma_theta]))
+            self.graph.add(gtsam.BetweenFactorPose2(X(i), X(j), rel, noise))
+        else:
+            noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([sigma_theta] * 3 + [sigma_xy] * 3))
+            self.graph.add(gtsam.BetweenFactorPose3(X(i), X(j), rel, noise))
+
+    def add_measurement(self, i: int, k: int, offset: np.ndarray, cov: np.ndarray,
+                        robust: str | None = None, robust_k: float = 1.0) -> None:
+        """Object k seen from pose i at `offset` (sensor frame) with Cartesian covariance `cov`."""
+        o = np.asarray(offset, dtype=float)
+        if self.planar:
+            x, y = o[0], o[1]
+            r = max(float(np.hypot(x, y)), 1e-6)
+            J = np.array([[-y / r**2, x / r**2], [x / r, y / r]])
+            S = J @ cov[:2, :2] @ J.T
+            model: gtsam.noiseModel.Base = gtsam.noiseModel.Gaussian.Covariance(S + np.eye(2) * 1e-12)
+            if robust:
+                model = gtsam.noiseModel.Robust.Create(_KERNELS[robust].Create(robust_k), model)
+            self.graph.add(gtsam.BearingRangeFactor2D(X(i), L(k), gtsam.Rot2.fromAngle(np.arctan2(y, x)), r, model))
+        else:
+            r = max(float(np.linalg.norm(o[:3])), 1e-6)
+            u = gtsam.Unit3(gtsam.Point3(*o[:3]))
+            B = u.basis()
+            J = np.vstack([B.T / r, (o[:3] / r)[None, :]])
+            S = J @ cov @ J.T
+            model = gtsam.noiseModel.Gaussian.Covariance(S + np.eye(3) * 1e-12)
+            if robust:
+                model = gtsam.noiseModel.Robust.Create(_KERNELS[robust].Create(robust_k), model)
+            self.graph.add(gtsam.BearingRangeFactor3D(X(i), L(k), u, r, model))
+
+    # -- solving ---------------------------------------------------------------------------
+    def error(self) -> float:
+        return float(self.graph.error(self.values))
+
+    def optimize(self, max_iterations: int = 100) -> float:
+        """Levenberg-Marquardt from the current values; returns the final graph error."""
+        params = gtsam.LevenbergMarquardtParams()
+        params.setMaxIterations(max_iterations)
+        params.setRelativeErrorTol(1e-7)
+        params.setAbsoluteErrorTol(1e-9)
+        self.values = gtsam.LevenbergMarquardtOptimizer(self.graph, self.values, params).optimize()
+        self._marginals = None
+        return self.error()
+
+    def poses(self) -> np.ndarray:
+        """(N, 7) pose rows in the order poses were added."""
+        if self.planar:
+            p = [self.values.atPose2(X(i)) for i in self.pose_ids]
+            return planar(np.array([q.x() for q in p]), np.array([q.y() for q in p]),
+                          np.array([q.theta() for q in p]))
+        return from_matrices(np.stack([self.values.atPose3(X(i)).matrix() for i in self.pose_ids]))
+
+    def objects(self) -> np.ndarray:
+        """(K, 3) object positions in the order objects were added (z = 0 when planar)."""
+        out = np.zeros((len(self.object_ids), 3))
+        for n, k in enumerate(self.object_ids):
+            p = self.values.atPoint2(L(k)) if self.planar else self.values.atPoint3(L(k))
+            out[n, : len(p)] = p
+        return out
+
+    def marginal_covariances(self, poses: Iterable[int], objects: Iterable[int]) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray]]:
+        """Marginal covariances of the asked poses (tangent space) and objects (position)."""
+        if self._marginals is None:
+            self._marginals = gtsam.Marginals(self.graph, self.values)
+        m = self._marginals
+        return ({i: m.marginalCovariance(X(i)) for i in poses}, {k: m.marginalCovariance(L(k)) for k in objects})

@@ -1,0 +1,154 @@
+"""ROS 2 messages in MCAP (mcap-ros2-support), so Foxglove, RViz, `ros2 bag` or rosbags replay them.
+
+Written: `measurements.mcap` (odometry, /tf, detections as markers in the sensor frame) and the
+map of an optimize run (objects as labelled markers and the trajectory, one log time per
+iteration so a user can scrub through the optimization).
+"""
+
+from __future__ import annotations
+
+import re
+from functools import cache
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+from mcap_ros2.writer import Writer
+
+from npslam_cli.artifacts import MapResult, MeasurementLog
+
+_SEP = "=" * 80
+
+
+@cache
+def msgdef(name: str) -> str:
+    """The ROS 2 definition text of a standard message, as an MCAP ros2msg schema needs it."""
+    from rosbags.typesys import Stores, get_typestore
+
+    text: str = get_typestore(Stores.ROS2_HUMBLE).generate_msgdef(name)[0]
+    # rosbags writes the ROS 1 builtins `time`/`duration`; ROS 2 spells them as messages.
+    text = re.sub(r"^time(\[\])? ", r"builtin_interfaces/Time\1 ", text, flags=re.M)
+    text = re.sub(r"^duration(\[\])? ", r"builtin_interfaces/Duration\1 ", text, flags=re.M)
+    text += f"\n{_SEP}\nMSG: builtin_interfaces/Time\nint32 sec\nuint32 nanosec\n"
+    text += f"{_SEP}\nMSG: builtin_interfaces/Duration\nint32 sec\nuint32 nanosec\n"
+    return text
+
+
+def _stamp(t: float) -> dict[str, int]:
+    ns = int(round(t * 1e9))
+    return {"sec": ns // 1_000_000_000, "nanosec": ns % 1_000_000_000}
+
+
+def _pose(row: np.ndarray) -> dict[str, Any]:
+    return {"position": {"x": float(row[0]), "y": float(row[1]), "z": float(row[2])},
+            "orientation": {"x": float(row[3]), "y": float(row[4]), "z": float(row[5]), "w": float(row[6])}}
+
+
+_PALETTE = [(0.12, 0.47, 0.71), (1.0, 0.5, 0.05), (0.17, 0.63, 0.17), (0.84, 0.15, 0.16), (0.58, 0.4, 0.74),
+            (0.55, 0.34, 0.29), (0.89, 0.47, 0.76), (0.5, 0.5, 0.5), (0.74, 0.74, 0.13), (0.09, 0.75, 0.81)]
+
+
+def class_color(classes: list[str], label: str) -> tuple[float, float, float]:
+    """The colour of a class, the same in every figure and recording."""
+    return _PALETTE[classes.index(label) % len(_PALETTE)] if label in classes else (0.3, 0.3, 0.3)
+
+
+def _marker(frame_id: str, stamp: dict[str, int], ns: str, mid: int, mtype: int, xyz: np.ndarray,
+            scale: float, rgb: tuple[float, float, float], text: str = "", alpha: float = 0.9) -> dict[str, Any]:
+    return {
+        "header": {"stamp": stamp, "frame_id": frame_id}, "ns": ns, "id": mid, "type": mtype, "action": 0,
+        "pose": {"position": {"x": float(xyz[0]), "y": float(xyz[1]), "z": float(xyz[2])},
+                 "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}},
+        "scale": {"x": scale, "y": scale, "z": scale},
+        "color": {"r": rgb[0], "g": rgb[1], "b": rgb[2], "a": alpha},
+        "lifetime": {"sec": 0, "nanosec": 0}, "frame_locked": False, "text": text,
+    }
+
+
+SPHERE, TEXT, DELETEALL = 2, 9, 3
+
+
+def object_markers(objects: pd.DataFrame, classes: list[str], stamp: dict[str, int],
+                   frame_id: str = "map") -> dict[str, Any]:
+    """A SPHERE and a TEXT_VIEW_FACING label per object (after a DELETEALL, so old ones vanish)."""
+    markers: list[dict[str, Any]] = [{**_marker(frame_id, stamp, "objects", 0, SPHERE, np.zeros(3), 0.1, (0, 0, 0)),
+                                      "action": DELETEALL}]
+    for row in objects.itertuples(index=False):
+        xyz = np.array([row.x, row.y, row.z])
+        rgb = class_color(classes, str(row.label))
+        markers.append(_marker(frame_id, stamp, "objects", int(row.object), SPHERE, xyz, 0.3, rgb))
+        markers.append(_marker(frame_id, stamp, "labels", int(row.object), TEXT, xyz + [0, 0, 0.35], 0.25,
+                               (1.0, 1.0, 1.0), f"{row.label} #{int(row.object)}"))
+    return {"markers": markers}
+
+
+def _path(poses: pd.DataFrame, frame_id: str) -> dict[str, Any]:
+    cols = ["x", "y", "z", "qx", "qy", "qz", "qw"]
+    return {"header": {"stamp": _stamp(float(poses["stamp"].iloc[-1])), "frame_id": frame_id},
+            "poses": [{"header": {"stamp": _stamp(float(s)), "frame_id": frame_id}, "pose": _pose(r)}
+                      for s, r in zip(poses["stamp"].to_numpy(), poses[cols].to_numpy(), strict=True)]}
+
+
+def write_measurement_mcap(log: MeasurementLog, path: Path) -> None:
+    """The measurement log as ROS 2 messages: /odom, /tf, /detections (markers in the sensor frame)."""
+    sensor = str(log.dataset.get("frame_id", "base_link"))
+    classes = list(log.dataset["classes"])
+    cols = ["x", "y", "z", "qx", "qy", "qz", "qw"]
+    with open(path, "wb") as f:
+        w = Writer(f)
+        s_odom = w.register_msgdef("nav_msgs/msg/Odometry", msgdef("nav_msgs/msg/Odometry"))
+        s_tf = w.register_msgdef("tf2_msgs/msg/TFMessage", msgdef("tf2_msgs/msg/TFMessage"))
+        s_mk = w.register_msgdef("visualization_msgs/msg/MarkerArray", msgdef("visualization_msgs/msg/MarkerArray"))
+        s_path = w.register_msgdef("nav_msgs/msg/Path", msgdef("nav_msgs/msg/Path"))
+        by_frame = dict(tuple(log.measurements.groupby("frame")))
+        zero6 = [0.0] * 36
+        for frame, stamp, *pose in log.odometry[["frame", "stamp", *cols]].itertuples(index=False):
+            t = int(round(stamp * 1e9))
+            st = _stamp(stamp)
+            p = _pose(np.array(pose))
+            w.write_message("/odom", s_odom, {
+                "header": {"stamp": st, "frame_id": "odom"}, "child_frame_id": sensor,
+                "pose": {"pose": p, "covariance": zero6},
+                "twist": {"twist": {"linear": {"x": 0.0, "y": 0.0, "z": 0.0}, "angular": {"x": 0.0, "y": 0.0, "z": 0.0}},
+                          "covariance": zero6}}, log_time=t, publish_time=t)
+            w.write_message("/tf", s_tf, {"transforms": [{
+                "header": {"stamp": st, "frame_id": "odom"}, "child_frame_id": sensor,
+                "transform": {"translation": p["position"], "rotation": p["orientation"]}}]}, log_time=t, publish_time=t)
+            dets = by_frame.get(frame)
+            markers = []
+            if dets is not None:
+                for d in dets.itertuples(index=False):
+                    xyz = np.array([d.x, d.y, d.z])
+                    markers.append(_marker(sensor, st, "detections", int(d.det), SPHERE, xyz, 0.15,
+                                           class_color(classes, str(d.label)), alpha=float(max(d.score, 0.2))))
+                    markers.append(_marker(sensor, st, "detection_labels", int(d.det), TEXT, xyz + [0, 0, 0.2], 0.12,
+                                           (1.0, 1.0, 1.0), f"{d.label} {d.score:.2f}"))
+            w.write_message("/detections", s_mk, {"markers": markers}, log_time=t, publish_time=t)
+        if log.gt_poses is not None:
+            t_end = int(round(float(log.odometry["stamp"].iloc[-1]) * 1e9))
+            w.write_message("/ground_truth/path", s_path, _path(log.gt_poses, "map"), log_time=t_end, publish_time=t_end)
+            if log.gt_objects is not None:
+                w.write_message("/ground_truth/objects", s_mk, object_markers(log.gt_objects, classes, _stamp(0.0)),
+                                log_time=t_end, publish_time=t_end)
+        w.finish()
+
+
+def write_map_mcap(result: MapResult, classes: list[str], path: Path) -> None:
+    """Objects and trajectory of a run: /objects at log time = iteration seconds, final /trajectory."""
+    with open(path, "wb") as f:
+        w = Writer(f)
+        s_mk = w.register_msgdef("visualization_msgs/msg/MarkerArray", msgdef("visualization_msgs/msg/MarkerArray"))
+        s_path = w.register_msgdef("nav_msgs/msg/Path", msgdef("nav_msgs/msg/Path"))
+        its = result.iteration_objects
+        last = 0
+        if its is not None:
+            for it, objs in its.groupby("iteration"):
+                t = int(it) * 1_000_000_000
+                w.write_message("/objects", s_mk, object_markers(objs, classes, _stamp(float(it))), log_time=t, publish_time=t)
+                last = t
+        final = last + 1_000_000_000
+        w.write_message("/objects", s_mk, object_markers(result.objects, classes, _stamp(final / 1e9)),
+                        log_time=final, publish_time=final)
+        w.write_message("/trajectory", s_path, _path(result.poses, "map"), log_time=final, publish_time=final)
+        w.finish()

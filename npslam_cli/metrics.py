@@ -1,0 +1,113 @@
+"""Metrics: trajectory (evo), objects against ground truth (Hungarian), association (scikit-learn),
+and the ground-truth-free ones of the paper's real-data comparison."""
+
+from __future__ import annotations
+
+import copy
+from typing import Any
+
+import numpy as np
+import pandas as pd
+from scipy.optimize import linear_sum_assignment
+
+from npslam_cli.artifacts import MapResult, MeasurementLog
+
+
+def _evo_traj(df: pd.DataFrame) -> Any:
+    from evo.core.trajectory import PoseTrajectory3D
+
+    q = df[["qw", "qx", "qy", "qz"]].to_numpy(dtype=float)
+    return PoseTrajectory3D(df[["x", "y", "z"]].to_numpy(dtype=float), q, df["stamp"].to_numpy(dtype=float))
+
+
+def frames_differ(est: pd.DataFrame, ref: pd.DataFrame, tol: float = 1e-6) -> bool:
+    """True when the estimate does not start where the reference starts (different world frames)."""
+    a = est.sort_values("frame").iloc[0][["x", "y", "z", "qx", "qy", "qz", "qw"]].to_numpy(dtype=float)
+    b = ref.sort_values("frame").iloc[0][["x", "y", "z", "qx", "qy", "qz", "qw"]].to_numpy(dtype=float)
+    return bool(np.abs(a[:3] - b[:3]).max() > tol or 1.0 - abs(float(a[3:] @ b[3:])) > tol)
+
+
+def trajectory_errors(est: pd.DataFrame, ref: pd.DataFrame, align: str = "auto", rpe_delta: int = 10) -> dict[str, Any]:
+    """ATE RMSE and RPE (translation) with evo; aligned (Umeyama SE(3)) only when frames differ."""
+    from evo.core import metrics, sync
+
+    e, r = _evo_traj(est), _evo_traj(ref)
+    r, e = sync.associate_trajectories(r, e, max_diff=0.02)
+    do_align = align == "se3" or (align == "auto" and frames_differ(est, ref))
+    if do_align:
+        e = copy.deepcopy(e)
+        e.align(r, correct_scale=False)
+    ape = metrics.APE(metrics.PoseRelation.translation_part)
+    ape.process_data((r, e))
+    out: dict[str, Any] = {"ate_rmse": float(ape.get_statistic(metrics.StatisticsType.rmse)),
+                           "ate_max": float(ape.get_statistic(metrics.StatisticsType.max)), "aligned": do_align}
+    if r.num_poses > rpe_delta:
+        rpe = metrics.RPE(metrics.PoseRelation.translation_part, delta=rpe_delta, delta_unit=metrics.Unit.frames,
+                          all_pairs=False)
+        rpe.process_data((r, e))
+        out["rpe_rmse"] = float(rpe.get_statistic(metrics.StatisticsType.rmse))
+    return out
+
+
+def object_errors(objects: pd.DataFrame, gt: pd.DataFrame, gate: float, planar: bool) -> dict[str, Any]:
+    """One-to-one Hungarian matching of estimated to true objects within `gate` meters."""
+    cols = ["x", "y"] if planar else ["x", "y", "z"]
+    est = objects[cols].to_numpy(dtype=float)
+    ref = gt[cols].to_numpy(dtype=float)
+    out: dict[str, Any] = {"n_true": len(ref), "n_estimated": len(est), "count_error": len(est) - len(ref)}
+    if len(est) == 0 or len(ref) == 0:
+        out.update(matched=0, mean_matched_distance=float("nan"), false_objects=len(est), missed_objects=len(ref),
+                   class_accuracy=float("nan"))
+        return out
+    D = np.linalg.norm(ref[:, None, :] - est[None, :, :], axis=2)
+    cost = np.where(D <= gate, D, 1e6)
+    ri, ci = linear_sum_assignment(cost)
+    ok = D[ri, ci] <= gate
+    ri, ci = ri[ok], ci[ok]
+    labels_ok = gt["label"].to_numpy()[ri] == objects["label"].to_numpy()[ci]
+    out.update(matched=int(ok.sum()), mean_matched_distance=float(D[ri, ci].mean()) if ok.any() else float("nan"),
+               false_objects=int(len(est) - ok.sum()), missed_objects=int(len(ref) - ok.sum()),
+               class_accuracy=float(labels_ok.mean()) if ok.any() else float("nan"))
+    return out
+
+
+def association_scores(assoc: pd.DataFrame, meas: pd.DataFrame) -> dict[str, float]:
+    """ARI, NMI and purity of the estimated clusters against `gt_object` (outliers = one label)."""
+    from sklearn.metrics import adjusted_rand_score, normalized_mutual_info_score
+    from sklearn.metrics.cluster import contingency_matrix
+
+    m = meas[["det", "gt_object"]].merge(assoc, on="det")
+    truth, est = m["gt_object"].to_numpy(), m["object"].to_numpy()
+    c = contingency_matrix(truth, est)
+    return {"ari": float(adjusted_rand_score(truth, est)), "nmi": float(normalized_mutual_info_score(truth, est)),
+            "purity": float(c.max(axis=0).sum() / c.sum())}
+
+
+def map_statistics(result: MapResult) -> dict[str, Any]:
+    """The metrics that need no ground truth (the paper's real-data comparison)."""
+    objs = result.objects
+    var = objs.loc[objs["n_measurements"] > 1, "var"] if "var" in objs.columns else pd.Series(dtype=float)
+    return {"n_objects": len(objs), "n_inliers": int((result.associations["object"] >= 0).sum()),
+            "n_measurements": len(result.associations),
+            "mean_object_variance": float(var.mean()) if len(var) else float("nan"),
+            "iterations": int(result.iterations["iteration"].max()) if result.iterations is not None else 0}
+
+
+def evaluate(result: MapResult, log: MeasurementLog, gate: float = 0.5, rpe_delta: int = 10) -> dict[str, Any]:
+    """Every metric the log allows; `skipped` says which were left out and why."""
+    out: dict[str, Any] = {"method": result.method, **map_statistics(result)}
+    skipped: dict[str, str] = {}
+    if log.gt_poses is not None:
+        out.update(trajectory_errors(result.poses, log.gt_poses, rpe_delta=rpe_delta))
+    else:
+        skipped["trajectory"] = "no ground_truth/poses.parquet in the log"
+    if log.gt_objects is not None:
+        out.update(object_errors(result.objects, log.gt_objects, gate, log.planar))
+    else:
+        skipped["objects"] = "no ground_truth/objects.parquet in the log"
+    if "gt_object" in log.measurements.columns:
+        out.update(association_scores(result.associations, log.measurements))
+    else:
+        skipped["association"] = "no gt_object column in measurements.parquet"
+    out["skipped"] = skipped
+    return out

@@ -1,0 +1,358 @@
+"""The alternating optimization of the nonparametric pose graph and the paper's baselines.
+
+np-graph: 1 associate (DP/CRP) -> 2 class posterior (Dirichlet) -> 3 solve (gtsam LM, marginals)
+-> 4 prune false positives (label-0 posterior), repeated until the association stops changing.
+Baselines: ol (the FbF result), r-slam (one robust landmark per class), nn (greedy nearest
+neighbour with chi-square gating), oracle (the true association).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+from scipy.stats import chi2
+
+from npslam_cli.artifacts import MapResult, MeasurementLog, cov_matrices
+from npslam_cli.associate import AssociationInput, associate, merge_clusters, same_partition
+from npslam_cli.class_model import class_posterior, dirichlet_prior, label_evidence
+from npslam_cli.config import OptimizeConfig
+from npslam_cli.errors import MethodError
+from npslam_cli.geometry import POSE_COLUMNS, rotate_covariances, sensor_to_world, to_matrices
+from npslam_cli.graph import PoseGraph
+
+Progress = Callable[[str, int, int], None]
+
+DEFAULT_ODOM_SIGMA_XY = 0.05
+DEFAULT_ODOM_SIGMA_THETA = 0.02
+DEFAULT_MEAS_SIGMA = 0.1
+
+
+@dataclass
+class Problem:
+    """A measurement log prepared for the solver: arrays indexed by measurement and by frame."""
+
+    planar: bool
+    classes: list[str]
+    det: np.ndarray
+    frame_index: np.ndarray  # row of the pose table for each measurement
+    label: np.ndarray  # 1..C
+    score: np.ndarray
+    offset: np.ndarray  # (N, 3) sensor frame
+    cov: np.ndarray  # (N, 3, 3) sensor frame
+    odometry: np.ndarray  # (T, 7) odometry poses, for the between-factors
+    frames: pd.DataFrame  # frame, stamp
+    sigma_xy: float
+    sigma_theta: float
+    prior_sigma: float
+    gt_object: np.ndarray | None
+
+    @property
+    def dim(self) -> int:
+        return 2 if self.planar else 3
+
+    def world(self, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """World points and world covariances of every measurement under `poses`."""
+        T = to_matrices(poses)[self.frame_index]
+        w = sensor_to_world(T, self.offset)
+        c = rotate_covariances(T, self.cov)
+        d = self.dim
+        return w[:, :d], c[:, :d, :d]
+
+
+def prepare(log: MeasurementLog, cfg: OptimizeConfig) -> Problem:
+    """Arrays for the solver from a measurement log (sigmas: config, then dataset.json, then defaults)."""
+    noise = log.dataset.get("noise", {})
+    sigma_xy = cfg.noise.odom_sigma_xy or noise.get("odom_sigma_xy") or DEFAULT_ODOM_SIGMA_XY
+    sigma_th = cfg.noise.odom_sigma_theta or noise.get("odom_sigma_theta") or DEFAULT_ODOM_SIGMA_THETA
+    meas_sigma = cfg.noise.meas_sigma or noise.get("meas_sigma") or DEFAULT_MEAS_SIGMA
+    m = log.measurements.sort_values("det").reset_index(drop=True)
+    odom = log.odometry
+    row_of = pd.Series(np.arange(len(odom)), index=odom["frame"].to_numpy())
+    classes = list(log.dataset["classes"])
+    lab = {c: n + 1 for n, c in enumerate(classes)}
+    cov = cov_matrices(m, float(meas_sigma), log.planar)
+    if log.planar:
+        cov[:, 2, 2] = 1.0  # unused third axis; keeps the matrices invertible
+    gt = m["gt_object"].to_numpy() if "gt_object" in m.columns else None
+    return Problem(
+        planar=log.planar, classes=classes, det=m["det"].to_numpy(),
+        frame_index=row_of.loc[m["frame"].to_numpy()].to_numpy(),
+        label=m["label"].map(lab).to_numpy().astype(np.int64), score=m["score"].to_numpy(dtype=float),
+        offset=m[["x", "y", "z"]].to_numpy(dtype=float), cov=cov,
+        odometry=odom[POSE_COLUMNS].to_numpy(dtype=float), frames=odom[["frame", "stamp"]].copy(),
+        sigma_xy=float(sigma_xy), sigma_theta=float(sigma_th), prior_sigma=cfg.noise.prior_sigma, gt_object=gt,
+    )
+
+
+# -- step 3: solve -----------------------------------------------------------------------------
+def solve(p: Problem, poses: np.ndarray, assign: np.ndarray, cfg: OptimizeConfig,
+          robust: str | None = None) -> tuple[np.ndarray, dict[int, np.ndarray], float, PoseGraph]:
+    """Poses and object locations given the association (assign = -1 leaves a measurement out)."""
+    g = PoseGraph(p.planar)
+    for t, row in enumerate(poses):
+        g.add_pose(t, row)
+    g.add_prior(0, p.odometry[0], p.prior_sigma)
+    for t in range(1, len(poses)):
+        g.add_odometry(t - 1, t, p.odometry[t - 1], p.odometry[t], p.sigma_xy, p.sigma_theta)
+    w, _ = p.world(poses)
+    ids = np.unique(assign[assign >= 0])
+    for k in ids:
+        loc = np.zeros(3)
+        loc[: p.dim] = np.median(w[assign == k], axis=0) if robust else w[assign == k].mean(axis=0)
+        g.add_object(int(k), loc)
+    for i in np.flatnonzero(assign >= 0):
+        g.add_measurement(int(p.frame_index[i]), int(assign[i]), p.offset[i], p.cov[i], robust, cfg.robust_k)
+    err = g.optimize(cfg.lm_max_iterations)
+    objs = g.objects()
+    return g.poses(), {int(k): objs[n] for n, k in enumerate(g.object_ids)}, err, g
+
+
+def _pose_jacobians(p: Problem, poses: np.ndarray) -> np.ndarray:
+    """d(world point)/d(pose tangent) for every measurement, in gtsam's tangent order."""
+    T = to_matrices(poses)[p.frame_index]
+    R = T[:, :3, :3]
+    o = p.offset
+    if p.planar:
+        J = np.zeros((len(o), 2, 3))
+        J[:, :, :2] = R[:, :2, :2]
+        J[:, :, 2] = np.einsum("nij,nj->ni", R[:, :2, :2], np.column_stack([-o[:, 1], o[:, 0]]))
+        return J
+    skew = np.zeros((len(o), 3, 3))
+    skew[:, 0, 1], skew[:, 0, 2], skew[:, 1, 2] = -o[:, 2], o[:, 1], -o[:, 0]
+    skew -= np.transpose(skew, (0, 2, 1))
+    return np.concatenate([-R @ skew, R], axis=2)
+
+
+def _base_log_density(w: np.ndarray, margin: float) -> float:
+    """log p0: uniform over the mapped area (or volume), with a margin."""
+    ext = w.max(axis=0) - w.min(axis=0) + 2.0 * margin
+    return float(-np.sum(np.log(np.maximum(ext, 1e-3))))
+
+
+# -- the outputs ----------------------------------------------------------------------------------
+def _tables(p: Problem, poses: np.ndarray, assign: np.ndarray, locations: dict[int, np.ndarray],
+            keep: dict[int, bool], alpha: np.ndarray, evidence: np.ndarray) -> tuple[pd.DataFrame, pd.DataFrame, pd.DataFrame]:
+    """poses / objects / associations tables; kept clusters renumbered 0..K-1."""
+    pose_df = pd.DataFrame(poses, columns=POSE_COLUMNS)
+    pose_df.insert(0, "stamp", p.frames["stamp"].to_numpy())
+    pose_df.insert(0, "frame", p.frames["frame"].to_numpy())
+    w, _ = p.world(poses)
+    kept = [k for k in sorted(locations) if keep.get(k, True)]
+    new_id = {k: n for n, k in enumerate(kept)}
+    rows = []
+    for k in kept:
+        members = assign == k
+        post = class_posterior(alpha, evidence[members].sum(axis=0))[0]
+        loc = np.zeros(3)
+        loc[: len(locations[k])] = locations[k][: 3]
+        spread = float(np.var(w[members], axis=0).mean()) if members.sum() > 1 else 0.0
+        row = {"object": new_id[k], "label": p.classes[int(np.argmax(post[1:]))], "x": loc[0], "y": loc[1],
+               "z": loc[2], "n_measurements": int(members.sum()), "p_false": float(post[0]), "var": spread}
+        row.update({f"p_{c}": float(post[n + 1]) for n, c in enumerate(p.classes)})
+        rows.append(row)
+    cols = ["object", "label", "x", "y", "z", "n_measurements", "p_false", "var"] + [f"p_{c}" for c in p.classes]
+    obj_df = pd.DataFrame(rows, columns=cols).astype({"object": "int64", "n_measurements": "int64"})
+    out = np.array([new_id.get(int(k), -1) if k >= 0 else -1 for k in assign], dtype=np.int64)
+    assoc = pd.DataFrame({"det": p.det.astype(np.int64), "object": out})
+    return pose_df, obj_df, assoc
+
+
+def _iteration_frames(it: int, assoc: pd.DataFrame, objs: pd.DataFrame) -> tuple[pd.DataFrame, pd.DataFrame]:
+    a = assoc.copy()
+    a.insert(0, "iteration", it)
+    o = objs[["object", "label", "x", "y", "z"]].copy()
+    o.insert(0, "iteration", it)
+    return a, o
+
+
+def _finish(p: Problem, poses: np.ndarray, assign: np.ndarray, locations: dict[int, np.ndarray],
+            keep: dict[int, bool], alpha: np.ndarray, evidence: np.ndarray, method: str,
+            history: list[dict[str, float]], it_assoc: list[pd.DataFrame], it_objs: list[pd.DataFrame]) -> MapResult:
+    pose_df, obj_df, assoc = _tables(p, poses, assign, locations, keep, alpha, evidence)
+    iters = pd.DataFrame(history).astype({"iteration": "int64", "n_objects": "int64", "n_inliers": "int64",
+                                          "n_changed": "int64"})
+    return MapResult(pose_df, obj_df, assoc, iters,
+                     pd.concat(it_assoc, ignore_index=True), pd.concat(it_objs, ignore_index=True), method)
+
+
+def _record(history: list[dict[str, float]], it: int, n_objects: int, n_inliers: int, err: float,
+            seconds: float, n_changed: int) -> None:
+    history.append({"iteration": it, "n_objects": n_objects, "n_inliers": n_inliers,
+                    "graph_error": max(err, 0.0), "seconds": seconds, "n_changed": n_changed})
+
+
+# -- the methods ---------------------------------------------------------------------------------------
+def fbf_objects(p: Problem, poses: np.ndarray) -> dict[int, np.ndarray]:
+    """Frame-by-frame: every measurement is its own object at x_t * o_i."""
+    w, _ = p.world(poses)
+    return {i: w[i] for i in range(len(w))}
+
+
+def run_ol(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: Progress | None = None) -> MapResult:
+    """Open loop: dead reckoning and one object per detection (the FbF result)."""
+    alpha = dirichlet_prior(len(p.classes), cfg.alpha_false, cfg.alpha_class)
+    ev = label_evidence(p.label, p.score, len(p.classes), cfg.soft_counts)
+    assign = np.arange(len(p.det), dtype=np.int64)
+    locs = fbf_objects(p, poses)
+    pose_df, obj_df, assoc = _tables(p, poses, assign, locs, {}, alpha, ev)
+    history: list[dict[str, float]] = []
+    _record(history, 0, len(obj_df), len(assign), 0.0, 0.0, 0)
+    a, o = _iteration_frames(0, assoc, obj_df)
+    return _finish(p, poses, assign, locs, {}, alpha, ev, "ol", history, [a], [o])
+
+
+def run_np_graph(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: Progress | None = None) -> MapResult:
+    """The nonparametric pose graph: associate, class posterior, solve, prune; until stable."""
+    n_cls = len(p.classes)
+    alpha = dirichlet_prior(n_cls, cfg.alpha_false, cfg.alpha_class)
+    ev = label_evidence(p.label, p.score, n_cls, cfg.soft_counts)
+    n = len(p.det)
+    assign = np.arange(n, dtype=np.int64)
+    w0, _ = p.world(poses)
+    log_p0 = _base_log_density(w0, cfg.base_margin)
+    history: list[dict[str, float]] = []
+    it_assoc: list[pd.DataFrame] = []
+    it_objs: list[pd.DataFrame] = []
+    locs = fbf_objects(p, poses)
+    _, o_df, a_df = _tables(p, poses, assign, locs, {}, alpha, ev)
+    _record(history, 0, n, n, 0.0, 0.0, 0)
+    a, o = _iteration_frames(0, a_df, o_df)
+    it_assoc.append(a)
+    it_objs.append(o)
+    pose_marg: dict[int, np.ndarray] = {}
+    obj_marg: dict[int, np.ndarray] = {}
+    keep: dict[int, bool] = {}
+    prev: np.ndarray | None = None
+    for it in range(1, cfg.max_iters + 1):
+        t0 = time.perf_counter()
+        if progress:
+            progress("associate", it, cfg.max_iters)
+        # 1. associate
+        w, c = p.world(poses)
+        if cfg.covariance == "marginal" and pose_marg:
+            J = _pose_jacobians(p, poses)
+            P = np.stack([pose_marg[int(t)] for t in p.frame_index])
+            c = c + J @ P @ np.transpose(J, (0, 2, 1))
+        inp = AssociationInput(w, c, p.label, p.score, ev, alpha, cfg.dp_concentration, log_p0,
+                               cfg.gate_chi2, cfg.soft_counts,
+                               {k: v[: p.dim, : p.dim] for k, v in obj_marg.items()} if cfg.covariance == "marginal" else None,
+                               p.frame_index if cfg.one_detection_per_frame else None)
+        res = associate(inp, assign, cfg.max_sweeps)
+        assign = res.assignment
+        if cfg.merge_moves:
+            assign, n_merged = merge_clusters(inp, assign)
+            if n_merged:
+                res = associate(inp, assign, cfg.max_sweeps)
+                assign = res.assignment
+        # 2. class posterior
+        K = int(assign.max()) + 1 if n else 0
+        counts = np.zeros((K, n_cls + 1))
+        np.add.at(counts, assign, ev)
+        sizes = np.bincount(assign, minlength=K)
+        post = class_posterior(alpha, counts)
+        # 4 (decided before the solve, so false positives never pull on the graph)
+        keep = {k: bool(post[k, 0] <= cfg.tau and sizes[k] >= cfg.min_measurements) for k in range(K)}
+        inlier = np.array([keep[int(k)] for k in assign]) if n else np.zeros(0, bool)
+        # 3. solve
+        if progress:
+            progress("solve", it, cfg.max_iters)
+        poses, locs_kept, err, graph = solve(p, poses, np.where(inlier, assign, -1), cfg)
+        if cfg.covariance == "marginal":
+            pose_marg, obj_marg = graph.marginal_covariances(sorted(set(p.frame_index.tolist())), sorted(locs_kept))
+        locs = dict(locs_kept)
+        wn, _ = p.world(poses)
+        for k in range(K):
+            if not keep[k]:
+                locs[k] = wn[assign == k].mean(axis=0)
+        _, o_df, a_df = _tables(p, poses, assign, locs, keep, alpha, ev)
+        _record(history, it, int(sum(keep.values())), int(inlier.sum()), err, time.perf_counter() - t0, res.n_changed)
+        a, o = _iteration_frames(it, a_df, o_df)
+        it_assoc.append(a)
+        it_objs.append(o)
+        if prev is not None and same_partition(prev, assign):
+            break
+        prev = assign.copy()
+    return _finish(p, poses, assign, locs, keep, alpha, ev, "np-graph", history, it_assoc, it_objs)
+
+
+def _single_solve(p: Problem, poses: np.ndarray, assign: np.ndarray, cfg: OptimizeConfig, method: str,
+                  robust: str | None = None) -> MapResult:
+    alpha = dirichlet_prior(len(p.classes), cfg.alpha_false, cfg.alpha_class)
+    ev = label_evidence(p.label, p.score, len(p.classes), cfg.soft_counts)
+    t0 = time.perf_counter()
+    poses, locs, err, _ = solve(p, poses, assign, cfg, robust)
+    history: list[dict[str, float]] = []
+    pose_df, obj_df, assoc = _tables(p, poses, assign, locs, {}, alpha, ev)
+    _record(history, 1, len(obj_df), int((assign >= 0).sum()), err, time.perf_counter() - t0, 0)
+    a, o = _iteration_frames(1, assoc, obj_df)
+    return _finish(p, poses, assign, locs, {}, alpha, ev, method, history, [a], [o])
+
+
+def run_r_slam(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: Progress | None = None) -> MapResult:
+    """Robust SLAM: every measurement of a class tied to that class's one landmark by a robust kernel."""
+    return _single_solve(p, poses, p.label.astype(np.int64) - 1, cfg, "r-slam", cfg.robust_kernel)
+
+
+def run_oracle(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: Progress | None = None) -> MapResult:
+    """The true association (gt_object; -1 = false positive, left out)."""
+    if p.gt_object is None:
+        raise MethodError("the oracle needs a log with a gt_object column (true object of each measurement)")
+    return _single_solve(p, poses, p.gt_object.astype(np.int64), cfg, "oracle")
+
+
+def run_nn(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: Progress | None = None) -> MapResult:
+    """Greedy nearest neighbour in time order with a chi-square gate and matching labels, then one solve."""
+    w, c = p.world(poses)
+    thresh = chi2.ppf(cfg.gate_chi2, p.dim)
+    means: list[np.ndarray] = []
+    sums: list[np.ndarray] = []
+    csum: list[np.ndarray] = []
+    labels: list[int] = []
+    assign = np.full(len(w), -1, dtype=np.int64)
+    for i in np.argsort(p.frame_index, kind="stable"):
+        best, best_d = -1, np.inf
+        if means:
+            mu = np.array(means)
+            cnt = np.array([len_ for len_ in (np.sum(assign == k) for k in range(len(means)))], dtype=float)
+            S = c[i][None] + np.array(csum) / cnt[:, None, None] ** 2
+            r = w[i][None] - mu
+            m2 = np.einsum("ki,kij,kj->k", r, np.linalg.inv(S), r)
+            m2[np.array(labels) != p.label[i]] = np.inf
+            j = int(np.argmin(m2))
+            if m2[j] <= thresh:
+                best, best_d = j, m2[j]
+        if best < 0:
+            means.append(w[i].copy())
+            sums.append(w[i].copy())
+            csum.append(c[i].copy())
+            labels.append(int(p.label[i]))
+            best = len(means) - 1
+        else:
+            sums[best] += w[i]
+            csum[best] += c[i]
+            means[best] = sums[best] / (np.sum(assign == best) + 1)
+        assign[i] = best
+    return _single_solve(p, poses, assign, cfg, "nn")
+
+
+METHODS: dict[str, Callable[[Problem, np.ndarray, OptimizeConfig, Progress | None], MapResult]] = {
+    "np-graph": run_np_graph,
+    "ol": run_ol,
+    "r-slam": run_r_slam,
+    "nn": run_nn,
+    "oracle": run_oracle,
+}
+
+
+def optimize(log: MeasurementLog, init_poses: pd.DataFrame, cfg: OptimizeConfig,
+             progress: Progress | None = None) -> MapResult:
+    """Run one method on a log, starting from the initialization's poses."""
+    p = prepare(log, cfg)
+    poses = init_poses.sort_values("frame")[POSE_COLUMNS].to_numpy(dtype=float)
+    if len(poses) != len(p.odometry):
+        raise MethodError("the initialization's poses do not match the log's frames")
+    return METHODS[cfg.method](p, poses, cfg, progress)

@@ -1,0 +1,120 @@
+"""The stages as plain typed functions: each reads artifacts from folders and writes a folder.
+
+No CLI here: tests and notebooks call these directly; `cli.py` is a thin layer over them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from npslam_cli.artifacts import LOG_FILES, MapResult, MeasurementLog, read_json, read_log, read_map, write_log, write_map
+from npslam_cli.config import NpslamConfig
+from npslam_cli.errors import InputError
+from npslam_cli.mcap_io import write_map_mcap, write_measurement_mcap
+from npslam_cli.optimize import Progress, optimize, prepare, run_ol
+from npslam_cli.stage import output_folder, write_manifest
+
+
+def simulate(cfg: NpslamConfig, out: Path, force: bool = False) -> MeasurementLog:
+    """`npslam simulate`: the paper's simulation as a measurement log with ground truth."""
+    from npslam_cli.simulate import simulate as run_simulation
+
+    log = run_simulation(cfg.simulate)
+    with output_folder(out, force) as tmp:
+        write_log(log, tmp)
+        write_measurement_mcap(log, tmp / "measurements.mcap")
+        write_manifest(tmp, "simulate", [], cfg)
+    return log
+
+
+def load_log(folder: Path) -> MeasurementLog:
+    """A measurement log from a folder written by simulate/detect-ingest, or a registered dataset."""
+    folder = Path(folder)
+    if folder.is_dir() and all((folder / f).exists() for f in LOG_FILES[:1]):
+        return read_log(folder)
+    from npslam_cli.datasets import load_dataset
+
+    return load_dataset(folder)
+
+
+def fbf_init(cfg: NpslamConfig, log_dir: Path, out: Path, force: bool = False) -> MapResult:
+    """`npslam fbf-init`: dead-reckoned poses and one object per detection."""
+    log = load_log(log_dir)
+    p = prepare(log, cfg.optimize)
+    result = run_ol(p, p.odometry, cfg.optimize)
+    with output_folder(out, force) as tmp:
+        write_map(result, tmp)
+        write_map_mcap(result, list(log.dataset["classes"]), tmp / "map.mcap")
+        write_manifest(tmp, "fbf-init", [Path(log_dir)], cfg, log=Path(log_dir))
+    return result
+
+
+def _log_of(init_dir: Path) -> Path:
+    manifest = read_json(Path(init_dir) / "manifest.json", "manifest")
+    if "log" not in manifest:
+        raise InputError(Path(init_dir) / "manifest.json", "no 'log' entry: pass --log")
+    return Path(manifest["log"])
+
+
+def optimize_run(cfg: NpslamConfig, init_dir: Path, out: Path, log_dir: Path | None = None,
+                 force: bool = False, progress: Progress | None = None) -> MapResult:
+    """`npslam optimize`: one method (np-graph or a baseline) from an initialization."""
+    log_dir = Path(log_dir) if log_dir is not None else _log_of(init_dir)
+    log = load_log(log_dir)
+    init = read_map(Path(init_dir))
+    result = optimize(log, init.poses, cfg.optimize, progress)
+    with output_folder(out, force) as tmp:
+        write_map(result, tmp)
+        write_map_mcap(result, list(log.dataset["classes"]), tmp / "map.mcap")
+        write_manifest(tmp, "optimize", [log_dir, Path(init_dir)], cfg, log=log_dir)
+    return result
+
+
+@dataclass
+class RunSummary:
+    log: MeasurementLog
+    results: dict[str, MapResult]
+    metrics: dict[str, dict[str, Any]]
+
+
+DEFAULT_METHODS = ("ol", "r-slam", "nn", "np-graph", "oracle")
+
+
+def run(cfg: NpslamConfig, out: Path, log_dir: Path | None = None, methods: tuple[str, ...] = DEFAULT_METHODS,
+        force: bool = False, progress: Progress | None = None) -> RunSummary:
+    """`npslam run`: [simulate] -> fbf-init -> optimize (each method) -> metrics, under one folder."""
+    from npslam_cli.metrics import evaluate
+
+    with output_folder(out, force) as tmp:
+        if log_dir is None:
+            log = simulate(cfg, tmp / "log")
+            src = tmp / "log"
+        else:
+            log = load_log(log_dir)
+            src = Path(log_dir)
+        fbf_init(cfg, src, tmp / "fbf")
+        results: dict[str, MapResult] = {}
+        metrics: dict[str, dict[str, Any]] = {}
+        for m in methods:
+            if m == "oracle" and "gt_object" not in log.measurements.columns:
+                continue
+            mcfg = cfg.model_copy(update={"optimize": cfg.optimize.model_copy(update={"method": m})})
+            results[m] = optimize_run(mcfg, tmp / "fbf", tmp / f"optimize-{m}", log_dir=src, progress=progress)
+            metrics[m] = evaluate(results[m], log, cfg.report.match_gate, cfg.report.rpe_delta)
+        from npslam_cli.artifacts import write_json
+
+        write_json({"methods": metrics}, tmp / "metrics.json")
+        write_manifest(tmp, "run", [] if log_dir is None else [Path(log_dir)], cfg)
+    # the folders inside were written with paths under the temporary folder; point them home
+    _rewrite_log_paths(out, tmp, Path(out))
+    return RunSummary(log, results, metrics)
+
+
+def _rewrite_log_paths(root: Path, old: Path, new: Path) -> None:
+    """Manifests written inside a temporary folder name it; after the rename they name the real one."""
+    for manifest in Path(root).rglob("manifest.json"):
+        text = manifest.read_text()
+        if str(old) in text:
+            manifest.write_text(text.replace(str(old), str(new)))

@@ -89,7 +89,6 @@ def associate(inp: AssociationInput, init: np.ndarray, max_sweeps: int) -> Assoc
             key = (int(assign[j]), int(inp.frames[j]))
             seen[key] = seen.get(key, 0) + 1
     total_changed, sweeps = 0, 0
-    start = assign.copy()
     for sweeps in range(1, max_sweeps + 1):  # noqa: B007
         changed = 0
         for i in range(n):

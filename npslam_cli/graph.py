@@ -8,6 +8,7 @@ BearingRangeFactor with the covariance carried into bearing/range by first-order
 from __future__ import annotations
 
 from collections.abc import Iterable
+from typing import Any
 
 import gtsam
 import numpy as np
@@ -17,7 +18,7 @@ from npslam_cli.geometry import from_matrices, planar, to_matrices, yaw_of
 X = gtsam.symbol_shorthand.X
 L = gtsam.symbol_shorthand.L
 
-_KERNELS = {
+_KERNELS: dict[str, Any] = {
     "cauchy": gtsam.noiseModel.mEstimator.Cauchy,
     "huber": gtsam.noiseModel.mEstimator.Huber,
     "dcs": gtsam.noiseModel.mEstimator.DCS,
@@ -48,7 +49,7 @@ class PoseGraph:
         self.values.insert(L(k), gtsam.Point2(p[0], p[1]) if self.planar else gtsam.Point3(*p[:3]))
         self.object_ids.append(k)
 
-    def _pose(self, row: np.ndarray) -> gtsam.Pose2 | gtsam.Pose3:
+    def _pose(self, row: np.ndarray) -> Any:
         row = np.asarray(row, dtype=float)
         if self.planar:
             return gtsam.Pose2(row[0], row[1], float(yaw_of(row[None])[0]))

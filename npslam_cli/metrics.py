@@ -60,7 +60,7 @@ def object_errors(objects: pd.DataFrame, gt: pd.DataFrame, gate: float, planar: 
                    class_accuracy=float("nan"))
         return out
     D = np.linalg.norm(ref[:, None, :] - est[None, :, :], axis=2)
-    cost = np.where(D <= gate, D, 1e6)
+    cost = np.where(gate >= D, D, 1e6)
     ri, ci = linear_sum_assignment(cost)
     ok = D[ri, ci] <= gate
     ri, ci = ri[ok], ci[ok]

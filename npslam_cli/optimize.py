@@ -314,7 +314,7 @@ def run_nn(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: Progres
     labels: list[int] = []
     assign = np.full(len(w), -1, dtype=np.int64)
     for i in np.argsort(p.frame_index, kind="stable"):
-        best, best_d = -1, np.inf
+        best = -1
         if means:
             mu = np.array(means)
             cnt = np.array([len_ for len_ in (np.sum(assign == k) for k in range(len(means)))], dtype=float)
@@ -324,7 +324,7 @@ def run_nn(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: Progres
             m2[np.array(labels) != p.label[i]] = np.inf
             j = int(np.argmin(m2))
             if m2[j] <= thresh:
-                best, best_d = j, m2[j]
+                best = j
         if best < 0:
             means.append(w[i].copy())
             sums.append(w[i].copy())

@@ -9,7 +9,16 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from npslam_cli.artifacts import LOG_FILES, MapResult, MeasurementLog, read_json, read_log, read_map, write_log, write_map
+from npslam_cli.artifacts import (
+    LOG_FILES,
+    MapResult,
+    MeasurementLog,
+    read_json,
+    read_log,
+    read_map,
+    write_log,
+    write_map,
+)
 from npslam_cli.config import NpslamConfig
 from npslam_cli.errors import InputError
 from npslam_cli.mcap_io import write_map_mcap, write_measurement_mcap

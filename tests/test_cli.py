@@ -1,0 +1,101 @@
+"""CLI smoke tests: every command, the error boundary, no partial output, --force."""
+
+from __future__ import annotations
+
+import json
+
+import pandas as pd
+import pytest
+from typer.testing import CliRunner
+
+from npslam_cli import __version__
+from npslam_cli.cli import app
+
+runner = CliRunner()
+
+
+def test_version():
+    """--version prints the version."""
+    r = runner.invoke(app, ["--version"])
+    assert r.exit_code == 0 and __version__ in r.stdout
+
+
+@pytest.mark.parametrize("cmd", ["simulate", "fbf-init", "optimize", "run"])
+def test_help_has_example(cmd):
+    """Every command's help shows an example."""
+    r = runner.invoke(app, [cmd, "--help"])
+    assert r.exit_code == 0 and "Example" in r.stdout
+
+
+def test_stages_chain(tmp_path):
+    """simulate -> fbf-init -> optimize, each writing its artifacts, manifest and config."""
+    sim, fbf, opt = tmp_path / "sim", tmp_path / "fbf", tmp_path / "opt"
+    assert runner.invoke(app, ["simulate", str(sim), "--seed", "2"]).exit_code == 0
+    for f in ("measurements.parquet", "odometry.parquet", "dataset.json", "measurements.mcap", "manifest.json",
+              "config.yaml", "ground_truth/poses.parquet", "ground_truth/objects.parquet"):
+        assert (sim / f).exists(), f
+    r = runner.invoke(app, ["fbf-init", str(sim), str(fbf)])
+    assert r.exit_code == 0, r.output
+    n = len(pd.read_parquet(sim / "measurements.parquet"))
+    assert len(pd.read_parquet(fbf / "objects.parquet")) == n
+    r = runner.invoke(app, ["optimize", str(fbf), str(opt), "--method", "np-graph"])
+    assert r.exit_code == 0, r.output
+    manifest = json.loads((opt / "manifest.json").read_text())
+    assert manifest["stage"] == "optimize" and manifest["config"]["optimize"]["method"] == "np-graph"
+    assert all(len(h) == 64 for h in manifest["inputs"].values())
+    for f in ("poses.parquet", "objects.parquet", "associations.parquet", "iterations.parquet", "trajectory.tum", "map.mcap"):
+        assert (opt / f).exists(), f
+    # the written config reproduces the run
+    r = runner.invoke(app, ["optimize", str(fbf), str(tmp_path / "opt2"), "--config", str(opt / "config.yaml")])
+    assert r.exit_code == 0
+    pd.testing.assert_frame_equal(pd.read_parquet(opt / "objects.parquet"), pd.read_parquet(tmp_path / "opt2" / "objects.parquet"))
+
+
+def test_same_seed_same_artifacts(tmp_path):
+    """simulate twice with one seed: byte-identical Parquet."""
+    for d in ("a", "b"):
+        assert runner.invoke(app, ["simulate", str(tmp_path / d), "--seed", "4"]).exit_code == 0
+    for f in ("measurements.parquet", "odometry.parquet", "dataset.json"):
+        assert (tmp_path / "a" / f).read_bytes() == (tmp_path / "b" / f).read_bytes()
+
+
+def test_no_overwrite_without_force(tmp_path):
+    """An existing output is kept unless --force."""
+    out = tmp_path / "sim"
+    assert runner.invoke(app, ["simulate", str(out)]).exit_code == 0
+    r = runner.invoke(app, ["simulate", str(out), "--seed", "3"])
+    assert r.exit_code == 1 and "use --force" in r.stderr
+    assert runner.invoke(app, ["simulate", str(out), "--seed", "3", "--force"]).exit_code == 0
+
+
+def test_bad_input_one_line_no_partial_output(tmp_path):
+    """A broken log stops fbf-init with one line naming the file, exit 1, and no output folder."""
+    sim = tmp_path / "sim"
+    assert runner.invoke(app, ["simulate", str(sim)]).exit_code == 0
+    m = pd.read_parquet(sim / "measurements.parquet").drop(columns=["label"])
+    m.to_parquet(sim / "measurements.parquet")
+    out = tmp_path / "fbf"
+    r = runner.invoke(app, ["fbf-init", str(sim), str(out)])
+    assert r.exit_code == 1
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "measurements.parquet" in lines[0] and "label" in lines[0]
+    assert not out.exists()
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".fbf")]
+
+
+def test_missing_input(tmp_path):
+    """A missing folder is one line and exit 1."""
+    r = runner.invoke(app, ["fbf-init", str(tmp_path / "nope"), str(tmp_path / "out")])
+    assert r.exit_code == 1 and "nope" in r.stderr
+
+
+def test_run_default_simulation(tmp_path):
+    """`run` with no log simulates the paper preset and prints the metrics table."""
+    out = tmp_path / "run"
+    r = runner.invoke(app, ["run", "--out", str(out), "--methods", "ol,np-graph"])
+    assert r.exit_code == 0, r.output
+    assert "np-graph" in r.stdout and "ATE" in r.stdout
+    metrics = json.loads((out / "metrics.json").read_text())["methods"]
+    assert metrics["np-graph"]["n_objects"] == 15
+    manifest = json.loads((out / "optimize-np-graph" / "manifest.json").read_text())
+    assert manifest["log"] == str(out / "log")

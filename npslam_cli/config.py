@@ -77,6 +77,10 @@ class OptimizeConfig(_Section):
     max_sweeps: int = Field(20, ge=1, description="association sweeps per iteration")
     robust_kernel: Literal["cauchy", "huber", "dcs", "gemanmcclure"] = "gemanmcclure"
     robust_k: float = Field(3.0, gt=0, description="robust kernel parameter (r-slam)")
+    measurement_kernel: Literal["none", "cauchy", "huber", "dcs", "gemanmcclure"] = Field(
+        "none", description="robust kernel on np-graph's pose-to-object factors"
+    )
+    measurement_kernel_k: float = Field(3.0, gt=0, description="its parameter (whitened units)")
     lm_max_iterations: int = Field(100, ge=1)
     noise: NoiseConfig = Field(default_factory=NoiseConfig)
 

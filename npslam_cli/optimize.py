@@ -90,7 +90,7 @@ def prepare(log: MeasurementLog, cfg: OptimizeConfig) -> Problem:
 
 # -- step 3: solve -----------------------------------------------------------------------------
 def solve(p: Problem, poses: np.ndarray, assign: np.ndarray, cfg: OptimizeConfig,
-          robust: str | None = None) -> tuple[np.ndarray, dict[int, np.ndarray], float, PoseGraph]:
+          robust: str | None = None, robust_k: float | None = None) -> tuple[np.ndarray, dict[int, np.ndarray], float, PoseGraph]:
     """Poses and object locations given the association (assign = -1 leaves a measurement out)."""
     g = PoseGraph(p.planar)
     for t, row in enumerate(poses):
@@ -105,7 +105,8 @@ def solve(p: Problem, poses: np.ndarray, assign: np.ndarray, cfg: OptimizeConfig
         loc[: p.dim] = np.median(w[assign == k], axis=0) if robust else w[assign == k].mean(axis=0)
         g.add_object(int(k), loc)
     for i in np.flatnonzero(assign >= 0):
-        g.add_measurement(int(p.frame_index[i]), int(assign[i]), p.offset[i], p.cov[i], robust, cfg.robust_k)
+        g.add_measurement(int(p.frame_index[i]), int(assign[i]), p.offset[i], p.cov[i], robust,
+                          cfg.robust_k if robust_k is None else robust_k)
     err = g.optimize(cfg.lm_max_iterations)
     objs = g.objects()
     return g.poses(), {int(k): objs[n] for n, k in enumerate(g.object_ids)}, err, g
@@ -260,7 +261,8 @@ def run_np_graph(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: P
         # 3. solve
         if progress:
             progress("solve", it, cfg.max_iters)
-        poses, locs_kept, err, graph = solve(p, poses, np.where(inlier, assign, -1), cfg)
+        kernel = None if cfg.measurement_kernel == "none" else cfg.measurement_kernel
+        poses, locs_kept, err, graph = solve(p, poses, np.where(inlier, assign, -1), cfg, kernel, cfg.measurement_kernel_k)
         if cfg.covariance == "marginal":
             pose_marg, obj_marg = graph.marginal_covariances(sorted(set(p.frame_index.tolist())), sorted(locs_kept))
         locs = dict(locs_kept)

@@ -28,7 +28,7 @@ test: $(STAMP)
 	$(PY) -m pytest -q
 
 lint: $(STAMP)
-	$(VENV)/bin/ruff check npslam_cli tests
+	$(VENV)/bin/ruff check npslam_cli tests benchmarks
 	$(VENV)/bin/mypy
 
 bench: $(STAMP)

@@ -1,0 +1,42 @@
+"""`make bench`: timings of the hot paths on the paper's simulation (seed 0)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from npslam_cli.associate import AssociationInput, associate
+from npslam_cli.class_model import dirichlet_prior, label_evidence
+from npslam_cli.config import OptimizeConfig, SimulateConfig
+from npslam_cli.optimize import optimize, prepare, solve
+from npslam_cli.simulate import simulate
+
+
+@pytest.fixture(scope="module")
+def log():
+    return simulate(SimulateConfig(seed=0))
+
+
+def test_bench_associate_from_fbf(benchmark, log):
+    """One association step (sweeps to convergence) from the FbF singletons."""
+    cfg = OptimizeConfig()
+    p = prepare(log, cfg)
+    w, c = p.world(p.odometry)
+    alpha = dirichlet_prior(len(p.classes), cfg.alpha_false, cfg.alpha_class)
+    ev = label_evidence(p.label, p.score, len(p.classes), True)
+    inp = AssociationInput(w, c, p.label, p.score, ev, alpha, 1.0, -np.log(150.0), cfg.gate_chi2, True, None, p.frame_index)
+    res = benchmark(associate, inp, np.arange(len(w)), cfg.max_sweeps)
+    assert res.assignment.max() + 1 < len(w)
+
+
+def test_bench_solve_oracle(benchmark, log):
+    """One gtsam LM solve of the true association (850 poses, 15 objects)."""
+    cfg = OptimizeConfig()
+    p = prepare(log, cfg)
+    benchmark(solve, p, p.odometry, p.gt_object, cfg)
+
+
+def test_bench_np_graph(benchmark, log):
+    """The whole np-graph optimization."""
+    res = benchmark.pedantic(optimize, args=(log, log.odometry, OptimizeConfig()), rounds=1, iterations=1)
+    assert len(res.objects) == 15

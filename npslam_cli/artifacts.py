@@ -246,9 +246,9 @@ def read_map(folder: Path) -> MapResult:
     method = "ol"
     manifest = folder / "manifest.json"
     if manifest.exists():
-        method = str(read_json(manifest, "manifest")["config"].get("optimize", {}).get("method", "ol"))
-        if read_json(manifest, "manifest")["stage"] == "fbf-init":
-            method = "ol"
+        meta = read_json(manifest, "manifest")
+        if meta["stage"] != "fbf-init":
+            method = str(meta["config"].get("optimize", {}).get("method", "ol"))
     return MapResult(poses, objects, assoc, opt["iterations"], opt["iteration_associations"],
                      opt["iteration_objects"], method)
 

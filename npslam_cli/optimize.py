@@ -311,6 +311,7 @@ def run_nn(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: Progres
     w, c = p.world(poses)
     thresh = chi2.ppf(cfg.gate_chi2, p.dim)
     means: list[np.ndarray] = []
+    sizes: list[int] = []
     sums: list[np.ndarray] = []
     csum: list[np.ndarray] = []
     labels: list[int] = []
@@ -319,7 +320,7 @@ def run_nn(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: Progres
         best = -1
         if means:
             mu = np.array(means)
-            cnt = np.array([len_ for len_ in (np.sum(assign == k) for k in range(len(means)))], dtype=float)
+            cnt = np.array(sizes, dtype=float)
             S = c[i][None] + np.array(csum) / cnt[:, None, None] ** 2
             r = w[i][None] - mu
             m2 = np.einsum("ki,kij,kj->k", r, np.linalg.inv(S), r)
@@ -332,11 +333,13 @@ def run_nn(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: Progres
             sums.append(w[i].copy())
             csum.append(c[i].copy())
             labels.append(int(p.label[i]))
+            sizes.append(1)
             best = len(means) - 1
         else:
             sums[best] += w[i]
             csum[best] += c[i]
-            means[best] = sums[best] / (np.sum(assign == best) + 1)
+            sizes[best] += 1
+            means[best] = sums[best] / sizes[best]
         assign[i] = best
     return _single_solve(p, poses, assign, cfg, "nn")
 

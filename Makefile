@@ -34,9 +34,12 @@ lint: $(STAMP)
 bench: $(STAMP)
 	$(PY) -m pytest -q benchmarks --benchmark-only
 
+# seed 0 through every stage (report under runs/reproduce-sim/seed0/report), then the 10-seed table
 reproduce-sim: $(STAMP)
+	$(VENV)/bin/npslam run --out runs/reproduce-sim/seed0 --force
 	$(PY) -m npslam_cli.reproduce sim --out runs/reproduce-sim
 
+# the authors' Stata office log (no ground truth: the metrics that need none); report under runs/reproduce-office/report
 reproduce-office: $(STAMP)
 	$(VENV)/bin/npslam run $(SHARED)/mu2016_stata_objects --out runs/reproduce-office --methods ol,r-slam,np-graph --force
 

@@ -205,6 +205,7 @@ class MapResult:
     iteration_associations: pd.DataFrame | None = None
     iteration_objects: pd.DataFrame | None = None
     method: str = "ol"
+    iteration_poses: pd.DataFrame | None = None
 
 
 def write_map(result: MapResult, folder: Path) -> list[Path]:
@@ -216,6 +217,7 @@ def write_map(result: MapResult, folder: Path) -> list[Path]:
         "iterations.parquet": (result.iterations, "iterations"),
         "iteration_associations.parquet": (result.iteration_associations, "iteration_associations"),
         "iteration_objects.parquet": (result.iteration_objects, "iteration_objects"),
+        "iteration_poses.parquet": (result.iteration_poses, "iteration_poses"),
     }
     written = []
     for fname, (df, name) in files.items():
@@ -236,7 +238,7 @@ def read_map(folder: Path) -> MapResult:
     objects = read_table(folder / "objects.parquet", "objects")
     assoc = read_table(folder / "associations.parquet", "associations")
     opt: dict[str, pd.DataFrame | None] = {}
-    for name in ("iterations", "iteration_associations", "iteration_objects"):
+    for name in ("iterations", "iteration_associations", "iteration_objects", "iteration_poses"):
         p = folder / f"{name}.parquet"
         opt[name] = read_table(p, name) if p.exists() else None
     bad = ~assoc["object"].isin(objects["object"]) & (assoc["object"] >= 0)
@@ -250,7 +252,7 @@ def read_map(folder: Path) -> MapResult:
         if meta["stage"] != "fbf-init":
             method = str(meta["config"].get("optimize", {}).get("method", "ol"))
     return MapResult(poses, objects, assoc, opt["iterations"], opt["iteration_associations"],
-                     opt["iteration_objects"], method)
+                     opt["iteration_objects"], method, opt["iteration_poses"])
 
 
 def write_tum(poses: pd.DataFrame, path: Path) -> None:

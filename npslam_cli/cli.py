@@ -139,6 +139,27 @@ def optimize_cmd(
         print_map_summary(out_console, {cfg.optimize.method: result}, out)
 
 
+@app.command("report")
+def report_cmd(
+    runs: Annotated[list[Path], typer.Argument(help="optimize / fbf-init / run output folders (one log)")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="output folder")] = Path("runs/report"),
+    log: Annotated[Optional[Path], typer.Option(help="measurement log (default: the one the runs used)")] = None,  # noqa: UP045
+    config: ConfigOpt = None,
+    force: ForceOpt = False,
+) -> None:
+    """Metrics table, the paper's figures, report.html / report.md and map.mcap from one or more runs.
+
+    Example: [bold]npslam report runs/np runs/ol --out runs/report[/bold]
+    """
+    from npslam_cli import pipeline
+    from npslam_cli.report_table import print_metrics
+
+    with error_boundary():
+        rep = pipeline.report(_config(config), runs, out, log_dir=log, force=force)
+        print_metrics(out_console, rep.metrics, out, rep.skipped)
+        out_console.print(f"report: {out / 'report.html'}  ({len(rep.figures)} figures, map.mcap for Foxglove)")
+
+
 @app.command("run")
 def run_cmd(
     log: Annotated[Optional[Path], typer.Argument(help="measurement log or dataset (default: simulate the paper preset)")] = None,  # noqa: UP045
@@ -167,7 +188,8 @@ def run_cmd(
             raise ConfigError(f"--methods: unknown method(s) {', '.join(unknown)} (known: {', '.join(METHODS)})")
         with _progress() as progress:
             summary = pipeline.run(cfg, out, log, wanted, force, progress)
-        print_metrics(out_console, summary.metrics, out)
+        print_metrics(out_console, summary.metrics, out, summary.report.skipped)
+        out_console.print(f"report: {out / 'report' / 'report.html'}")
 
 
 if __name__ == "__main__":

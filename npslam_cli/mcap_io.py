@@ -17,6 +17,7 @@ import pandas as pd
 from mcap_ros2.writer import Writer
 
 from npslam_cli.artifacts import MapResult, MeasurementLog
+from npslam_cli.palette import class_color
 
 _SEP = "=" * 80
 
@@ -43,15 +44,6 @@ def _stamp(t: float) -> dict[str, int]:
 def _pose(row: np.ndarray) -> dict[str, Any]:
     return {"position": {"x": float(row[0]), "y": float(row[1]), "z": float(row[2])},
             "orientation": {"x": float(row[3]), "y": float(row[4]), "z": float(row[5]), "w": float(row[6])}}
-
-
-_PALETTE = [(0.12, 0.47, 0.71), (1.0, 0.5, 0.05), (0.17, 0.63, 0.17), (0.84, 0.15, 0.16), (0.58, 0.4, 0.74),
-            (0.55, 0.34, 0.29), (0.89, 0.47, 0.76), (0.5, 0.5, 0.5), (0.74, 0.74, 0.13), (0.09, 0.75, 0.81)]
-
-
-def class_color(classes: list[str], label: str) -> tuple[float, float, float]:
-    """The colour of a class, the same in every figure and recording."""
-    return _PALETTE[classes.index(label) % len(_PALETTE)] if label in classes else (0.3, 0.3, 0.3)
 
 
 def _marker(frame_id: str, stamp: dict[str, int], ns: str, mid: int, mtype: int, xyz: np.ndarray,
@@ -134,21 +126,49 @@ def write_measurement_mcap(log: MeasurementLog, path: Path) -> None:
         w.finish()
 
 
+def _map_messages(w: Writer, s_mk: Any, s_path: Any, result: MapResult, classes: list[str], prefix: str = "") -> None:
+    """`{prefix}/objects` once per iteration (log time = iteration seconds) and after the last,
+    then `{prefix}/trajectory` (the final path)."""
+    its = result.iteration_objects
+    last = 0
+    if its is not None:
+        for it, objs in its.groupby("iteration"):
+            t = int(it) * 1_000_000_000
+            w.write_message(f"{prefix}/objects", s_mk, object_markers(objs, classes, _stamp(float(it))),
+                            log_time=t, publish_time=t)
+            last = t
+    final = last + 1_000_000_000
+    w.write_message(f"{prefix}/objects", s_mk, object_markers(result.objects, classes, _stamp(final / 1e9)),
+                    log_time=final, publish_time=final)
+    w.write_message(f"{prefix}/trajectory", s_path, _path(result.poses, "map"), log_time=final, publish_time=final)
+
+
+def _map_schemas(w: Writer) -> tuple[Any, Any]:
+    return (w.register_msgdef("visualization_msgs/msg/MarkerArray", msgdef("visualization_msgs/msg/MarkerArray")),
+            w.register_msgdef("nav_msgs/msg/Path", msgdef("nav_msgs/msg/Path")))
+
+
 def write_map_mcap(result: MapResult, classes: list[str], path: Path) -> None:
     """Objects and trajectory of a run: /objects at log time = iteration seconds, final /trajectory."""
     with open(path, "wb") as f:
         w = Writer(f)
-        s_mk = w.register_msgdef("visualization_msgs/msg/MarkerArray", msgdef("visualization_msgs/msg/MarkerArray"))
-        s_path = w.register_msgdef("nav_msgs/msg/Path", msgdef("nav_msgs/msg/Path"))
-        its = result.iteration_objects
-        last = 0
-        if its is not None:
-            for it, objs in its.groupby("iteration"):
-                t = int(it) * 1_000_000_000
-                w.write_message("/objects", s_mk, object_markers(objs, classes, _stamp(float(it))), log_time=t, publish_time=t)
-                last = t
-        final = last + 1_000_000_000
-        w.write_message("/objects", s_mk, object_markers(result.objects, classes, _stamp(final / 1e9)),
-                        log_time=final, publish_time=final)
-        w.write_message("/trajectory", s_path, _path(result.poses, "map"), log_time=final, publish_time=final)
+        s_mk, s_path = _map_schemas(w)
+        _map_messages(w, s_mk, s_path, result, classes)
+        w.finish()
+
+
+def write_report_mcap(results: dict[str, MapResult], log: MeasurementLog, path: Path) -> None:
+    """Every method of a report in one recording: /<method>/objects (per iteration) and
+    /<method>/trajectory, plus /ground_truth/path and /ground_truth/objects when the log has them."""
+    classes = list(log.dataset["classes"])
+    with open(path, "wb") as f:
+        w = Writer(f)
+        s_mk, s_path = _map_schemas(w)
+        for name, result in results.items():
+            _map_messages(w, s_mk, s_path, result, classes, f"/{name}")
+        if log.gt_poses is not None:
+            w.write_message("/ground_truth/path", s_path, _path(log.gt_poses, "map"), log_time=0, publish_time=0)
+        if log.gt_objects is not None:
+            w.write_message("/ground_truth/objects", s_mk, object_markers(log.gt_objects, classes, _stamp(0.0)),
+                            log_time=0, publish_time=0)
         w.finish()

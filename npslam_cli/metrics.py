@@ -27,20 +27,44 @@ def frames_differ(est: pd.DataFrame, ref: pd.DataFrame, tol: float = 1e-6) -> bo
     return bool(np.abs(a[:3] - b[:3]).max() > tol or 1.0 - abs(float(a[3:] @ b[3:])) > tol)
 
 
-def trajectory_errors(est: pd.DataFrame, ref: pd.DataFrame, align: str = "auto", rpe_delta: int = 10) -> dict[str, Any]:
-    """ATE RMSE and RPE (translation) with evo; aligned (Umeyama SE(3)) only when frames differ."""
+def alignment(est: pd.DataFrame, ref: pd.DataFrame, align: str = "auto",
+              planar: bool = False) -> tuple[str, np.ndarray | None]:
+    """The alignment used ("none", "se2", "se3") and the 4x4 transform taking the estimate's
+    frame to the reference's (evo's Umeyama on the time-associated positions), or None.
+
+    align: "auto" aligns only when the frames differ (SE(2) for planar logs, SE(3) otherwise),
+    "se2"/"se3" always, "none" never.
+    """
+    from evo.core import sync
+    from evo.core.geometry import umeyama_alignment
+
+    kind = align if align != "auto" else (("se2" if planar else "se3") if frames_differ(est, ref) else "none")
+    if kind == "none":
+        return kind, None
+    r, e = sync.associate_trajectories(_evo_traj(ref), _evo_traj(est), max_diff=0.02)
+    d = 2 if kind == "se2" else 3
+    R, t, _ = umeyama_alignment(e.positions_xyz[:, :d].T, r.positions_xyz[:, :d].T, False)
+    T = np.eye(4)
+    T[:d, :d], T[:d, 3] = R, t
+    return kind, T
+
+
+def trajectory_errors(est: pd.DataFrame, ref: pd.DataFrame, align: str = "auto", rpe_delta: int = 10,
+                      planar: bool = False) -> dict[str, Any]:
+    """ATE RMSE and RPE (translation) with evo, after `alignment` (see there for `align`)."""
     from evo.core import metrics, sync
 
     e, r = _evo_traj(est), _evo_traj(ref)
     r, e = sync.associate_trajectories(r, e, max_diff=0.02)
-    do_align = align == "se3" or (align == "auto" and frames_differ(est, ref))
-    if do_align:
+    kind, T = alignment(est, ref, align, planar)
+    if T is not None:
         e = copy.deepcopy(e)
-        e.align(r, correct_scale=False)
+        e.transform(T)
     ape = metrics.APE(metrics.PoseRelation.translation_part)
     ape.process_data((r, e))
     out: dict[str, Any] = {"ate_rmse": float(ape.get_statistic(metrics.StatisticsType.rmse)),
-                           "ate_max": float(ape.get_statistic(metrics.StatisticsType.max)), "aligned": do_align}
+                           "ate_max": float(ape.get_statistic(metrics.StatisticsType.max)),
+                           "aligned": kind}
     if r.num_poses > rpe_delta:
         rpe = metrics.RPE(metrics.PoseRelation.translation_part, delta=rpe_delta, delta_unit=metrics.Unit.frames,
                           all_pairs=False)
@@ -97,12 +121,18 @@ def evaluate(result: MapResult, log: MeasurementLog, gate: float = 0.5, rpe_delt
     """Every metric the log allows; `skipped` says which were left out and why."""
     out: dict[str, Any] = {"method": result.method, **map_statistics(result)}
     skipped: dict[str, str] = {}
+    objects = result.objects
     if log.gt_poses is not None:
-        out.update(trajectory_errors(result.poses, log.gt_poses, rpe_delta=rpe_delta))
+        out.update(trajectory_errors(result.poses, log.gt_poses, rpe_delta=rpe_delta, planar=log.planar))
+        _, T = alignment(result.poses, log.gt_poses, "auto", log.planar)
+        if T is not None:  # objects live in the estimate's frame: compare them in the reference's
+            objects = objects.copy()
+            xyz = objects[["x", "y", "z"]].to_numpy(dtype=float)
+            objects[["x", "y", "z"]] = xyz @ T[:3, :3].T + T[:3, 3]
     else:
         skipped["trajectory"] = "no ground_truth/poses.parquet in the log"
     if log.gt_objects is not None:
-        out.update(object_errors(result.objects, log.gt_objects, gate, log.planar))
+        out.update(object_errors(objects, log.gt_objects, gate, log.planar))
     else:
         skipped["objects"] = "no ground_truth/objects.parquet in the log"
     if "gt_object" in log.measurements.columns:

@@ -162,22 +162,25 @@ def _tables(p: Problem, poses: np.ndarray, assign: np.ndarray, locations: dict[i
     return pose_df, obj_df, assoc
 
 
-def _iteration_frames(it: int, assoc: pd.DataFrame, objs: pd.DataFrame) -> tuple[pd.DataFrame, pd.DataFrame]:
-    a = assoc.copy()
-    a.insert(0, "iteration", it)
-    o = objs[["object", "label", "x", "y", "z"]].copy()
-    o.insert(0, "iteration", it)
-    return a, o
+def _iteration_frames(it: int, assoc: pd.DataFrame, objs: pd.DataFrame,
+                      poses: pd.DataFrame) -> tuple[pd.DataFrame, pd.DataFrame, pd.DataFrame]:
+    """The association, objects and trajectory after iteration `it`, tagged with it."""
+    out = []
+    for df in (assoc, objs[["object", "label", "x", "y", "z"]], poses):
+        d = df.copy()
+        d.insert(0, "iteration", it)
+        out.append(d)
+    return out[0], out[1], out[2]
 
 
 def _finish(p: Problem, poses: np.ndarray, assign: np.ndarray, locations: dict[int, np.ndarray],
             keep: dict[int, bool], alpha: np.ndarray, evidence: np.ndarray, method: str,
-            history: list[dict[str, float]], it_assoc: list[pd.DataFrame], it_objs: list[pd.DataFrame]) -> MapResult:
+            history: list[dict[str, float]], it_tables: list[tuple[pd.DataFrame, pd.DataFrame, pd.DataFrame]]) -> MapResult:
     pose_df, obj_df, assoc = _tables(p, poses, assign, locations, keep, alpha, evidence)
     iters = pd.DataFrame(history).astype({"iteration": "int64", "n_objects": "int64", "n_inliers": "int64",
                                           "n_changed": "int64"})
-    return MapResult(pose_df, obj_df, assoc, iters,
-                     pd.concat(it_assoc, ignore_index=True), pd.concat(it_objs, ignore_index=True), method)
+    a, o, t = (pd.concat([tables[n] for tables in it_tables], ignore_index=True) for n in range(3))
+    return MapResult(pose_df, obj_df, assoc, iters, a, o, method, t)
 
 
 def _record(history: list[dict[str, float]], it: int, n_objects: int, n_inliers: int, err: float,
@@ -202,8 +205,7 @@ def run_ol(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: Progres
     pose_df, obj_df, assoc = _tables(p, poses, assign, locs, {}, alpha, ev)
     history: list[dict[str, float]] = []
     _record(history, 0, len(obj_df), len(assign), 0.0, 0.0, 0)
-    a, o = _iteration_frames(0, assoc, obj_df)
-    return _finish(p, poses, assign, locs, {}, alpha, ev, "ol", history, [a], [o])
+    return _finish(p, poses, assign, locs, {}, alpha, ev, "ol", history, [_iteration_frames(0, assoc, obj_df, pose_df)])
 
 
 def run_np_graph(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: Progress | None = None) -> MapResult:
@@ -216,14 +218,10 @@ def run_np_graph(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: P
     w0, _ = p.world(poses)
     log_p0 = _base_log_density(w0, cfg.base_margin)
     history: list[dict[str, float]] = []
-    it_assoc: list[pd.DataFrame] = []
-    it_objs: list[pd.DataFrame] = []
     locs = fbf_objects(p, poses)
-    _, o_df, a_df = _tables(p, poses, assign, locs, {}, alpha, ev)
+    p_df, o_df, a_df = _tables(p, poses, assign, locs, {}, alpha, ev)
     _record(history, 0, n, n, 0.0, 0.0, 0)
-    a, o = _iteration_frames(0, a_df, o_df)
-    it_assoc.append(a)
-    it_objs.append(o)
+    it_tables = [_iteration_frames(0, a_df, o_df, p_df)]
     pose_marg: dict[int, np.ndarray] = {}
     obj_marg: dict[int, np.ndarray] = {}
     keep: dict[int, bool] = {}
@@ -270,15 +268,13 @@ def run_np_graph(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: P
         for k in range(K):
             if not keep[k]:
                 locs[k] = wn[assign == k].mean(axis=0)
-        _, o_df, a_df = _tables(p, poses, assign, locs, keep, alpha, ev)
+        p_df, o_df, a_df = _tables(p, poses, assign, locs, keep, alpha, ev)
         _record(history, it, int(sum(keep.values())), int(inlier.sum()), err, time.perf_counter() - t0, res.n_changed)
-        a, o = _iteration_frames(it, a_df, o_df)
-        it_assoc.append(a)
-        it_objs.append(o)
+        it_tables.append(_iteration_frames(it, a_df, o_df, p_df))
         if prev is not None and same_partition(prev, assign):
             break
         prev = assign.copy()
-    return _finish(p, poses, assign, locs, keep, alpha, ev, "np-graph", history, it_assoc, it_objs)
+    return _finish(p, poses, assign, locs, keep, alpha, ev, "np-graph", history, it_tables)
 
 
 def _single_solve(p: Problem, poses: np.ndarray, assign: np.ndarray, cfg: OptimizeConfig, method: str,
@@ -290,8 +286,7 @@ def _single_solve(p: Problem, poses: np.ndarray, assign: np.ndarray, cfg: Optimi
     history: list[dict[str, float]] = []
     pose_df, obj_df, assoc = _tables(p, poses, assign, locs, {}, alpha, ev)
     _record(history, 1, len(obj_df), int((assign >= 0).sum()), err, time.perf_counter() - t0, 0)
-    a, o = _iteration_frames(1, assoc, obj_df)
-    return _finish(p, poses, assign, locs, {}, alpha, ev, method, history, [a], [o])
+    return _finish(p, poses, assign, locs, {}, alpha, ev, method, history, [_iteration_frames(1, assoc, obj_df, pose_df)])
 
 
 def run_r_slam(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: Progress | None = None) -> MapResult:

@@ -16,6 +16,7 @@ from npslam_cli.artifacts import (
     read_json,
     read_log,
     read_map,
+    write_json,
     write_log,
     write_map,
 )
@@ -23,6 +24,7 @@ from npslam_cli.config import NpslamConfig
 from npslam_cli.errors import InputError
 from npslam_cli.mcap_io import write_map_mcap, write_measurement_mcap
 from npslam_cli.optimize import Progress, optimize, prepare, run_ol
+from npslam_cli.report import Report
 from npslam_cli.stage import output_folder, write_manifest
 
 
@@ -81,11 +83,30 @@ def optimize_run(cfg: NpslamConfig, init_dir: Path, out: Path, log_dir: Path | N
     return result
 
 
+def report(cfg: NpslamConfig, runs: list[Path], out: Path, log_dir: Path | None = None,
+           force: bool = False) -> Report:
+    """`npslam report`: metrics, figures, report.html/md and map.mcap from one or more runs of one log."""
+    from npslam_cli.report import build_report, collect_runs
+
+    results, shared_log = collect_runs(runs)
+    src = Path(log_dir) if log_dir is not None else shared_log
+    if src is None:
+        raise InputError(Path(runs[0]), "the runs do not name their measurement log: pass --log")
+    if not Path(src).exists():
+        raise InputError(Path(src), "the runs' measurement log is not there any more: pass --log")
+    log = load_log(src)
+    with output_folder(out, force) as tmp:
+        rep = build_report(cfg, log, results, tmp)
+        write_manifest(tmp, "report", [Path(r) for r in runs], cfg, log=Path(src))
+    return rep
+
+
 @dataclass
 class RunSummary:
     log: MeasurementLog
     results: dict[str, MapResult]
     metrics: dict[str, dict[str, Any]]
+    report: Report
 
 
 DEFAULT_METHODS = ("ol", "r-slam", "nn", "np-graph", "oracle")
@@ -93,8 +114,8 @@ DEFAULT_METHODS = ("ol", "r-slam", "nn", "np-graph", "oracle")
 
 def run(cfg: NpslamConfig, out: Path, log_dir: Path | None = None, methods: tuple[str, ...] = DEFAULT_METHODS,
         force: bool = False, progress: Progress | None = None) -> RunSummary:
-    """`npslam run`: [simulate] -> fbf-init -> optimize (each method) -> metrics, under one folder."""
-    from npslam_cli.metrics import evaluate
+    """`npslam run`: [simulate] -> fbf-init -> optimize (each method) -> report, under one folder."""
+    from npslam_cli.report import build_report
 
     with output_folder(out, force) as tmp:
         if log_dir is None:
@@ -105,20 +126,19 @@ def run(cfg: NpslamConfig, out: Path, log_dir: Path | None = None, methods: tupl
             src = Path(log_dir)
         fbf_init(cfg, src, tmp / "fbf")
         results: dict[str, MapResult] = {}
-        metrics: dict[str, dict[str, Any]] = {}
         for m in methods:
             if m == "oracle" and "gt_object" not in log.measurements.columns:
                 continue
             mcfg = cfg.model_copy(update={"optimize": cfg.optimize.model_copy(update={"method": m})})
             results[m] = optimize_run(mcfg, tmp / "fbf", tmp / f"optimize-{m}", log_dir=src, progress=progress)
-            metrics[m] = evaluate(results[m], log, cfg.report.match_gate, cfg.report.rpe_delta)
-        from npslam_cli.artifacts import write_json
-
-        write_json({"methods": metrics}, tmp / "metrics.json")
+        (tmp / "report").mkdir()
+        rep = build_report(cfg, log, results, tmp / "report")
+        write_manifest(tmp / "report", "report", [tmp / f"optimize-{m}" for m in results], cfg, log=src)
+        write_json({"methods": rep.metrics, "skipped": rep.skipped}, tmp / "metrics.json")
         write_manifest(tmp, "run", [] if log_dir is None else [Path(log_dir)], cfg)
     # the folders inside were written with paths under the temporary folder; point them home
     _rewrite_log_paths(out, tmp, Path(out))
-    return RunSummary(log, results, metrics)
+    return RunSummary(log, results, rep.metrics, rep)
 
 
 def _rewrite_log_paths(root: Path, old: Path, new: Path) -> None:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 from typing import Any
 
@@ -35,29 +34,20 @@ def print_map_summary(console: Console, results: dict[str, MapResult], out: Path
     console.print(t)
 
 
-def _fmt(v: Any) -> str:
-    if v is None:
-        return "-"
-    if isinstance(v, float):
-        return "-" if math.isnan(v) else f"{v:.3f}"
-    return str(v)
+def print_metrics(console: Console, metrics: dict[str, dict[str, Any]], out: Path,
+                  skipped: dict[str, str] | None = None) -> None:
+    """The report's metrics table, one row per method, and what was left out and why."""
+    from rich.markup import escape
 
+    from npslam_cli.report import table_rows
 
-METRIC_COLUMNS = [("n_objects", "objects"), ("n_inliers", "inliers"), ("iterations", "iters"),
-                  ("ate_rmse", "ATE [m]"), ("rpe_rmse", "RPE [m]"), ("matched", "matched"),
-                  ("mean_matched_distance", "obj err [m]"), ("false_objects", "false"), ("missed_objects", "missed"),
-                  ("class_accuracy", "class acc"), ("ari", "ARI"), ("mean_object_variance", "obj var [m²]")]
-
-
-def print_metrics(console: Console, metrics: dict[str, dict[str, Any]], out: Path) -> None:
+    head, rows = table_rows(metrics)
     t = Table(title=f"npslam → {out}")
-    t.add_column("method")
-    cols = [(k, h) for k, h in METRIC_COLUMNS if any(k in m for m in metrics.values())]
-    for _, h in cols:
-        t.add_column(h, justify="right")
-    for name, m in metrics.items():
-        t.add_row(name, *[_fmt(m.get(k)) for k, _ in cols])
+    t.add_column(head[0])
+    for h in head[1:]:
+        t.add_column(escape(h), justify="right")
+    for r in rows:
+        t.add_row(*r)
     console.print(t)
-    skipped = next(iter(metrics.values()), {}).get("skipped", {}) if metrics else {}
-    for what, why in skipped.items():
-        console.print(f"[dim]left out {what} metrics: {why}[/dim]")
+    for what, why in (skipped or {}).items():
+        console.print(f"[dim]left out {what}: {why}[/dim]")

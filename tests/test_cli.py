@@ -20,7 +20,7 @@ def test_version():
     assert r.exit_code == 0 and __version__ in r.stdout
 
 
-@pytest.mark.parametrize("cmd", ["simulate", "fbf-init", "optimize", "run"])
+@pytest.mark.parametrize("cmd", ["simulate", "fbf-init", "optimize", "report", "run"])
 def test_help_has_example(cmd):
     """Every command's help shows an example."""
     r = runner.invoke(app, [cmd, "--help"])

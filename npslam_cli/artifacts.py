@@ -282,6 +282,10 @@ def read_tum(path: Path) -> pd.DataFrame:
     if not rows:
         raise InputError(path, "no poses")
     arr = np.asarray(rows)
+    norm = np.linalg.norm(arr[:, 4:8], axis=1)
+    if (norm < 0.5).any():
+        raise InputError(path, f"pose {int(np.flatnonzero(norm < 0.5)[0])}: the quaternion is not a rotation")
+    arr[:, 4:8] /= norm[:, None]  # files round quaternions to a few decimals
     df = pd.DataFrame(arr, columns=["stamp", "x", "y", "z", "qx", "qy", "qz", "qw"])
     df.insert(0, "frame", np.arange(len(df), dtype=np.int64))
     return validate_table(df, "poses", path)

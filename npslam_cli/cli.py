@@ -26,6 +26,8 @@ err_console = Console(stderr=True)
 
 ConfigOpt = Annotated[Optional[Path], typer.Option("--config", "-c", help="YAML config (see config.yaml in any output)",  # noqa: UP045
                                                    rich_help_panel="Config")]
+SetOpt = Annotated[Optional[list[str]], typer.Option("--set", help="override one setting: section.key=value "  # noqa: UP045
+                                                    "(repeatable), e.g. --set optimize.tau=0.6", rich_help_panel="Config")]
 ForceOpt = Annotated[bool, typer.Option("--force", help="replace an existing output folder", rich_help_panel="Output")]
 
 
@@ -54,10 +56,24 @@ def error_boundary() -> Iterator[None]:
         raise typer.Exit(1) from None
 
 
-def _config(path: Path | None, **sections: dict[str, Any]) -> Any:
-    from npslam_cli.config import load_config
+def _config(path: Path | None, sets: list[str] | None = None, **sections: dict[str, Any]) -> Any:
+    """The config file, then the command's own options, then every --set section.key=value."""
+    import yaml
 
-    return load_config(path, sections)
+    from npslam_cli.config import load_config
+    from npslam_cli.errors import ConfigError
+
+    merged: dict[str, dict[str, Any]] = {k: dict(v) for k, v in sections.items()}
+    for item in sets or []:
+        key, eq, value = item.partition("=")
+        section, dot, name = key.strip().partition(".")
+        if not eq or not dot or not name:
+            raise ConfigError(f"--set {item}: expected section.key=value (e.g. optimize.tau=0.6)")
+        try:
+            merged.setdefault(section, {})[name] = yaml.safe_load(value)
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"--set {item}: the value is not valid YAML ({exc})") from exc
+    return load_config(path, merged)
 
 
 @contextmanager
@@ -76,12 +92,29 @@ def _progress() -> Iterator[Callable[[str, int, int], None]]:
         yield update
 
 
+@contextmanager
+def _stage_progress() -> Iterator[Callable[[str, int, int], None]]:
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                  console=err_console, transient=True, disable=not sys.stderr.isatty()) as bar:
+        tasks: dict[str, Any] = {}
+
+        def update(step: str, done: int, total: int) -> None:
+            if step not in tasks:
+                tasks[step] = bar.add_task(step, total=total)
+            bar.update(tasks[step], completed=done)
+
+        yield update
+
+
 @app.command("simulate")
 def simulate_cmd(
     out: Annotated[Path, typer.Argument(help="output folder (a measurement log)")],
     seed: Annotated[Optional[int], typer.Option(help="random seed")] = None,  # noqa: UP045
     preset: Annotated[Optional[str], typer.Option(help="paper | hard")] = None,  # noqa: UP045
     config: ConfigOpt = None,
+    sets: SetOpt = None,
     force: ForceOpt = False,
 ) -> None:
     """The paper's simulation as a measurement log with ground truth.
@@ -92,9 +125,41 @@ def simulate_cmd(
     from npslam_cli.report_table import print_log_summary
 
     with error_boundary():
-        cfg = _config(config, simulate={"seed": seed, "preset": preset})
+        cfg = _config(config, sets, simulate={"seed": seed, "preset": preset})
         log = pipeline.simulate(cfg, out, force)
         print_log_summary(out_console, log, out)
+
+
+@app.command("detect-ingest")
+def detect_ingest_cmd(
+    dataset: Annotated[Path, typer.Argument(help="a TUM RGB-D folder or a ROS 2 .mcap recording")],
+    out: Annotated[Path, typer.Argument(help="output folder (a measurement log)")],
+    detections: Annotated[Optional[Path], typer.Option(help="detection log: folder of per-frame .txt, COCO .json, .csv/.parquet")] = None,  # noqa: UP045
+    detections_format: Annotated[Optional[str], typer.Option(help="yolo-txt | cubeslam-txt | coco-json | table")] = None,  # noqa: UP045
+    intrinsics: Annotated[Optional[str], typer.Option(help="fx,fy,cx,cy | tum-fr1/2/3 | YAML/JSON file")] = None,  # noqa: UP045
+    classes: Annotated[Optional[str], typer.Option(help="class-id names: coco80 | coco91 | a file")] = None,  # noqa: UP045
+    label: Annotated[Optional[str], typer.Option(help="label for detections without a class column")] = None,  # noqa: UP045
+    odometry: Annotated[Optional[str], typer.Option(help="TUM file | rgbd | groundtruth | recording")] = None,  # noqa: UP045
+    groundtruth: Annotated[Optional[Path], typer.Option(help="TUM ground-truth trajectory")] = None,  # noqa: UP045
+    fmt: Annotated[Optional[str], typer.Option("--format", help="tum | ros2-mcap (default: detected)")] = None,  # noqa: UP045
+    config: ConfigOpt = None,
+    sets: SetOpt = None,
+    force: ForceOpt = False,
+) -> None:
+    """RGB-D frames and 2D detections to object centroid measurements (open3d), with odometry.
+
+    Example: [bold]npslam detect-ingest ../shared/data/tum_fr3_cabinet_cubeslam runs/cabinet --intrinsics tum-fr3
+    --label cabinet --groundtruth ../shared/data/tum_fr3_cabinet_cubeslam/truth_cam_poses.txt[/bold]
+    """
+    from npslam_cli import pipeline
+    from npslam_cli.report_table import print_ingest_summary
+
+    with error_boundary():
+        cfg = _config(config, sets, ingest={"format": fmt, "detections_format": detections_format, "classes": classes,
+                                      "label": label, "odometry": odometry})
+        with _stage_progress() as progress:
+            res = pipeline.detect_ingest(cfg, dataset, out, detections, intrinsics, groundtruth, force, progress)
+        print_ingest_summary(out_console, res.summary, out)
 
 
 @app.command("fbf-init")
@@ -102,6 +167,7 @@ def fbf_init_cmd(
     log: Annotated[Path, typer.Argument(help="measurement log folder (simulate / detect-ingest output) or dataset")],
     out: Annotated[Path, typer.Argument(help="output folder")],
     config: ConfigOpt = None,
+    sets: SetOpt = None,
     force: ForceOpt = False,
 ) -> None:
     """Frame-by-frame initialization: dead reckoning, one object per detection.
@@ -112,7 +178,7 @@ def fbf_init_cmd(
     from npslam_cli.report_table import print_map_summary
 
     with error_boundary():
-        result = pipeline.fbf_init(_config(config), log, out, force)
+        result = pipeline.fbf_init(_config(config, sets), log, out, force)
         print_map_summary(out_console, {"fbf": result}, out)
 
 
@@ -123,6 +189,7 @@ def optimize_cmd(
     method: Annotated[Optional[str], typer.Option(help="np-graph | ol | r-slam | nn | oracle")] = None,  # noqa: UP045
     log: Annotated[Optional[Path], typer.Option(help="measurement log (default: the one fbf-init used)")] = None,  # noqa: UP045
     config: ConfigOpt = None,
+    sets: SetOpt = None,
     force: ForceOpt = False,
 ) -> None:
     """The nonparametric pose graph (DP association + gtsam) or one of its baselines.
@@ -133,7 +200,7 @@ def optimize_cmd(
     from npslam_cli.report_table import print_map_summary
 
     with error_boundary():
-        cfg = _config(config, optimize={"method": method})
+        cfg = _config(config, sets, optimize={"method": method})
         with _progress() as progress:
             result = pipeline.optimize_run(cfg, init, out, log_dir=log, force=force, progress=progress)
         print_map_summary(out_console, {cfg.optimize.method: result}, out)
@@ -145,6 +212,7 @@ def report_cmd(
     out: Annotated[Path, typer.Option("--out", "-o", help="output folder")] = Path("runs/report"),
     log: Annotated[Optional[Path], typer.Option(help="measurement log (default: the one the runs used)")] = None,  # noqa: UP045
     config: ConfigOpt = None,
+    sets: SetOpt = None,
     force: ForceOpt = False,
 ) -> None:
     """Metrics table, the paper's figures, report.html / report.md and map.mcap from one or more runs.
@@ -155,7 +223,7 @@ def report_cmd(
     from npslam_cli.report_table import print_metrics
 
     with error_boundary():
-        rep = pipeline.report(_config(config), runs, out, log_dir=log, force=force)
+        rep = pipeline.report(_config(config, sets), runs, out, log_dir=log, force=force)
         print_metrics(out_console, rep.metrics, out, rep.skipped)
         out_console.print(f"report: {out / 'report.html'}  ({len(rep.figures)} figures, map.mcap for Foxglove)")
 
@@ -168,6 +236,7 @@ def run_cmd(
     seed: Annotated[Optional[int], typer.Option(help="simulation seed (no LOG)")] = None,  # noqa: UP045
     preset: Annotated[Optional[str], typer.Option(help="simulation preset (no LOG)")] = None,  # noqa: UP045
     config: ConfigOpt = None,
+    sets: SetOpt = None,
     force: ForceOpt = False,
 ) -> None:
     """All stages: \\[simulate] -> fbf-init -> optimize (each method) -> metrics table.
@@ -178,7 +247,7 @@ def run_cmd(
     from npslam_cli.report_table import print_metrics
 
     with error_boundary():
-        cfg = _config(config, simulate={"seed": seed, "preset": preset})
+        cfg = _config(config, sets, simulate={"seed": seed, "preset": preset})
         wanted = tuple(m.strip() for m in methods.split(",") if m.strip())
         from npslam_cli.errors import ConfigError
         from npslam_cli.optimize import METHODS

@@ -93,14 +93,37 @@ class ReportConfig(_Section):
 
 
 class IngestConfig(_Section):
-    """detect-ingest: RGB-D boxes to centroid measurements."""
+    """detect-ingest: RGB-D boxes to centroid measurements (ALGORITHM.md, the real-world experiment)."""
 
-    format: str | None = None
-    depth_scale: float = Field(5000.0, gt=0)
-    box_margin: float = Field(0.1, ge=0, lt=0.5, description="shrink each box by this fraction")
-    min_points: int = Field(50, ge=1)
-    max_depth: float = Field(6.0, gt=0)
-    min_score: float = Field(0.0, ge=0, le=1)
+    format: str | None = Field(None, description="recording format (default: detected): tum | ros2-mcap")
+    detections_format: str | None = Field(
+        None, description="yolo-txt | cubeslam-txt | coco-json | table (default: detected)")
+    classes: str = Field("coco80", description="class-id names: coco80 (darknet order), coco91 (COCO ids) or a file")
+    label: str = Field("object", description="the label of detections whose format has no class column")
+    depth_scale: float = Field(5000.0, gt=0, description="16-bit depth units per meter (TUM: 5000)")
+    sync_tolerance: float = Field(0.02, gt=0, description="RGB-depth (and detection) time association tolerance (s)")
+    gt_tolerance: float = Field(0.1, ge=0, description="ground truth may be this far beyond a frame's time (s)")
+    box_margin: float = Field(0.1, ge=0, lt=0.5, description="shrink each box by this fraction of its size per side")
+    min_depth: float = Field(0.3, ge=0, description="ignore depth below (m)")
+    max_depth: float = Field(6.0, gt=0, description="ignore depth beyond (m)")
+    voxel_size: float = Field(0.02, gt=0, description="voxel downsampling before the filters (m)")
+    outlier_neighbors: int = Field(20, ge=1, description="statistical outlier removal: neighbours")
+    outlier_std_ratio: float = Field(2.0, gt=0, description="statistical outlier removal: std ratio")
+    dbscan_eps: float = Field(0.06, gt=0, description="DBSCAN radius (m); the largest cluster is the object")
+    dbscan_min_points: int = Field(8, ge=1)
+    min_points: int = Field(30, ge=1, description="drop a detection with fewer points left (after the filters)")
+    min_score: float = Field(0.0, ge=0, le=1, description="drop detections scored below")
+    center_offset: float = Field(1.0, ge=0, description="push the surface centroid back along the ray by this x half "
+                                 "the cloud's lateral radius (0 = plain centroid)")
+    centroid_sigma: float = Field(0.1, gt=0, description="centroid noise (m), isotropic: partial views move it")
+    odometry: str | None = Field(None, description="TUM file | rgbd | groundtruth | recording (default: the "
+                                                   "recording's own, else rgbd)")
+    odom_sigma_xy: float = Field(0.02, gt=0, description="odometry noise per frame written to dataset.json (m)")
+    odom_sigma_theta: float = Field(0.02, gt=0, description="(rad)")
+    rgbd_max_depth_diff: float = Field(0.07, gt=0, description="open3d RGB-D odometry: max depth difference (m)")
+    workers: int = Field(0, ge=0, description="threads over frames (0 = one per core)")
+    topics: dict[str, str] = Field(default_factory=dict, description="MCAP topics by role (color, depth, "
+                                   "camera_info, detections, odometry); default: found by message type")
 
 
 class NpslamConfig(_Section):

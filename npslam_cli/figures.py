@@ -89,14 +89,16 @@ _DET = Line2D([], [], color="0.5", marker=".", ls="", ms=6, label="detection (Fb
 
 
 def ground_truth_scene(log: MeasurementLog, path: Path) -> Path:
-    """Figure 1: the true trajectory and objects, coloured by class."""
-    assert log.gt_poses is not None and log.gt_objects is not None
+    """Figure 1: the true trajectory and (when known) objects, coloured by class."""
+    assert log.gt_poses is not None
     classes = list(log.dataset["classes"])
     view = top_view(log)
     fig, ax = plt.subplots(figsize=(6.5, 6.5))
     _trajectory(ax, log.gt_poses, view, color="k", lw=1.0, label="true trajectory")
-    _objects(ax, log.gt_objects, classes, view, size=110)
-    _frame(ax, f"ground truth: {len(log.gt_objects)} objects, {len(log.gt_poses)} poses", view)
+    if log.gt_objects is not None:
+        _objects(ax, log.gt_objects, classes, view, size=110)
+    n_obj = f"{len(log.gt_objects)} objects" if log.gt_objects is not None else "no true objects known"
+    _frame(ax, f"ground truth: {n_obj}, {len(log.gt_poses)} poses", view)
     _legend(fig, classes, [Line2D([], [], color="k", lw=1.0, label="true trajectory")])
     return _save(fig, path)
 

@@ -8,6 +8,7 @@ iteration so a user can scrub through the optimization).
 from __future__ import annotations
 
 import re
+from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
 from typing import Any
@@ -22,12 +23,37 @@ from npslam_cli.palette import class_color
 _SEP = "=" * 80
 
 
+# vision_msgs (ROS 2 Humble, 4.x) is not in rosbags' typestore: its definitions, as upstream has them
+VISION_MSGS = {
+    "vision_msgs/msg/Point2D": "float64 x\nfloat64 y\n",
+    "vision_msgs/msg/Pose2D": "vision_msgs/Point2D position\nfloat64 theta\n",
+    "vision_msgs/msg/BoundingBox2D": "vision_msgs/Pose2D center\nfloat64 size_x\nfloat64 size_y\n",
+    "vision_msgs/msg/ObjectHypothesis": "string class_id\nfloat64 score\n",
+    "vision_msgs/msg/ObjectHypothesisWithPose": "vision_msgs/ObjectHypothesis hypothesis\n"
+                                                "geometry_msgs/PoseWithCovariance pose\n",
+    "vision_msgs/msg/Detection2D": "std_msgs/Header header\nvision_msgs/ObjectHypothesisWithPose[] results\n"
+                                   "vision_msgs/BoundingBox2D bbox\nstring id\n",
+    "vision_msgs/msg/Detection2DArray": "std_msgs/Header header\nvision_msgs/Detection2D[] detections\n",
+}
+
+
+@cache
+def typestore() -> Any:
+    """rosbags' ROS 2 Humble typestore with vision_msgs registered."""
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    types: dict[str, Any] = {}
+    for name, text in VISION_MSGS.items():
+        types.update(get_types_from_msg(text, name))
+    ts.register(types)
+    return ts
+
+
 @cache
 def msgdef(name: str) -> str:
     """The ROS 2 definition text of a standard message, as an MCAP ros2msg schema needs it."""
-    from rosbags.typesys import Stores, get_typestore
-
-    text: str = get_typestore(Stores.ROS2_HUMBLE).generate_msgdef(name)[0]
+    text: str = typestore().generate_msgdef(name)[0]
     # rosbags writes the ROS 1 builtins `time`/`duration`; ROS 2 spells them as messages.
     text = re.sub(r"^time(\[\])? ", r"builtin_interfaces/Time\1 ", text, flags=re.M)
     text = re.sub(r"^duration(\[\])? ", r"builtin_interfaces/Duration\1 ", text, flags=re.M)
@@ -82,8 +108,43 @@ def _path(poses: pd.DataFrame, frame_id: str) -> dict[str, Any]:
                       for s, r in zip(poses["stamp"].to_numpy(), poses[cols].to_numpy(), strict=True)]}
 
 
-def write_measurement_mcap(log: MeasurementLog, path: Path) -> None:
-    """The measurement log as ROS 2 messages: /odom, /tf, /detections (markers in the sensor frame)."""
+def _image_markers(frame_id: str, st: dict[str, int], boxes: list[tuple[int, float, float, float, float, str]],
+                   classes: list[str]) -> list[dict[str, Any]]:
+    """One visualization_msgs/ImageMarker POLYGON per box (Foxglove and RViz draw them on the image)."""
+    out = []
+    for det, x1, y1, x2, y2, label in boxes:
+        r, g, b = class_color(classes, label)
+        pts = [{"x": float(x), "y": float(y), "z": 0.0} for x, y in ((x1, y1), (x2, y1), (x2, y2), (x1, y2))]
+        out.append({"header": {"stamp": st, "frame_id": frame_id}, "ns": label, "id": int(det), "type": 3, "action": 0,
+                    "position": {"x": 0.0, "y": 0.0, "z": 0.0}, "scale": 2.0,
+                    "outline_color": {"r": r, "g": g, "b": b, "a": 1.0}, "filled": 0,
+                    "fill_color": {"r": 0.0, "g": 0.0, "b": 0.0, "a": 0.0}, "lifetime": {"sec": 0, "nanosec": 0},
+                    "points": pts, "outline_colors": []})
+    return out
+
+
+def _cloud(frame_id: str, st: dict[str, int], points: np.ndarray, ids: np.ndarray) -> dict[str, Any]:
+    """sensor_msgs/PointCloud2 with float32 x, y, z and the detection id as `intensity`."""
+    data = np.column_stack([points.astype(np.float32), ids.astype(np.float32)]).astype("<f4")
+    fields = [{"name": n, "offset": 4 * k, "datatype": 7, "count": 1} for k, n in enumerate(("x", "y", "z", "intensity"))]
+    return {"header": {"stamp": st, "frame_id": frame_id}, "height": 1, "width": len(data), "fields": fields,
+            "is_bigendian": False, "point_step": 16, "row_step": 16 * len(data), "data": data.tobytes(), "is_dense": True}
+
+
+@dataclass
+class FrameMedia:
+    """What detect-ingest adds per frame: the colour image (JPEG) with its boxes, and the objects' clouds."""
+
+    jpeg: bytes | None
+    boxes: list[tuple[int, float, float, float, float, str]]  # det, x1, y1, x2, y2, label
+    points: np.ndarray  # (P, 3) camera frame
+    point_ids: np.ndarray  # (P,) detection of each point
+
+
+def write_measurement_mcap(log: MeasurementLog, path: Path, media: dict[int, FrameMedia] | None = None) -> None:
+    """The measurement log as ROS 2 messages: /odom, /tf, /detections (markers in the sensor frame);
+    with `media` (detect-ingest) also /camera/color/image/compressed, /camera/color/detections
+    (ImageMarker boxes) and /detections/points (PointCloud2)."""
     sensor = str(log.dataset.get("frame_id", "base_link"))
     classes = list(log.dataset["classes"])
     cols = ["x", "y", "z", "qx", "qy", "qz", "qw"]
@@ -93,6 +154,10 @@ def write_measurement_mcap(log: MeasurementLog, path: Path) -> None:
         s_tf = w.register_msgdef("tf2_msgs/msg/TFMessage", msgdef("tf2_msgs/msg/TFMessage"))
         s_mk = w.register_msgdef("visualization_msgs/msg/MarkerArray", msgdef("visualization_msgs/msg/MarkerArray"))
         s_path = w.register_msgdef("nav_msgs/msg/Path", msgdef("nav_msgs/msg/Path"))
+        if media is not None:
+            s_img = w.register_msgdef("sensor_msgs/msg/CompressedImage", msgdef("sensor_msgs/msg/CompressedImage"))
+            s_box = w.register_msgdef("visualization_msgs/msg/ImageMarker", msgdef("visualization_msgs/msg/ImageMarker"))
+            s_pc = w.register_msgdef("sensor_msgs/msg/PointCloud2", msgdef("sensor_msgs/msg/PointCloud2"))
         by_frame = dict(tuple(log.measurements.groupby("frame")))
         zero6 = [0.0] * 36
         for frame, stamp, *pose in log.odometry[["frame", "stamp", *cols]].itertuples(index=False):
@@ -117,6 +182,16 @@ def write_measurement_mcap(log: MeasurementLog, path: Path) -> None:
                     markers.append(_marker(sensor, st, "detection_labels", int(d.det), TEXT, xyz + [0, 0, 0.2], 0.12,
                                            (1.0, 1.0, 1.0), f"{d.label} {d.score:.2f}"))
             w.write_message("/detections", s_mk, {"markers": markers}, log_time=t, publish_time=t)
+            fm = media.get(int(frame)) if media is not None else None
+            if fm is not None:
+                if fm.jpeg is not None:
+                    w.write_message("/camera/color/image/compressed", s_img, {
+                        "header": {"stamp": st, "frame_id": sensor}, "format": "jpeg", "data": fm.jpeg},
+                        log_time=t, publish_time=t)
+                for mk in _image_markers(sensor, st, fm.boxes, classes):
+                    w.write_message("/camera/color/detections", s_box, mk, log_time=t, publish_time=t)
+                w.write_message("/detections/points", s_pc, _cloud(sensor, st, fm.points, fm.point_ids),
+                                log_time=t, publish_time=t)
         if log.gt_poses is not None:
             t_end = int(round(float(log.odometry["stamp"].iloc[-1]) * 1e9))
             w.write_message("/ground_truth/path", s_path, _path(log.gt_poses, "map"), log_time=t_end, publish_time=t_end)

@@ -24,7 +24,8 @@ def frames_differ(est: pd.DataFrame, ref: pd.DataFrame, tol: float = 1e-6) -> bo
     """True when the estimate does not start where the reference starts (different world frames)."""
     a = est.sort_values("frame").iloc[0][["x", "y", "z", "qx", "qy", "qz", "qw"]].to_numpy(dtype=float)
     b = ref.sort_values("frame").iloc[0][["x", "y", "z", "qx", "qy", "qz", "qw"]].to_numpy(dtype=float)
-    return bool(np.abs(a[:3] - b[:3]).max() > tol or 1.0 - abs(float(a[3:] @ b[3:])) > tol)
+    qa, qb = a[3:] / np.linalg.norm(a[3:]), b[3:] / np.linalg.norm(b[3:])
+    return bool(np.abs(a[:3] - b[:3]).max() > tol or 1.0 - abs(float(qa @ qb)) > tol)
 
 
 def alignment(est: pd.DataFrame, ref: pd.DataFrame, align: str = "auto",

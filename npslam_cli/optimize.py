@@ -156,7 +156,8 @@ def _tables(p: Problem, poses: np.ndarray, assign: np.ndarray, locations: dict[i
         row.update({f"p_{c}": float(post[n + 1]) for n, c in enumerate(p.classes)})
         rows.append(row)
     cols = ["object", "label", "x", "y", "z", "n_measurements", "p_false", "var"] + [f"p_{c}" for c in p.classes]
-    obj_df = pd.DataFrame(rows, columns=cols).astype({"object": "int64", "n_measurements": "int64"})
+    types = {c: "float64" for c in cols} | {"object": "int64", "n_measurements": "int64", "label": "object"}
+    obj_df = pd.DataFrame(rows, columns=cols).astype(types)  # typed even when every object was pruned
     out = np.array([new_id.get(int(k), -1) if k >= 0 else -1 for k in assign], dtype=np.int64)
     assoc = pd.DataFrame({"det": p.det.astype(np.int64), "object": out})
     return pose_df, obj_df, assoc

@@ -5,9 +5,10 @@ No CLI here: tests and notebooks call these directly; `cli.py` is a thin layer o
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from npslam_cli.artifacts import (
     LOG_FILES,
@@ -25,6 +26,9 @@ from npslam_cli.errors import InputError
 from npslam_cli.mcap_io import write_map_mcap, write_measurement_mcap
 from npslam_cli.optimize import Progress, optimize, prepare, run_ol
 from npslam_cli.report import Report
+
+if TYPE_CHECKING:
+    from npslam_cli.ingest.build import IngestResult
 from npslam_cli.stage import output_folder, write_manifest
 
 
@@ -38,6 +42,43 @@ def simulate(cfg: NpslamConfig, out: Path, force: bool = False) -> MeasurementLo
         write_measurement_mcap(log, tmp / "measurements.mcap")
         write_manifest(tmp, "simulate", [], cfg)
     return log
+
+
+def detect_ingest(cfg: NpslamConfig, dataset: Path, out: Path, detections: Path | None = None,
+                  intrinsics: str | None = None, groundtruth: Path | None = None, force: bool = False,
+                  progress: Callable[[str, int, int], None] | None = None) -> IngestResult:
+    """`npslam detect-ingest`: an RGB-D recording and its 2D detections to a measurement log."""
+    import cv2
+    import numpy as np
+
+    from npslam_cli.ingest.build import ingest
+    from npslam_cli.mcap_io import FrameMedia
+
+    res = ingest(dataset, cfg.ingest, detections, intrinsics, groundtruth, progress)
+    rec = res.recording
+    assert rec is not None
+    by_frame: dict[int, list[int]] = {}
+    for n, c in enumerate(res.centroids):
+        by_frame.setdefault(c.frame, []).append(n)
+    media: dict[int, FrameMedia] = {}
+    for f in rec.frames:
+        rgb = f.load_rgb()
+        jpeg = None
+        if rgb is not None:
+            ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 85])
+            jpeg = buf.tobytes() if ok else None
+        dets = by_frame.get(f.index, [])
+        cs = [res.centroids[n] for n in dets]
+        pts = np.concatenate([c.points for c in cs]) if cs else np.zeros((0, 3), np.float32)
+        ids = np.concatenate([np.full(len(c.points), n) for n, c in zip(dets, cs, strict=True)]) if cs else np.zeros(0)
+        media[f.index] = FrameMedia(jpeg, [(n, *c.box, c.label) for n, c in zip(dets, cs, strict=True)], pts, ids)
+    inputs = [Path(dataset)] + [Path(p) for p in (detections, groundtruth) if p is not None]
+    with output_folder(out, force) as tmp:
+        write_log(res.log, tmp)
+        write_measurement_mcap(res.log, tmp / "measurements.mcap", media)
+        write_json(res.summary, tmp / "ingest_summary.json")
+        write_manifest(tmp, "detect-ingest", inputs, cfg)
+    return res
 
 
 def load_log(folder: Path) -> MeasurementLog:

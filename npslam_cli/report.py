@@ -100,11 +100,11 @@ def draw_figures(log: MeasurementLog, results: dict[str, MapResult], metrics: di
     folder.mkdir(parents=True, exist_ok=True)
     drawn: list[str] = []
     skipped: dict[str, str] = {}
-    if log.gt_poses is not None and log.gt_objects is not None:
+    if log.gt_poses is not None:
         figures.ground_truth_scene(log, folder / "ground_truth.png")
         drawn.append("ground_truth.png")
     else:
-        skipped["ground_truth.png"] = "the log has no ground-truth poses and objects"
+        skipped["ground_truth.png"] = "the log has no ground-truth poses"
     fbf = results.get("fbf") or optimize(log, log.odometry, OptimizeConfig(method="ol"))
     figures.fbf_scene(log, fbf, folder / "fbf_init.png")
     drawn.append("fbf_init.png")

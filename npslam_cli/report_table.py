@@ -51,3 +51,23 @@ def print_metrics(console: Console, metrics: dict[str, dict[str, Any]], out: Pat
     console.print(t)
     for what, why in (skipped or {}).items():
         console.print(f"[dim]left out {what}: {why}[/dim]")
+
+
+def print_ingest_summary(console: Console, summary: dict[str, Any], out: Path) -> None:
+    """detect-ingest's summary: frames, detections in, measurements out, dropped by reason."""
+    t = Table(title=f"detect-ingest → {out}")
+    for c in ("frames", "with detections", "detections in", "measurements out", "ground-truth frames", "odometry"):
+        t.add_column(c, justify="right")
+    t.add_row(str(summary["frames"]), str(summary["frames_with_detections"]), str(summary["detections_in"]),
+              str(summary["measurements_out"]), str(summary["ground_truth_frames"]), str(summary["odometry"]))
+    console.print(t)
+    if summary["dropped"]:
+        d = Table(title="dropped detections")
+        d.add_column("reason")
+        d.add_column("count", justify="right")
+        for reason, n in summary["dropped"].items():
+            d.add_row(reason, str(n))
+        console.print(d)
+    if summary.get("odometry_failed_steps"):
+        console.print(f"RGB-D odometry did not converge on {len(summary['odometry_failed_steps'])} step(s); "
+                      f"{summary['odometry_fallback']} was used there")

@@ -63,7 +63,7 @@ def main() -> None:
     result = reproduce_sim(seeds)
     console = Console(width=200)
     for preset in ("paper", "hard"):
-        t = Table(title=f"preset {preset}: ATE RMSE [m] / objects per method and seed")
+        t = Table(title=f"preset {preset}: ATE RMSE (m) / objects per method and seed")
         t.add_column("seed", justify="right")
         t.add_column("dets", justify="right")
         for m in METHODS:

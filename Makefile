@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 SHARED ?= ../shared/data
 
-.PHONY: install run test lint bench reproduce-sim reproduce-office clean
+.PHONY: install run test lint bench reproduce-sim reproduce-office reproduce-cabinet clean
 
 $(STAMP): pyproject.toml
 	@if ! ldconfig -p 2>/dev/null | grep -q libusb-1.0.so.0; then \
@@ -42,6 +42,20 @@ reproduce-sim: $(STAMP)
 # the authors' Stata office log (no ground truth: the metrics that need none); report under runs/reproduce-office/report
 reproduce-office: $(STAMP)
 	$(VENV)/bin/npslam run $(SHARED)/mu2016_stata_objects --out runs/reproduce-office --methods ol,r-slam,np-graph --force
+
+# TUM fr3/cabinet keyframes: detect-ingest (RGB-D odometry) -> fbf-init -> optimize (each method) -> report.
+# Hard label counts: YOLOv2's scores at its 0.15 threshold are not probabilities (see the README).
+CAB := $(SHARED)/tum_fr3_cabinet_cubeslam
+CAB_OUT := runs/reproduce-cabinet
+CAB_SET := --set optimize.soft_counts=false
+reproduce-cabinet: $(STAMP)
+	$(VENV)/bin/npslam detect-ingest $(CAB) $(CAB_OUT)/log --intrinsics tum-fr3 --label cabinet \
+	  --groundtruth $(CAB)/truth_cam_poses.txt --odometry rgbd --force
+	$(VENV)/bin/npslam fbf-init $(CAB_OUT)/log $(CAB_OUT)/fbf --force
+	for m in ol r-slam nn np-graph; do \
+	  $(VENV)/bin/npslam optimize $(CAB_OUT)/fbf $(CAB_OUT)/optimize-$$m --method $$m $(CAB_SET) --force || exit 1; done
+	$(VENV)/bin/npslam report $(CAB_OUT)/optimize-ol $(CAB_OUT)/optimize-r-slam $(CAB_OUT)/optimize-nn \
+	  $(CAB_OUT)/optimize-np-graph --out $(CAB_OUT)/report $(CAB_SET) --force
 
 clean:
 	rm -rf runs .pytest_cache .mypy_cache .ruff_cache

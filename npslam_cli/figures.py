@@ -36,9 +36,17 @@ def top_view(log: MeasurementLog) -> View:
     spreads most (a camera-frame world such as the Stata log's has its floor in x/z)."""
     if log.planar:
         return ("x", "y")
-    ext = (log.odometry[["x", "y", "z"]].max() - log.odometry[["x", "y", "z"]].min()).sort_values(ascending=False)
+    poses = log.gt_poses if log.gt_poses is not None else log.odometry  # figures draw in the ground truth's frame
+    ext = (poses[["x", "y", "z"]].max() - poses[["x", "y", "z"]].min()).sort_values(ascending=False)
     a, b = sorted(ext.index[:2], key="xyz".index)
     return (str(a), str(b))
+
+
+def _aspect(tables: list[pd.DataFrame | None], view: View) -> float:
+    """Height / width of the drawn area (so panels are not mostly blank), clipped to [0.35, 1.6]."""
+    pts = np.concatenate([t[list(view)].to_numpy(dtype=float) for t in tables if t is not None and len(t)])
+    ext = pts.max(axis=0) - pts.min(axis=0) + 0.5
+    return float(np.clip(ext[1] / ext[0], 0.35, 1.6))
 
 
 def _frame(ax: Axes, title: str, view: View) -> None:
@@ -93,7 +101,7 @@ def ground_truth_scene(log: MeasurementLog, path: Path) -> Path:
     assert log.gt_poses is not None
     classes = list(log.dataset["classes"])
     view = top_view(log)
-    fig, ax = plt.subplots(figsize=(6.5, 6.5))
+    fig, ax = plt.subplots(figsize=(6.5, 6.5 * _aspect([log.gt_poses, log.gt_objects], view)))
     _trajectory(ax, log.gt_poses, view, color="k", lw=1.0, label="true trajectory")
     if log.gt_objects is not None:
         _objects(ax, log.gt_objects, classes, view, size=110)
@@ -107,7 +115,7 @@ def fbf_scene(log: MeasurementLog, fbf: MapResult, path: Path) -> Path:
     """Figure 2: the frame-by-frame initialization, dead reckoning and one object per detection."""
     classes = list(log.dataset["classes"])
     view = top_view(log)
-    fig, ax = plt.subplots(figsize=(6.5, 6.5))
+    fig, ax = plt.subplots(figsize=(6.5, 6.5 * _aspect([log.gt_poses, fbf.poses, fbf.objects], view)))
     if log.gt_poses is not None:
         _trajectory(ax, log.gt_poses, view, color="k", lw=0.8, ls="--", label=None)
     _trajectory(ax, fbf.poses, view)
@@ -131,7 +139,8 @@ def iteration_scenes(log: MeasurementLog, result: MapResult, path: Path) -> Path
     assert result.iteration_objects is not None
     its = sorted(result.iteration_objects["iteration"].unique())
     rows, cols = _grid(len(its))
-    fig, axes = plt.subplots(rows, cols, figsize=(3.6 * cols, 3.6 * rows + 0.4), squeeze=False,
+    a = _aspect([log.gt_poses, result.poses, result.iteration_objects], view)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.6 * cols, 3.6 * a * rows + 0.4), squeeze=False,
                              sharex=True, sharey=True)
     by_it = dict(tuple(result.iteration_objects.groupby("iteration")))
     poses_by_it = dict(tuple(result.iteration_poses.groupby("iteration"))) if result.iteration_poses is not None else {}
@@ -153,8 +162,9 @@ def methods_scenes(log: MeasurementLog, results: dict[str, MapResult], path: Pat
     """Figure 4 (left): every method's trajectory and objects on the same scene."""
     classes = list(log.dataset["classes"])
     view = top_view(log)
-    rows, cols = _grid(len(results), cols=3)
-    fig, axes = plt.subplots(rows, cols, figsize=(4.4 * cols, 4.4 * rows + 0.4), squeeze=False,
+    rows, cols = _grid(len(results), cols=2 if len(results) == 4 else 3)
+    a = _aspect([log.gt_poses] + [t for r in results.values() for t in (r.poses, r.objects)], view)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.4 * cols, 4.4 * a * rows + 0.4), squeeze=False,
                              sharex=True, sharey=True)
     for ax, (name, r) in zip(axes.flat, results.items(), strict=False):
         if log.gt_poses is not None:
@@ -163,7 +173,7 @@ def methods_scenes(log: MeasurementLog, results: dict[str, MapResult], path: Pat
         many = len(r.objects) > 100
         _objects(ax, r.objects, classes, view, size=9 if many else 55, edge="none" if many else "k")
         _gt_objects(ax, log.gt_objects, view)
-        _frame(ax, f"{name}: {len(r.objects)} objects", view)
+        _frame(ax, f"{name}: {len(r.objects)} object{'s' if len(r.objects) != 1 else ''}", view)
     for ax in list(axes.flat)[len(results):]:
         ax.axis("off")
     extra = [_TRAJ] + ([_GT_TRAJ] if log.gt_poses is not None else []) + ([_GT_OBJ] if log.gt_objects is not None else [])

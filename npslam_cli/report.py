@@ -7,11 +7,15 @@ for every method inside it). All runs must come from the same measurement log.
 from __future__ import annotations
 
 import base64
+import dataclasses
 import html
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+import numpy as np
+import pandas as pd
 
 from npslam_cli.artifacts import MapResult, MeasurementLog, read_json, read_map, write_json
 from npslam_cli.config import NpslamConfig
@@ -90,6 +94,35 @@ def _ate_by_iteration(result: MapResult, log: MeasurementLog) -> list[float]:
             for _, poses in result.iteration_poses.groupby("iteration")]
 
 
+def _transform_poses(df: pd.DataFrame, T: np.ndarray) -> pd.DataFrame:
+    from npslam_cli.geometry import POSE_COLUMNS, from_matrices, to_matrices
+
+    out = df.copy()
+    out[POSE_COLUMNS] = from_matrices(T[None] @ to_matrices(df[POSE_COLUMNS].to_numpy(dtype=float)))
+    return out
+
+
+def _transform_points(df: pd.DataFrame, T: np.ndarray) -> pd.DataFrame:
+    out = df.copy()
+    out[["x", "y", "z"]] = df[["x", "y", "z"]].to_numpy(dtype=float) @ T[:3, :3].T + T[:3, 3]
+    return out
+
+
+def aligned(result: MapResult, log: MeasurementLog) -> tuple[MapResult, str]:
+    """The result in the ground truth's frame (evo's alignment, as for the ATE) when the frames differ."""
+    from npslam_cli.metrics import alignment
+
+    if log.gt_poses is None:
+        return result, "none"
+    kind, T = alignment(result.poses, log.gt_poses, "auto", log.planar)
+    if T is None:
+        return result, kind
+    return dataclasses.replace(
+        result, poses=_transform_poses(result.poses, T), objects=_transform_points(result.objects, T),
+        iteration_objects=None if result.iteration_objects is None else _transform_points(result.iteration_objects, T),
+        iteration_poses=None if result.iteration_poses is None else _transform_poses(result.iteration_poses, T)), kind
+
+
 def draw_figures(log: MeasurementLog, results: dict[str, MapResult], metrics: dict[str, dict[str, Any]],
                  folder: Path) -> tuple[list[str], dict[str, str]]:
     """Every figure the runs allow, into `folder`; the names drawn and, for the rest, why not."""
@@ -100,12 +133,13 @@ def draw_figures(log: MeasurementLog, results: dict[str, MapResult], metrics: di
     folder.mkdir(parents=True, exist_ok=True)
     drawn: list[str] = []
     skipped: dict[str, str] = {}
+    results = {n: aligned(r, log)[0] for n, r in results.items()}
     if log.gt_poses is not None:
         figures.ground_truth_scene(log, folder / "ground_truth.png")
         drawn.append("ground_truth.png")
     else:
         skipped["ground_truth.png"] = "the log has no ground-truth poses"
-    fbf = results.get("fbf") or optimize(log, log.odometry, OptimizeConfig(method="ol"))
+    fbf = results.get("fbf") or aligned(optimize(log, log.odometry, OptimizeConfig(method="ol")), log)[0]
     figures.fbf_scene(log, fbf, folder / "fbf_init.png")
     drawn.append("fbf_init.png")
     iterative = {n: r for n, r in results.items() if r.iterations is not None and len(r.iterations) > 2}

@@ -2,8 +2,10 @@
 
 Per box: clip it to the image (a box wholly outside is dropped), shrink it by `box_margin`,
 back-project its valid depth pixels with open3d's pinhole model, downsample to `voxel_size`,
-remove statistical outliers, keep the largest DBSCAN cluster (the object, not the background
-seen around it), and record the centroid, its covariance and the number of points.
+remove statistical outliers, split it with DBSCAN, and keep the cluster with the most points
+in the central half of the box (the object, not the floor, wall or desk seen around and
+through it: those fill the box's edges), then record the centroid, its covariance and the
+number of points.
 
 A camera sees only an object's near surface, whose centroid lies in front of the object's
 centre by about half the object's depth, and moves as the camera goes round it. With objects
@@ -87,8 +89,19 @@ def box_cloud(depth: np.ndarray, bounds: tuple[int, int, int, int], intr: Intrin
     return np.asarray(pcd.points)
 
 
-def object_points(points: np.ndarray, cfg: IngestConfig) -> np.ndarray:
-    """The object's part of a box's cloud: voxel downsampling, statistical outlier removal, largest DBSCAN cluster."""
+def central(points: np.ndarray, bounds: tuple[int, int, int, int], intr: Intrinsics) -> np.ndarray:
+    """Mask of the points that project into the central half (in width and height) of the box."""
+    u0, v0, u1, v1 = bounds
+    z = np.maximum(points[:, 2], 1e-9)
+    u, v = intr.fx * points[:, 0] / z + intr.cx, intr.fy * points[:, 1] / z + intr.cy
+    du, dv = (u1 - u0) / 4.0, (v1 - v0) / 4.0
+    return np.asarray((u >= u0 + du) & (u <= u1 - du) & (v >= v0 + dv) & (v <= v1 - dv))
+
+
+def object_points(points: np.ndarray, cfg: IngestConfig, bounds: tuple[int, int, int, int] | None = None,
+                  intr: Intrinsics | None = None) -> np.ndarray:
+    """The object's part of a box's cloud: voxel downsampling, statistical outlier removal, then the DBSCAN
+    cluster with the most points in the box's central half (the largest cluster without `bounds`)."""
     import open3d as o3d
 
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
@@ -103,17 +116,25 @@ def object_points(points: np.ndarray, cfg: IngestConfig) -> np.ndarray:
     labels = np.asarray(pcd.cluster_dbscan(eps=eps, min_points=cfg.dbscan_min_points, print_progress=False))
     if labels.size == 0 or labels.max() < 0:
         return np.zeros((0, 3))
-    biggest = int(np.argmax(np.bincount(labels[labels >= 0])))
-    return pts[labels == biggest]
+    weight = labels >= 0
+    if bounds is not None and intr is not None:
+        inner = weight & central(pts, bounds, intr)
+        weight = inner if inner.any() else weight
+    best = int(np.argmax(np.bincount(labels[weight], minlength=int(labels.max()) + 1)))
+    return pts[labels == best]
 
 
-def object_centre(pts: np.ndarray, center_offset: float) -> np.ndarray:
-    """The surface centroid pushed back along its viewing ray (see the module docstring)."""
+def object_centre(pts: np.ndarray, center_offset: float, max_z: float = np.inf) -> np.ndarray:
+    """The surface centroid pushed back along its viewing ray (see the module docstring), but never
+    behind `max_z`, the farthest depth seen in the box (the background around the object)."""
     c = pts.mean(axis=0)
     ray = c / max(float(np.linalg.norm(c)), 1e-9)
     q = pts - c
     lateral = np.linalg.norm(q - np.outer(q @ ray, ray), axis=1)
-    return np.asarray(c + center_offset * 0.5 * float(np.percentile(lateral, 90)) * ray)
+    push = center_offset * 0.5 * float(np.percentile(lateral, 90))
+    if ray[2] > 0:
+        push = min(push, max(0.0, (max_z - c[2]) / ray[2]))
+    return np.asarray(c + push * ray)
 
 
 def centroid_covariance(xyz: np.ndarray, sigma: float) -> np.ndarray:
@@ -145,11 +166,11 @@ def frame_measurements(frame: Frame, dets: pd.DataFrame, intr: Intrinsics,
         if len(cloud) < cfg.min_points:
             dropped[FEW_POINTS] += 1
             continue
-        pts = object_points(cloud, cfg)
+        pts = object_points(cloud, cfg, bounds, intr)
         if len(pts) < cfg.min_points:
             dropped[NO_CLUSTER] += 1
             continue
-        xyz = object_centre(pts, cfg.center_offset)
+        xyz = object_centre(pts, cfg.center_offset, float(cloud[:, 2].max()))
         out.append(Centroid(int(row), frame.index, str(d.label), float(d.score), xyz,
                             centroid_covariance(xyz, cfg.centroid_sigma), len(pts), box, pts.astype(np.float32)))
     return out, dropped

@@ -70,12 +70,15 @@ class Ros2Mcap:
 
     def read(self, path: Path, cfg: IngestConfig, intrinsics: Intrinsics | None, detections: Path | None) -> Recording:
         from mcap.exceptions import McapError
-        from mcap_ros2.reader import read_ros2_messages
+        from mcap.reader import make_reader
+        from mcap_ros2.decoder import DecoderFactory
 
         msgs: dict[str, list[tuple[str, Any]]] = defaultdict(list)
         try:
-            for m in read_ros2_messages(str(path)):
-                msgs[m.channel.topic].append((m.schema.name if m.schema else "", m.ros_msg))
+            with open(path, "rb") as stream:
+                reader = make_reader(stream, decoder_factories=[DecoderFactory()])
+                for sch, channel, _, ros_msg in reader.iter_decoded_messages():
+                    msgs[channel.topic].append((sch.name if sch else "", ros_msg))
         except (McapError, ValueError, KeyError) as exc:
             raise InputError(path, f"not a readable ROS 2 MCAP ({exc})") from exc
         by_type: dict[str, list[str]] = defaultdict(list)

@@ -288,6 +288,10 @@ def test_ingest_output_and_mcap(cabinet, tmp_path):
     assert boxes == len(log.measurements)
     r2 = CliRunner().invoke(app, ["detect-ingest", str(d), str(tmp_path / "out"), "--intrinsics", "tum-fr3"])
     assert r2.exit_code == 1 and "exists" in r2.output
+    # same input and config: the same bytes (frames run on threads, the output keeps frame order)
+    pipeline.detect_ingest(cfg, d, tmp_path / "again", intrinsics="tum-fr3", groundtruth=d / "gt.txt")
+    for f in ("measurements.parquet", "odometry.parquet", "dataset.json", "ground_truth/poses.parquet"):
+        assert (tmp_path / "out" / f).read_bytes() == (tmp_path / "again" / f).read_bytes(), f
 
 
 def test_rgbd_odometry_on_keyframes(cabinet, tmp_path):

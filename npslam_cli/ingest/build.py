@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import threading
 from collections import Counter
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -99,12 +100,14 @@ def ingest(dataset: Path, cfg: IngestConfig, detections: Path | None = None, int
     empty = dets.iloc[0:0]
     n = len(rec.frames)
     done = [0]
+    lock = threading.Lock()
 
     def work(k: int) -> tuple[list[Centroid], Counter[str]]:
         res = frame_measurements(rec.frames[k], groups.get(k, empty), rec.intrinsics, cfg)
-        done[0] += 1
-        if progress:
-            progress("back-project", done[0], n)
+        with lock:
+            done[0] += 1
+            if progress:
+                progress("back-project", done[0], n)
         return res
 
     with ThreadPoolExecutor(max_workers=cfg.workers or None) as pool:

@@ -68,7 +68,15 @@ class OptimizeConfig(_Section):
     one_detection_per_frame: bool = Field(
         True, description="an object makes at most one detection per frame (mutual exclusion)"
     )
-    merge_moves: bool = Field(False, description="also try merging whole clusters (split-merge style)")
+    merge_moves: bool = Field(True, description="split and merge moves tested by re-solving the graph "
+                              "(optimize.split_objects, optimize.merge_objects)")
+    merge_gate: float = Field(0.9999, gt=0, lt=1, description="chi-square gate on two objects' marginals for a merge")
+    merge_radius: float = Field(1.5, ge=0, description="also try same-class objects this close (m): drift hides "
+                                "from the marginals how far apart two passes over one object can be solved")
+    split_gate: float = Field(0.999, gt=0, lt=1, description="an object whose measurements fail this chi-square "
+                              "test after the solve is tried as two (split move)")
+    pass_gap: int = Field(10, ge=1, description="frames without a detection that end a pass over an object (split moves)")
+    max_merge_trials: int = Field(40, ge=0, description="re-solves per iteration for merge moves")
     base_measure: Literal["uniform"] = "uniform"
     base_margin: float = Field(1.0, ge=0, description="margin around the mapped area for p0 (m)")
     tau: float = Field(0.5, gt=0, lt=1, description="drop objects whose p(label 0) exceeds tau")
@@ -78,7 +86,8 @@ class OptimizeConfig(_Section):
     robust_kernel: Literal["cauchy", "huber", "dcs", "gemanmcclure"] = "gemanmcclure"
     robust_k: float = Field(3.0, gt=0, description="robust kernel parameter (r-slam)")
     measurement_kernel: Literal["none", "cauchy", "huber", "dcs", "gemanmcclure"] = Field(
-        "none", description="robust kernel on np-graph's pose-to-object factors"
+        "cauchy", description="robust kernel on np-graph's pose-to-object factors (a wrong association then "
+                              "bends the trajectory less while split and merge moves repair it)"
     )
     measurement_kernel_k: float = Field(3.0, gt=0, description="its parameter (whitened units)")
     lm_max_iterations: int = Field(100, ge=1)

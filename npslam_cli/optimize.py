@@ -14,10 +14,11 @@ from dataclasses import dataclass
 
 import numpy as np
 import pandas as pd
+from scipy.special import gammaln
 from scipy.stats import chi2
 
 from npslam_cli.artifacts import MapResult, MeasurementLog, cov_matrices
-from npslam_cli.associate import AssociationInput, associate, merge_clusters, same_partition
+from npslam_cli.associate import AssociationInput, associate, same_partition
 from npslam_cli.class_model import class_posterior, dirichlet_prior, label_evidence
 from npslam_cli.config import OptimizeConfig
 from npslam_cli.errors import MethodError
@@ -227,6 +228,7 @@ def run_np_graph(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: P
     obj_marg: dict[int, np.ndarray] = {}
     keep: dict[int, bool] = {}
     prev: np.ndarray | None = None
+    kernel = None if cfg.measurement_kernel == "none" else cfg.measurement_kernel
     for it in range(1, cfg.max_iters + 1):
         t0 = time.perf_counter()
         if progress:
@@ -243,11 +245,6 @@ def run_np_graph(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: P
                                p.frame_index if cfg.one_detection_per_frame else None)
         res = associate(inp, assign, cfg.max_sweeps)
         assign = res.assignment
-        if cfg.merge_moves:
-            assign, n_merged = merge_clusters(inp, assign)
-            if n_merged:
-                res = associate(inp, assign, cfg.max_sweeps)
-                assign = res.assignment
         # 2. class posterior
         K = int(assign.max()) + 1 if n else 0
         counts = np.zeros((K, n_cls + 1))
@@ -260,22 +257,204 @@ def run_np_graph(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: P
         # 3. solve
         if progress:
             progress("solve", it, cfg.max_iters)
-        kernel = None if cfg.measurement_kernel == "none" else cfg.measurement_kernel
-        poses, locs_kept, err, graph = solve(p, poses, np.where(inlier, assign, -1), cfg, kernel, cfg.measurement_kernel_k)
+        sol = Solution(*solve(p, poses, np.where(inlier, assign, -1), cfg, kernel, cfg.measurement_kernel_k))
+        n_merged = 0
+        if cfg.merge_moves:
+            assign, sol, touched = split_objects(p, sol, assign, keep, ev, alpha, cfg, log_p0, kernel)
+            assign, sol, n_merged = merge_objects(p, sol, assign, keep, ev, alpha, cfg, log_p0, kernel, touched)
+            n_merged += len(touched) // 2
+            inlier = np.array([keep[int(k)] for k in assign]) if n else inlier
+        poses, locs_kept, err, graph = sol.poses, sol.locations, sol.error, sol.graph
         if cfg.covariance == "marginal":
             pose_marg, obj_marg = graph.marginal_covariances(sorted(set(p.frame_index.tolist())), sorted(locs_kept))
         locs = dict(locs_kept)
         wn, _ = p.world(poses)
-        for k in range(K):
-            if not keep[k]:
+        for k in np.unique(assign).tolist():
+            if not keep.get(k, False):
                 locs[k] = wn[assign == k].mean(axis=0)
         p_df, o_df, a_df = _tables(p, poses, assign, locs, keep, alpha, ev)
-        _record(history, it, int(sum(keep.values())), int(inlier.sum()), err, time.perf_counter() - t0, res.n_changed)
+        _record(history, it, len(locs_kept), int(inlier.sum()), err, time.perf_counter() - t0, res.n_changed + n_merged)
         it_tables.append(_iteration_frames(it, a_df, o_df, p_df))
         if prev is not None and same_partition(prev, assign):
             break
         prev = assign.copy()
+    if kernel is not None and n:
+        # The kernel guards the association phase; the map is the Gaussian MAP given the final association.
+        inlier = np.array([keep.get(int(k), False) for k in assign])
+        poses, locs_kept, err, _ = solve(p, poses, np.where(inlier, assign, -1), cfg)
+        locs.update(locs_kept)
+        p_df, o_df, a_df = _tables(p, poses, assign, locs, keep, alpha, ev)
+        it_tables[-1] = _iteration_frames(len(it_tables) - 1, a_df, o_df, p_df)
+        history[-1]["graph_error"] = max(err, 0.0)
     return _finish(p, poses, assign, locs, keep, alpha, ev, "np-graph", history, it_tables)
+
+
+def _log_mvbeta(a: np.ndarray) -> float:
+    return float(gammaln(a).sum() - gammaln(a.sum()))
+
+
+@dataclass
+class Solution:
+    """A solved graph: poses, object locations, the graph error and the graph (for marginals)."""
+
+    poses: np.ndarray
+    locations: dict[int, np.ndarray]
+    error: float
+    graph: PoseGraph
+
+
+def _two_groups(points: list[np.ndarray], weights: np.ndarray) -> np.ndarray:
+    """2-means of segment means (weighted), seeded with the two farthest apart: True = second group."""
+    P = np.array(points)
+    D = np.linalg.norm(P[:, None] - P[None], axis=2)
+    i, j = np.unravel_index(int(np.argmax(D)), D.shape)
+    c = np.stack([P[i], P[j]])
+    g = np.zeros(len(P), bool)
+    for _ in range(10):
+        g_new = np.linalg.norm(P - c[1], axis=1) < np.linalg.norm(P - c[0], axis=1)
+        if g_new.all() or not g_new.any() or (g_new == g).all():
+            g = g_new
+            break
+        g = g_new
+        c = np.stack([np.average(P[~g], axis=0, weights=weights[~g]), np.average(P[g], axis=0, weights=weights[g])])
+    return g
+
+
+def split_objects(p: Problem, sol: Solution, assign: np.ndarray, keep: dict[int, bool], ev: np.ndarray,
+                  alpha: np.ndarray, cfg: OptimizeConfig, log_p0: float,
+                  kernel: str | None) -> tuple[np.ndarray, Solution, set[int]]:
+    """Split moves tested by re-solving: the reverse of `merge_objects` for objects that hold two.
+
+    An object whose measurements do not fit one location after the solve (their normalized
+    innovation squared fails the chi-square test at `split_gate`) is cut into its passes (runs of
+    frames without a gap over `pass_gap`), the passes are grouped in two by 2-means of their
+    world positions, and the split is kept when the log ratio of split over joined (the merge
+    ratio with its sign turned, P_a ~ P n / n_a) is positive. Returns the objects it touched."""
+    d = p.dim
+    kept = sorted(k for k, v in keep.items() if v and k in sol.locations)
+    touched: set[int] = set()
+    if not kept:
+        return assign, sol, touched
+    _, obj_marg = sol.graph.marginal_covariances([], kept)
+    w, c = p.world(sol.poses)
+    next_id = int(assign.max()) + 1
+    base_cls = _log_mvbeta(alpha)
+    for k in kept:
+        idx = np.flatnonzero(assign == k)
+        if len(idx) < 4:
+            continue
+        r = w[idx] - sol.locations[k][:d]
+        nis = float(np.einsum("ni,nij,nj->", r, np.linalg.inv(c[idx]), r))
+        if chi2.sf(nis, d * (len(idx) - 1)) > 1.0 - cfg.split_gate:
+            continue
+        order = idx[np.argsort(p.frame_index[idx], kind="stable")]
+        cuts = np.flatnonzero(np.diff(p.frame_index[order]) > cfg.pass_gap) + 1
+        segs = np.split(order, cuts)
+        if len(segs) < 2:
+            continue
+        g = _two_groups([w[s].mean(axis=0) for s in segs], np.array([len(s) for s in segs], float))
+        second = np.concatenate([s for s, gi in zip(segs, g, strict=True) if gi]) if g.any() else np.zeros(0, int)
+        if len(second) < 2 or len(idx) - len(second) < 2:
+            continue
+        trial = assign.copy()
+        trial[second] = next_id
+        keep[next_id] = True
+        inl = np.array([keep.get(int(q), False) for q in trial])
+        new = Solution(*solve(p, sol.poses, np.where(inl, trial, -1), cfg, kernel, cfg.measurement_kernel_k))
+        n_all, nb = len(idx), len(second)
+        na = n_all - nb
+        P = obj_marg[k][:d, :d]
+        Pa, Pb = P * n_all / na, P * n_all / nb
+        occam = (log_p0 + 0.5 * d * np.log(2 * np.pi) - 0.5 * np.linalg.slogdet(P)[1]
+                 + 0.5 * np.linalg.slogdet(Pa)[1] + 0.5 * np.linalg.slogdet(Pb)[1])
+        crp = np.log(cfg.dp_concentration) + gammaln(na) + gammaln(nb) - gammaln(n_all)
+        cb = ev[second].sum(axis=0)
+        ca = ev[idx].sum(axis=0) - cb
+        cls = _log_mvbeta(alpha + ca) + _log_mvbeta(alpha + cb) - _log_mvbeta(alpha + ca + cb) - base_cls
+        if -(new.error - sol.error) + occam + crp + cls > 0:
+            assign, sol = trial, new
+            touched.update((k, next_id))
+            next_id += 1
+        else:
+            del keep[next_id]
+    return assign, sol, touched
+
+
+def merge_objects(p: Problem, sol: Solution, assign: np.ndarray, keep: dict[int, bool], ev: np.ndarray,
+                  alpha: np.ndarray, cfg: OptimizeConfig, log_p0: float, kernel: str | None,
+                  exclude: set[int] | None = None) -> tuple[np.ndarray, Solution, int]:
+    """Merge moves tested by re-solving the graph: join two kept objects of one class when the joint
+    posterior of the merged partition, with poses and locations re-optimized, is higher.
+
+    Single-measurement sweeps cannot move a whole cluster across the gap that drift left between
+    two passes over one object; once both sides are solved as separate objects the graph keeps
+    them apart. The log ratio of merged over separate is
+      -(E_merged - E_separate)        profile likelihood: gtsam's error after LM from the current solution
+      + Occam:  -log p0 - d/2 log 2pi + 1/2 log|P_ab| - 1/2 log|P_a| - 1/2 log|P_b|   (Laplace, one object fewer)
+      + CRP:    log G(n_a + n_b) - log G(n_a) - log G(n_b) - log beta
+      + class:  Dirichlet-multinomial evidence of the joined label counts over the separate ones,
+    with P_a, P_b gtsam's marginals and P_ab = (P_a^-1 + P_b^-1)^-1. Where both objects have a
+    detection in one frame (one of them is a stray: a false positive or another object's), the
+    smaller object's detection there leaves the merged one and becomes an object of its own, which
+    the ratio pays for (log beta + log p0 + its Laplace term). Candidates: kept objects with the same
+    most likely class within `merge_radius` meters or the `merge_gate` chi-square gate of their
+    marginals, tried closest first, each object in at most one merge per call.
+    """
+    d = p.dim
+    kept = sorted(k for k, v in keep.items() if v and k in sol.locations)
+    if len(kept) < 2:
+        return assign, sol, 0
+    _, obj_marg = sol.graph.marginal_covariances([], kept)
+    members = {k: np.flatnonzero(assign == k) for k in kept}
+    counts = {k: ev[members[k]].sum(axis=0) for k in kept}
+    label = {k: int(np.argmax(class_posterior(alpha, counts[k])[0][1:])) for k in kept}
+    frames = {k: p.frame_index[members[k]] for k in kept}
+    thresh = chi2.ppf(cfg.merge_gate, d)
+    pairs = []
+    for n, a in enumerate(kept):
+        for b in kept[n + 1:]:
+            if label[a] != label[b]:
+                continue
+            r = sol.locations[a][:d] - sol.locations[b][:d]
+            S = obj_marg[a][:d, :d] + obj_marg[b][:d, :d]
+            dist = float(np.linalg.norm(r))
+            if dist <= cfg.merge_radius or float(r @ np.linalg.solve(S, r)) <= thresh:
+                pairs.append((dist, a, b))
+    used: set[int] = set(exclude or ())
+    merged = 0
+    base_cls = _log_mvbeta(alpha)
+    _, wcov = p.world(sol.poses)
+    next_id = int(assign.max()) + 1
+    for _, a, b in sorted(pairs)[: cfg.max_merge_trials]:
+        if a in used or b in used:
+            continue
+        small, big = (a, b) if len(members[a]) < len(members[b]) else (b, a)
+        clash = members[small][np.isin(frames[small], frames[big])]
+        if len(clash) > max(2, 0.05 * len(members[small])):
+            continue
+        trial = np.where(assign == b, a, assign)
+        stray = np.arange(next_id, next_id + len(clash))
+        trial[clash] = stray
+        inl = np.array([keep.get(int(k), False) for k in trial])
+        new = Solution(*solve(p, sol.poses, np.where(inl, trial, -1), cfg, kernel, cfg.measurement_kernel_k))
+        Pa, Pb = obj_marg[a][:d, :d], obj_marg[b][:d, :d]
+        Pab = np.linalg.inv(np.linalg.inv(Pa) + np.linalg.inv(Pb))
+        occam = (-log_p0 - 0.5 * d * np.log(2 * np.pi) + 0.5 * np.linalg.slogdet(Pab)[1]
+                 - 0.5 * np.linalg.slogdet(Pa)[1] - 0.5 * np.linalg.slogdet(Pb)[1])
+        strays = sum(np.log(cfg.dp_concentration) + log_p0 + 0.5 * d * np.log(2 * np.pi)
+                     + 0.5 * np.linalg.slogdet(wcov[i])[1] for i in clash)
+        na, nb = len(members[a]), len(members[b])
+        crp = gammaln(na + nb - len(clash)) - gammaln(na) - gammaln(nb) - np.log(cfg.dp_concentration)
+        ca = counts[a] + counts[b] - ev[clash].sum(axis=0)
+        cls = _log_mvbeta(alpha + ca) - _log_mvbeta(alpha + counts[a]) - _log_mvbeta(alpha + counts[b]) + base_cls
+        if -(new.error - sol.error) + occam + strays + crp + cls > 0:
+            assign, sol = trial, new
+            keep[b] = False
+            keep.update({int(k): False for k in stray})  # the strays are not solved: the next association places them
+            next_id += len(clash)
+            used.update((a, b))
+            merged += 1
+    return assign, sol, merged
 
 
 def _single_solve(p: Problem, poses: np.ndarray, assign: np.ndarray, cfg: OptimizeConfig, method: str,

@@ -34,7 +34,7 @@ def test_np_graph_finds_the_15_objects(seeded):
     err = object_errors(r.objects, log.gt_objects, 0.5, planar=True)
     assert err["matched"] == 15 and err["class_accuracy"] == 1.0
     counts = r.iterations["n_objects"].tolist()
-    assert counts[0] == len(log.measurements) and counts == sorted(counts, reverse=True)
+    assert counts[0] == len(log.measurements) and counts[-1] == 15
 
 
 def test_pose_error_ordering(seeded):
@@ -54,6 +54,18 @@ def test_np_graph_close_to_oracle(seeded):
            for m in ("np-graph", "oracle")}
     assert ate["np-graph"] <= 1.1 * ate["oracle"]
     assert obj["np-graph"] <= 1.1 * obj["oracle"]
+
+
+@pytest.mark.parametrize("seed", [1, 3])
+def test_hard_preset(seed):
+    """Confused labels and low-score false positives: the object count within 1 of the truth, the
+    false detections left out through the label-0 posterior, the true ones kept."""
+    log = simulate(SimulateConfig(seed=seed, preset="hard"))
+    r = _run(log, "np-graph")
+    assert abs(len(r.objects) - 15) <= 1
+    m = log.measurements.merge(r.associations, on="det")
+    assert (m.loc[m["gt_object"] < 0, "object"] < 0).mean() > 0.9
+    assert (m.loc[m["gt_object"] >= 0, "object"] >= 0).mean() > 0.97
 
 
 def test_low_score_object_is_removed(paper_log):

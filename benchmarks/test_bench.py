@@ -40,3 +40,19 @@ def test_bench_np_graph(benchmark, log):
     """The whole np-graph optimization."""
     res = benchmark.pedantic(optimize, args=(log, log.odometry, OptimizeConfig()), rounds=1, iterations=1)
     assert len(res.objects) == 15
+
+
+def test_bench_ingest_cabinet(benchmark):
+    """detect-ingest's back-projection of the 51 cabinet boxes (58 real TUM keyframes, threads over frames)."""
+    from pathlib import Path
+
+    from npslam_cli.config import IngestConfig
+    from npslam_cli.ingest.build import ingest
+
+    cab = Path(__file__).resolve().parent.parent.parent / "shared" / "data" / "tum_fr3_cabinet_cubeslam"
+    if not cab.is_dir():
+        pytest.skip("../shared/data is not beside the checkout")
+    cfg = IngestConfig(label="cabinet", odometry="groundtruth")
+    res = benchmark.pedantic(ingest, args=(cab, cfg), kwargs={"intrinsics": "tum-fr3",
+                             "groundtruth": cab / "truth_cam_poses.txt"}, rounds=3, iterations=1)
+    assert res.summary["measurements_out"] == 51

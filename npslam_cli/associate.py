@@ -14,7 +14,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial import cKDTree
-from scipy.special import gammaln
 from scipy.stats import chi2
 
 from npslam_cli.class_model import log_predictive
@@ -153,72 +152,3 @@ def associate(inp: AssociationInput, init: np.ndarray, max_sweeps: int) -> Assoc
             break
     final = _compact(assign)
     return AssociationResult(final, total_changed, sweeps)
-
-
-def _log_mvbeta(a: np.ndarray) -> np.ndarray:
-    return np.asarray(gammaln(a).sum(axis=-1) - gammaln(a.sum(axis=-1)))
-
-
-def merge_clusters(inp: AssociationInput, assign: np.ndarray) -> tuple[np.ndarray, int]:
-    """Merge moves: join two whole clusters when the posterior of the joined partition is higher.
-
-    Single-measurement sweeps cannot move a whole cluster across the gap that drift left between
-    two passes over one object; a merge move can. The log ratio of merged over separate is
-    CRP: log G(nA+nB) - log G(nA) - log G(nB) - log beta
-    class: Dirichlet-multinomial evidence of the joined counts over the separate ones
-    position: log N(muA - muB; 0, PA + PB) - log p0 (one location instead of two)
-    and a merge also needs the chi-square gate on muA - muB and no frame seen by both clusters.
-    Pairs are tried best first; each cluster takes part in at most one merge per call.
-    """
-    n, d = inp.world.shape
-    if n == 0:
-        return assign, 0
-    assign = _compact(assign)
-    K = int(assign.max()) + 1
-    size = np.bincount(assign, minlength=K).astype(float)
-    mu = np.zeros((K, d))
-    np.add.at(mu, assign, inp.world)
-    mu /= size[:, None]
-    csum = np.zeros((K, d, d))
-    np.add.at(csum, assign, inp.cov)
-    cov = csum / size[:, None, None] ** 2
-    for k, c in (inp.object_cov or {}).items():
-        if k < K:
-            cov[k] = c
-    counts = np.zeros((K, inp.evidence.shape[1]))
-    np.add.at(counts, assign, inp.evidence)
-    frames: list[set[int]] = [set() for _ in range(K)]
-    if inp.frames is not None:
-        for j in range(n):
-            frames[assign[j]].add(int(inp.frames[j]))
-    thresh = chi2.ppf(inp.gate_chi2, d)
-    radius = np.sqrt(thresh * 2.0 * float(np.linalg.eigvalsh(cov)[:, -1].max()))
-    pairs = cKDTree(mu).query_pairs(radius, output_type="ndarray")
-    scored: list[tuple[float, int, int]] = []
-    base = _log_mvbeta(inp.alpha[None])[0]
-    for a, b in pairs:
-        if frames[a] & frames[b]:
-            continue
-        S = cov[a] + cov[b]
-        r = mu[a] - mu[b]
-        m2 = float(r @ np.linalg.solve(S, r))
-        if m2 > thresh:
-            continue
-        _, logdet = np.linalg.slogdet(S)
-        pos = -0.5 * (m2 + logdet + d * np.log(2.0 * np.pi)) - inp.log_p0
-        cls = (_log_mvbeta(inp.alpha + counts[a] + counts[b]) - _log_mvbeta(inp.alpha + counts[a])
-               - _log_mvbeta(inp.alpha + counts[b]) + base)
-        crp = gammaln(size[a] + size[b]) - gammaln(size[a]) - gammaln(size[b]) - np.log(inp.beta)
-        total = float(pos + cls + crp)
-        if total > 0 and cls > 0 and pos > 0:
-            scored.append((m2, int(a), int(b)))
-    used: set[int] = set()
-    merged = 0
-    target = np.arange(K)
-    for _, a, b in sorted(scored):
-        if a in used or b in used:
-            continue
-        used.update((a, b))
-        target[b] = a
-        merged += 1
-    return _compact(target[assign]), merged

@@ -263,6 +263,8 @@ def run_np_graph(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: P
             assign, sol, touched = split_objects(p, sol, assign, keep, ev, alpha, cfg, log_p0, kernel)
             assign, sol, n_merged = merge_objects(p, sol, assign, keep, ev, alpha, cfg, log_p0, kernel, touched)
             n_merged += len(touched) // 2
+            if n_merged == 0 and prev is not None and same_partition(prev, assign):
+                assign, sol, n_merged = move_passes(p, sol, assign, keep, ev, alpha, cfg, kernel)
             inlier = np.array([keep[int(k)] for k in assign]) if n else inlier
         poses, locs_kept, err, graph = sol.poses, sol.locations, sol.error, sol.graph
         if cfg.covariance == "marginal":
@@ -347,9 +349,7 @@ def split_objects(p: Problem, sol: Solution, assign: np.ndarray, keep: dict[int,
         nis = float(np.einsum("ni,nij,nj->", r, np.linalg.inv(c[idx]), r))
         if chi2.sf(nis, d * (len(idx) - 1)) > 1.0 - cfg.split_gate:
             continue
-        order = idx[np.argsort(p.frame_index[idx], kind="stable")]
-        cuts = np.flatnonzero(np.diff(p.frame_index[order]) > cfg.pass_gap) + 1
-        segs = np.split(order, cuts)
+        segs = _passes(p.frame_index, idx, cfg.pass_gap)
         if len(segs) < 2:
             continue
         g = _two_groups([w[s].mean(axis=0) for s in segs], np.array([len(s) for s in segs], float))
@@ -378,6 +378,61 @@ def split_objects(p: Problem, sol: Solution, assign: np.ndarray, keep: dict[int,
         else:
             del keep[next_id]
     return assign, sol, touched
+
+
+def _passes(frame_index: np.ndarray, idx: np.ndarray, gap: int) -> list[np.ndarray]:
+    """The members `idx` cut into passes: runs of frames without a gap over `gap` frames."""
+    order = idx[np.argsort(frame_index[idx], kind="stable")]
+    return np.split(order, np.flatnonzero(np.diff(frame_index[order]) > gap) + 1)
+
+
+def move_passes(p: Problem, sol: Solution, assign: np.ndarray, keep: dict[int, bool], ev: np.ndarray,
+                alpha: np.ndarray, cfg: OptimizeConfig, kernel: str | None) -> tuple[np.ndarray, Solution, int]:
+    """Pass moves, tried once the association has settled: give one pass of an object (a run of its
+    frames, see `pass_gap`) to another object of the same class when the re-solved graph says so.
+
+    Where a pass sits at the loose end of the trajectory, the graph can bend that end to make any
+    nearby object of its class fit, and neither the association sweeps nor split and merge moves
+    can tell; the odometry before it can. The log ratio is -(E_moved - E) + the CRP ratio
+    log G(n_a - m) + log G(n_b + m) - log G(n_a) - log G(n_b) + the class evidence ratio (the
+    number of objects is unchanged). Candidates are ordered by the distance between the two
+    objects, at most `max_merge_trials` re-solves per call, each object in at most one move."""
+    kept = sorted(k for k, v in keep.items() if v and k in sol.locations)
+    members = {k: np.flatnonzero(assign == k) for k in kept}
+    counts = {k: ev[members[k]].sum(axis=0) for k in kept}
+    label = {k: int(np.argmax(class_posterior(alpha, counts[k])[0][1:])) for k in kept}
+    trials = []
+    for a in kept:
+        passes = _passes(p.frame_index, members[a], cfg.pass_gap)
+        if len(passes) < 2:
+            continue
+        for seg in passes:
+            if len(seg) < 3:
+                continue
+            for b in kept:
+                if b != a and label[b] == label[a] and not np.isin(p.frame_index[seg], p.frame_index[members[b]]).any():
+                    dist = float(np.linalg.norm(sol.locations[a] - sol.locations[b]))
+                    trials.append((dist, a, b, seg))
+    trials.sort(key=lambda t: (t[0], t[1], t[2], int(t[3][0])))
+    used: set[int] = set()
+    moved = 0
+    for _, a, b, seg in trials[: cfg.max_merge_trials]:
+        if a in used or b in used:
+            continue
+        trial = assign.copy()
+        trial[seg] = b
+        inl = np.array([keep.get(int(k), False) for k in trial])
+        new = Solution(*solve(p, sol.poses, np.where(inl, trial, -1), cfg, kernel, cfg.measurement_kernel_k))
+        m, na, nb = len(seg), len(members[a]), len(members[b])
+        crp = gammaln(na - m) + gammaln(nb + m) - gammaln(na) - gammaln(nb)
+        cs = ev[seg].sum(axis=0)
+        cls = (_log_mvbeta(alpha + counts[a] - cs) + _log_mvbeta(alpha + counts[b] + cs)
+               - _log_mvbeta(alpha + counts[a]) - _log_mvbeta(alpha + counts[b]))
+        if -(new.error - sol.error) + crp + cls > 0:
+            assign, sol = trial, new
+            used.update((a, b))
+            moved += 1
+    return assign, sol, moved
 
 
 def merge_objects(p: Problem, sol: Solution, assign: np.ndarray, keep: dict[int, bool], ev: np.ndarray,

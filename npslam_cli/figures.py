@@ -152,7 +152,7 @@ def iteration_scenes(log: MeasurementLog, result: MapResult, path: Path) -> Path
         _frame(ax, f"iteration {int(it)}: {len(objs)} objects" if it else f"FbF: {len(objs)} objects", view)
     for ax in list(axes.flat)[len(its):]:
         ax.axis("off")
-    fig.suptitle(f"{result.method}: the map after each iteration", fontsize=11)
+    fig.suptitle(f"{result.method}: the map after each iteration", fontsize=11, y=1.01)
     extra = [_TRAJ] + ([_GT_OBJ] if log.gt_objects is not None else [])
     _legend(fig, classes, extra)
     return _save(fig, path)

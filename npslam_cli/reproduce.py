@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -22,18 +24,24 @@ from npslam_cli.simulate import simulate
 METHODS = ("ol", "r-slam", "nn", "np-graph", "oracle")
 
 
-def reproduce_sim(seeds: list[int], presets: tuple[str, ...] = ("paper", "hard")) -> dict[str, Any]:
-    """Metrics of every method on every seed and preset."""
-    rows: list[dict[str, Any]] = []
+def _one(job: tuple[str, int]) -> list[dict[str, Any]]:
+    preset, seed = job
+    log = simulate(SimulateConfig(seed=seed, preset=preset))
+    rows = []
+    for m in METHODS:
+        res = optimize(log, log.odometry, OptimizeConfig(method=m))
+        met = evaluate(res, log)
+        rows.append({"preset": preset, "seed": seed, "method": m, "n_detections": len(log.measurements),
+                     **{k: v for k, v in met.items() if k != "skipped"}})
+    return rows
+
+
+def reproduce_sim(seeds: list[int], presets: tuple[str, ...] = ("paper", "hard"), workers: int | None = None) -> dict[str, Any]:
+    """Metrics of every method on every seed and preset (one process per core, results in job order)."""
     jobs = [(p, s) for p in presets for s in seeds]
-    for preset, seed in track(jobs, description="reproduce-sim", transient=True):
-        log = simulate(SimulateConfig(seed=seed, preset=preset))
-        for m in METHODS:
-            res = optimize(log, log.odometry, OptimizeConfig(method=m))
-            met = evaluate(res, log)
-            rows.append({"preset": preset, "seed": seed, "method": m, "n_detections": len(log.measurements),
-                         **{k: v for k, v in met.items() if k != "skipped"}})
-    return {"rows": rows}
+    with ProcessPoolExecutor(max_workers=workers or os.cpu_count()) as pool:
+        per_job = list(track(pool.map(_one, jobs), total=len(jobs), description="reproduce-sim", transient=True))
+    return {"rows": [r for rows in per_job for r in rows]}
 
 
 def _summary(rows: list[dict[str, Any]], preset: str) -> dict[str, Any]:
@@ -48,6 +56,10 @@ def _summary(rows: list[dict[str, Any]], preset: str) -> dict[str, Any]:
         "ate_np_lt_rslam_lt_ol": sum(by[(s, "np-graph")]["ate_rmse"] < by[(s, "r-slam")]["ate_rmse"] < by[(s, "ol")]["ate_rmse"]
                                      for s in seeds),
         "np_within_10pct_of_oracle_ate": sum(by[(s, "np-graph")]["ate_rmse"] <= 1.1 * by[(s, "oracle")]["ate_rmse"] for s in seeds),
+        "np_within_10pct_of_oracle_object_error": sum(
+            by[(s, "np-graph")]["mean_matched_distance"] <= 1.1 * by[(s, "oracle")]["mean_matched_distance"] for s in seeds),
+        "r_slam_at_most_5_objects": sum(by[(s, "r-slam")]["n_objects"] <= 5 for s in seeds),
+        "ol_objects_equal_detections": sum(by[(s, "ol")]["n_objects"] == by[(s, "ol")]["n_detections"] for s in seeds),
     }
     return out
 

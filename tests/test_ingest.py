@@ -201,13 +201,15 @@ def _image_msg(stamp: dict, frame_id: str, arr: np.ndarray, enc: str) -> dict:
             "is_bigendian": 0, "step": arr.strides[0], "data": arr.tobytes()}
 
 
-def _cabinet_mcap(cabinet: Path, path: Path, frames: range) -> None:
-    """The cabinet keyframes as a ROS 2 recording: Image rgb8 + depth 16UC1, CameraInfo, Detection2DArray, Odometry."""
+def _cabinet_mcap(cabinet: Path, path: Path, frames: range, color: str = "rgb8", depth_enc: str = "16UC1") -> None:
+    """The cabinet keyframes as a ROS 2 recording: Image rgb8 (or CompressedImage JPEG) + depth
+    16UC1 (or 32FC1 meters), CameraInfo, Detection2DArray, Odometry."""
     gt = read_tum(cabinet / "truth_cam_poses.txt")
     with open(path, "wb") as f:
         w = Writer(f)
         sch = {n: w.register_msgdef(n, msgdef(n)) for n in (
-            "sensor_msgs/msg/Image", "sensor_msgs/msg/CameraInfo", "vision_msgs/msg/Detection2DArray", "nav_msgs/msg/Odometry")}
+            "sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage", "sensor_msgs/msg/CameraInfo",
+            "vision_msgs/msg/Detection2DArray", "nav_msgs/msg/Odometry")}
         cam = "camera_color_optical_frame"
         for k in frames:
             t = float(gt["stamp"].iloc[k])
@@ -215,10 +217,18 @@ def _cabinet_mcap(cabinet: Path, path: Path, frames: range) -> None:
             st = {"sec": ns // 10**9, "nanosec": ns % 10**9}
             rgb = cv2.cvtColor(cv2.imread(str(cabinet / "rgb" / f"{k:04d}_rgb_raw.jpg")), cv2.COLOR_BGR2RGB)
             depth = cv2.imread(str(cabinet / "depth" / f"{k:04d}_depth_raw.png"), cv2.IMREAD_UNCHANGED)
-            w.write_message("/camera/color/image_raw", sch["sensor_msgs/msg/Image"], _image_msg(st, cam, rgb, "rgb8"),
-                            log_time=ns, publish_time=ns)
+            if color == "jpeg":
+                jpg = (cabinet / "rgb" / f"{k:04d}_rgb_raw.jpg").read_bytes()
+                w.write_message("/camera/color/image_raw/compressed", sch["sensor_msgs/msg/CompressedImage"],
+                                {"header": {"stamp": st, "frame_id": cam}, "format": "jpeg", "data": jpg},
+                                log_time=ns, publish_time=ns)
+            else:
+                w.write_message("/camera/color/image_raw", sch["sensor_msgs/msg/Image"], _image_msg(st, cam, rgb, "rgb8"),
+                                log_time=ns, publish_time=ns)
+            if depth_enc == "32FC1":
+                depth = np.ascontiguousarray(depth.astype(np.float32) / 5000.0)
             w.write_message("/camera/aligned_depth_to_color/image_raw", sch["sensor_msgs/msg/Image"],
-                            _image_msg(st, cam, depth, "16UC1"), log_time=ns, publish_time=ns)
+                            _image_msg(st, cam, depth, depth_enc), log_time=ns, publish_time=ns)
             w.write_message("/camera/color/camera_info", sch["sensor_msgs/msg/CameraInfo"], {
                 "header": {"stamp": st, "frame_id": cam}, "height": 480, "width": 640, "distortion_model": "plumb_bob",
                 "d": [0.0] * 5, "k": [535.4, 0, 320.1, 0, 539.2, 247.6, 0, 0, 1], "r": [1, 0, 0, 0, 1, 0, 0, 0, 1],
@@ -249,17 +259,18 @@ def _cabinet_mcap(cabinet: Path, path: Path, frames: range) -> None:
         w.finish()
 
 
-def test_mcap_recording_gives_the_same_measurements(cabinet, tmp_path):
+@pytest.mark.parametrize(("color", "depth_enc"), [("rgb8", "16UC1"), ("jpeg", "32FC1")])
+def test_mcap_recording_gives_the_same_measurements(cabinet, tmp_path, color, depth_enc):
     """The same keyframes through a TUM folder and through a ROS 2 MCAP recording: identical measurements."""
     frames = range(10, 22)
     _small_tum(cabinet, tmp_path / "tum", frames)
-    _cabinet_mcap(cabinet, tmp_path / "rec.mcap", frames)
+    _cabinet_mcap(cabinet, tmp_path / "rec.mcap", frames, color, depth_enc)
     a = ingest(tmp_path / "tum", IngestConfig(label="cabinet", odometry="groundtruth"), intrinsics="tum-fr3",
                groundtruth=tmp_path / "tum" / "gt.txt")
     b = ingest(tmp_path / "rec.mcap", IngestConfig(), groundtruth=tmp_path / "tum" / "gt.txt")
     assert b.summary["odometry"] == "recording" and len(a.log.measurements) == len(b.log.measurements) >= 10
     cols = ["frame", "label", "x", "y", "z", "n_points", "x1", "y1", "x2", "y2"]
-    pd.testing.assert_frame_equal(a.log.measurements[cols], b.log.measurements[cols], atol=1e-6)
+    pd.testing.assert_frame_equal(a.log.measurements[cols], b.log.measurements[cols], atol=1e-5)
     np.testing.assert_allclose(a.log.odometry[POSE_COLUMNS].to_numpy(), b.log.odometry[POSE_COLUMNS].to_numpy(),
                                atol=1e-6)
 
@@ -304,3 +315,25 @@ def test_rgbd_odometry_on_keyframes(cabinet, tmp_path):
     assert res.summary["odometry"] == "rgbd" and "odometry_failed_steps" in res.summary
     err = trajectory_errors(res.log.odometry, res.log.gt_poses)
     assert err["aligned"] == "se3" and err["ate_rmse"] < 0.1
+
+
+def test_tum_lists_intrinsics_file_and_odometry_file(shared_data, tmp_path):
+    """The rgb.txt/depth.txt layout, intrinsics from intrinsics.yaml and --odometry FILE give what the
+    rgb/ depth/ layout, --intrinsics tum-fr3 and --odometry groundtruth give."""
+    src = shared_data / LOH
+    d = tmp_path / "tum"
+    for sub in ("rgb", "depth"):
+        (d / sub).mkdir(parents=True)
+        for f in (src / sub).iterdir():
+            (d / sub / f.name).symlink_to(f)
+    (d / "yolo_txts").symlink_to(src / "yolo_txts")
+    rgb = sorted(p.name for p in (src / "rgb").iterdir())
+    dep = sorted(p.name for p in (src / "depth").iterdir())
+    (d / "rgb.txt").write_text("# color images\n" + "".join(f"{n[:-4]} rgb/{n}\n" for n in rgb))
+    (d / "depth.txt").write_text("# depth images\n" + "".join(f"{n[:-4]} depth/{n}\n" for n in dep))
+    (d / "intrinsics.yaml").write_text("fx: 535.4\nfy: 539.2\ncx: 320.1\ncy: 247.6\n")
+    a = ingest(src, IngestConfig(odometry="groundtruth"), intrinsics="tum-fr3", groundtruth=src / "groundtruth.txt")
+    b = ingest(d, IngestConfig(odometry=str(src / "groundtruth.txt")), groundtruth=src / "groundtruth.txt")
+    assert b.summary["odometry"] == str(src / "groundtruth.txt")
+    pd.testing.assert_frame_equal(a.log.measurements, b.log.measurements)
+    np.testing.assert_allclose(a.log.odometry[POSE_COLUMNS].to_numpy(), b.log.odometry[POSE_COLUMNS].to_numpy(), atol=1e-9)

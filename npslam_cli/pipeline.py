@@ -29,7 +29,7 @@ from npslam_cli.report import Report
 
 if TYPE_CHECKING:
     from npslam_cli.ingest.build import IngestResult
-from npslam_cli.stage import output_folder, write_manifest
+from npslam_cli.stage import output_folder, resolve_recorded, write_manifest
 
 
 def simulate(cfg: NpslamConfig, out: Path, force: bool = False) -> MeasurementLog:
@@ -107,7 +107,7 @@ def _log_of(init_dir: Path) -> Path:
     manifest = read_json(Path(init_dir) / "manifest.json", "manifest")
     if "log" not in manifest:
         raise InputError(Path(init_dir) / "manifest.json", "no 'log' entry: pass --log")
-    return Path(manifest["log"])
+    return resolve_recorded(str(manifest["log"]), Path(init_dir))
 
 
 def optimize_run(cfg: NpslamConfig, init_dir: Path, out: Path, log_dir: Path | None = None,
@@ -177,14 +177,4 @@ def run(cfg: NpslamConfig, out: Path, log_dir: Path | None = None, methods: tupl
         write_manifest(tmp / "report", "report", [tmp / f"optimize-{m}" for m in results], cfg, log=src)
         write_json({"methods": rep.metrics, "skipped": rep.skipped}, tmp / "metrics.json")
         write_manifest(tmp, "run", [] if log_dir is None else [Path(log_dir)], cfg)
-    # the folders inside were written with paths under the temporary folder; point them home
-    _rewrite_log_paths(out, tmp, Path(out))
     return RunSummary(log, results, rep.metrics, rep)
-
-
-def _rewrite_log_paths(root: Path, old: Path, new: Path) -> None:
-    """Manifests written inside a temporary folder name it; after the rename they name the real one."""
-    for manifest in Path(root).rglob("manifest.json"):
-        text = manifest.read_text()
-        if str(old) in text:
-            manifest.write_text(text.replace(str(old), str(new)))

@@ -20,6 +20,7 @@ import pandas as pd
 from npslam_cli.artifacts import MapResult, MeasurementLog, read_json, read_map, write_json
 from npslam_cli.config import NpslamConfig
 from npslam_cli.errors import InputError
+from npslam_cli.stage import resolve_recorded
 
 FIGURES = {
     "ground_truth.png": "Figure 1: the ground-truth scene",
@@ -80,7 +81,7 @@ def collect_runs(paths: list[Path]) -> tuple[dict[str, MapResult], Path | None]:
         results[key] = read_map(folder)
         log = _stage_of(folder).get("log")
         if log is not None:
-            logs.add(str(Path(log).resolve()))
+            logs.add(str(resolve_recorded(str(log), folder).resolve()))
     if len(logs) > 1:
         raise InputError(paths[0], f"the runs come from different logs ({', '.join(sorted(logs))}): report one log at a time")
     return results, Path(logs.pop()) if logs else None

@@ -26,8 +26,23 @@ def sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def input_hashes(paths: list[Path]) -> dict[str, str]:
-    """sha256 of every file under the given files or folders (manifest `inputs`)."""
+def recorded_path(path: Path, folder: Path) -> str:
+    """A path as `folder`'s manifest records it: relative to `folder` when it lies beside it (under
+    the same parent: `runs/sim` for `runs/np`, or `log/` inside a run folder), so the record stays
+    true when the temporary output folder is renamed into place or the whole tree is moved;
+    absolute otherwise."""
+    p, f = Path(os.path.abspath(path)), Path(os.path.abspath(folder))
+    return os.path.relpath(p, f) if p.is_relative_to(f.parent) else str(p)
+
+
+def resolve_recorded(value: str, folder: Path) -> Path:
+    """The path a manifest in `folder` recorded (see `recorded_path`)."""
+    p = Path(value)
+    return p if p.is_absolute() else Path(os.path.normpath(Path(folder) / p))
+
+
+def input_hashes(paths: list[Path], folder: Path) -> dict[str, str]:
+    """sha256 of every file under the given files or folders (manifest `inputs`, keyed by recorded path)."""
     out: dict[str, str] = {}
     for p in paths:
         p = Path(p)
@@ -35,7 +50,7 @@ def input_hashes(paths: list[Path]) -> dict[str, str]:
         for f in files:
             if f.name in ("manifest.json", "config.yaml") and f.parent == p:
                 continue
-            out[str(f)] = sha256(f)
+            out[recorded_path(f, folder)] = sha256(f)
     return out
 
 
@@ -69,11 +84,11 @@ def write_manifest(folder: Path, stage: str, inputs: list[Path], config: NpslamC
     manifest = {
         "stage": stage,
         "npslam_version": __version__,
-        "inputs": input_hashes(inputs),
+        "inputs": input_hashes(inputs, folder),
         "config": config.model_dump(mode="json"),
         "outputs": outputs,
     }
     if log is not None:
-        manifest["log"] = str(log)
+        manifest["log"] = recorded_path(log, folder)
     write_json(manifest, folder / "manifest.json", "manifest")
     (folder / "config.yaml").write_text(dump_config(config))

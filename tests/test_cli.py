@@ -98,4 +98,8 @@ def test_run_default_simulation(tmp_path):
     metrics = json.loads((out / "metrics.json").read_text())["methods"]
     assert metrics["np-graph"]["n_objects"] == 15
     manifest = json.loads((out / "optimize-np-graph" / "manifest.json").read_text())
-    assert manifest["log"] == str(out / "log")
+    assert manifest["log"] == "../log"  # relative: true after the temporary folder's rename, and after a move
+    moved = tmp_path / "moved"
+    out.rename(moved)
+    r = runner.invoke(app, ["report", str(moved), "--out", str(tmp_path / "rep")])
+    assert r.exit_code == 0, r.output

@@ -51,13 +51,14 @@ def alignment(est: pd.DataFrame, ref: pd.DataFrame, align: str = "auto",
 
 
 def trajectory_errors(est: pd.DataFrame, ref: pd.DataFrame, align: str = "auto", rpe_delta: int = 10,
-                      planar: bool = False) -> dict[str, Any]:
-    """ATE RMSE and RPE (translation) with evo, after `alignment` (see there for `align`)."""
+                      planar: bool = False, aligned: tuple[str, np.ndarray | None] | None = None) -> dict[str, Any]:
+    """ATE RMSE and RPE (translation) with evo, after `alignment` (see there for `align`; pass
+    `aligned`, alignment's result, when the caller has it already)."""
     from evo.core import metrics, sync
 
     e, r = _evo_traj(est), _evo_traj(ref)
     r, e = sync.associate_trajectories(r, e, max_diff=0.02)
-    kind, T = alignment(est, ref, align, planar)
+    kind, T = aligned if aligned is not None else alignment(est, ref, align, planar)
     if T is not None:
         e = copy.deepcopy(e)
         e.transform(T)
@@ -124,8 +125,8 @@ def evaluate(result: MapResult, log: MeasurementLog, gate: float = 0.5, rpe_delt
     skipped: dict[str, str] = {}
     objects = result.objects
     if log.gt_poses is not None:
-        out.update(trajectory_errors(result.poses, log.gt_poses, rpe_delta=rpe_delta, planar=log.planar))
-        _, T = alignment(result.poses, log.gt_poses, "auto", log.planar)
+        kind, T = alignment(result.poses, log.gt_poses, "auto", log.planar)
+        out.update(trajectory_errors(result.poses, log.gt_poses, rpe_delta=rpe_delta, planar=log.planar, aligned=(kind, T)))
         if T is not None:  # objects live in the estimate's frame: compare them in the reference's
             objects = objects.copy()
             xyz = objects[["x", "y", "z"]].to_numpy(dtype=float)

@@ -305,6 +305,38 @@ class Solution:
     graph: PoseGraph
 
 
+def _objects_now(p: Problem, sol: Solution, assign: np.ndarray, keep: dict[int, bool], ev: np.ndarray,
+                 alpha: np.ndarray) -> tuple[list[int], dict[int, np.ndarray], dict[int, np.ndarray], dict[int, int]]:
+    """The kept, solved objects with their members, label counts and most likely class."""
+    kept = sorted(k for k, v in keep.items() if v and k in sol.locations)
+    members = {k: np.flatnonzero(assign == k) for k in kept}
+    counts = {k: ev[members[k]].sum(axis=0) for k in kept}
+    label = {k: int(np.argmax(class_posterior(alpha, counts[k])[0][1:])) for k in kept}
+    return kept, members, counts, label
+
+
+def _trial(p: Problem, sol: Solution, trial: np.ndarray, keep: dict[int, bool], cfg: OptimizeConfig,
+           kernel: str | None) -> Solution:
+    """Re-solve from `sol` with a proposed association (objects not kept are left out)."""
+    inl = np.array([keep.get(int(k), False) for k in trial])
+    return Solution(*solve(p, sol.poses, np.where(inl, trial, -1), cfg, kernel, cfg.measurement_kernel_k))
+
+
+def _occam(Pa: np.ndarray, Pb: np.ndarray, Pab: np.ndarray, log_p0: float) -> float:
+    """Laplace log ratio of one object at covariance Pab over two at Pa and Pb (base measure p0)."""
+    d = len(Pa)
+    return float(-log_p0 - 0.5 * d * np.log(2 * np.pi) + 0.5 * np.linalg.slogdet(Pab)[1]
+                 - 0.5 * np.linalg.slogdet(Pa)[1] - 0.5 * np.linalg.slogdet(Pb)[1])
+
+
+def _join_prior(n_joined: int, na: int, nb: int, c_joined: np.ndarray, ca: np.ndarray, cb: np.ndarray,
+                alpha: np.ndarray, beta: float) -> float:
+    """CRP and Dirichlet-multinomial class log ratio of one object (n_joined, c_joined) over two."""
+    crp = gammaln(n_joined) - gammaln(na) - gammaln(nb) - np.log(beta)
+    cls = _log_mvbeta(alpha + c_joined) - _log_mvbeta(alpha + ca) - _log_mvbeta(alpha + cb) + _log_mvbeta(alpha)
+    return float(crp + cls)
+
+
 def _two_groups(points: list[np.ndarray], weights: np.ndarray) -> np.ndarray:
     """2-means of segment means (weighted), seeded with the two farthest apart: True = second group."""
     P = np.array(points)
@@ -333,16 +365,15 @@ def split_objects(p: Problem, sol: Solution, assign: np.ndarray, keep: dict[int,
     world positions, and the split is kept when the log ratio of split over joined (the merge
     ratio with its sign turned, P_a ~ P n / n_a) is positive. Returns the objects it touched."""
     d = p.dim
-    kept = sorted(k for k, v in keep.items() if v and k in sol.locations)
+    kept, members, _, _ = _objects_now(p, sol, assign, keep, ev, alpha)
     touched: set[int] = set()
     if not kept:
         return assign, sol, touched
     _, obj_marg = sol.graph.marginal_covariances([], kept)
     w, c = p.world(sol.poses)
     next_id = int(assign.max()) + 1
-    base_cls = _log_mvbeta(alpha)
     for k in kept:
-        idx = np.flatnonzero(assign == k)
+        idx = members[k]
         if len(idx) < 4:
             continue
         r = w[idx] - sol.locations[k][:d]
@@ -359,19 +390,15 @@ def split_objects(p: Problem, sol: Solution, assign: np.ndarray, keep: dict[int,
         trial = assign.copy()
         trial[second] = next_id
         keep[next_id] = True
-        inl = np.array([keep.get(int(q), False) for q in trial])
-        new = Solution(*solve(p, sol.poses, np.where(inl, trial, -1), cfg, kernel, cfg.measurement_kernel_k))
+        new = _trial(p, sol, trial, keep, cfg, kernel)
         n_all, nb = len(idx), len(second)
         na = n_all - nb
         P = obj_marg[k][:d, :d]
-        Pa, Pb = P * n_all / na, P * n_all / nb
-        occam = (log_p0 + 0.5 * d * np.log(2 * np.pi) - 0.5 * np.linalg.slogdet(P)[1]
-                 + 0.5 * np.linalg.slogdet(Pa)[1] + 0.5 * np.linalg.slogdet(Pb)[1])
-        crp = np.log(cfg.dp_concentration) + gammaln(na) + gammaln(nb) - gammaln(n_all)
         cb = ev[second].sum(axis=0)
         ca = ev[idx].sum(axis=0) - cb
-        cls = _log_mvbeta(alpha + ca) + _log_mvbeta(alpha + cb) - _log_mvbeta(alpha + ca + cb) - base_cls
-        if -(new.error - sol.error) + occam + crp + cls > 0:
+        joined = _occam(P * n_all / na, P * n_all / nb, P, log_p0) + _join_prior(n_all, na, nb, ca + cb, ca, cb, alpha,
+                                                                                  cfg.dp_concentration)
+        if -(new.error - sol.error) - joined > 0:
             assign, sol = trial, new
             touched.update((k, next_id))
             next_id += 1
@@ -397,10 +424,7 @@ def move_passes(p: Problem, sol: Solution, assign: np.ndarray, keep: dict[int, b
     log G(n_a - m) + log G(n_b + m) - log G(n_a) - log G(n_b) + the class evidence ratio (the
     number of objects is unchanged). Candidates are ordered by the distance between the two
     objects, at most `max_merge_trials` re-solves per call, each object in at most one move."""
-    kept = sorted(k for k, v in keep.items() if v and k in sol.locations)
-    members = {k: np.flatnonzero(assign == k) for k in kept}
-    counts = {k: ev[members[k]].sum(axis=0) for k in kept}
-    label = {k: int(np.argmax(class_posterior(alpha, counts[k])[0][1:])) for k in kept}
+    kept, members, counts, label = _objects_now(p, sol, assign, keep, ev, alpha)
     trials = []
     for a in kept:
         passes = _passes(p.frame_index, members[a], cfg.pass_gap)
@@ -421,8 +445,7 @@ def move_passes(p: Problem, sol: Solution, assign: np.ndarray, keep: dict[int, b
             continue
         trial = assign.copy()
         trial[seg] = b
-        inl = np.array([keep.get(int(k), False) for k in trial])
-        new = Solution(*solve(p, sol.poses, np.where(inl, trial, -1), cfg, kernel, cfg.measurement_kernel_k))
+        new = _trial(p, sol, trial, keep, cfg, kernel)
         m, na, nb = len(seg), len(members[a]), len(members[b])
         crp = gammaln(na - m) + gammaln(nb + m) - gammaln(na) - gammaln(nb)
         cs = ev[seg].sum(axis=0)
@@ -456,13 +479,10 @@ def merge_objects(p: Problem, sol: Solution, assign: np.ndarray, keep: dict[int,
     marginals, tried closest first, each object in at most one merge per call.
     """
     d = p.dim
-    kept = sorted(k for k, v in keep.items() if v and k in sol.locations)
+    kept, members, counts, label = _objects_now(p, sol, assign, keep, ev, alpha)
     if len(kept) < 2:
         return assign, sol, 0
     _, obj_marg = sol.graph.marginal_covariances([], kept)
-    members = {k: np.flatnonzero(assign == k) for k in kept}
-    counts = {k: ev[members[k]].sum(axis=0) for k in kept}
-    label = {k: int(np.argmax(class_posterior(alpha, counts[k])[0][1:])) for k in kept}
     frames = {k: p.frame_index[members[k]] for k in kept}
     thresh = chi2.ppf(cfg.merge_gate, d)
     pairs = []
@@ -477,7 +497,6 @@ def merge_objects(p: Problem, sol: Solution, assign: np.ndarray, keep: dict[int,
                 pairs.append((dist, a, b))
     used: set[int] = set(exclude or ())
     merged = 0
-    base_cls = _log_mvbeta(alpha)
     _, wcov = p.world(sol.poses)
     next_id = int(assign.max()) + 1
     for _, a, b in sorted(pairs)[: cfg.max_merge_trials]:
@@ -490,19 +509,15 @@ def merge_objects(p: Problem, sol: Solution, assign: np.ndarray, keep: dict[int,
         trial = np.where(assign == b, a, assign)
         stray = np.arange(next_id, next_id + len(clash))
         trial[clash] = stray
-        inl = np.array([keep.get(int(k), False) for k in trial])
-        new = Solution(*solve(p, sol.poses, np.where(inl, trial, -1), cfg, kernel, cfg.measurement_kernel_k))
+        new = _trial(p, sol, trial, keep, cfg, kernel)
         Pa, Pb = obj_marg[a][:d, :d], obj_marg[b][:d, :d]
-        Pab = np.linalg.inv(np.linalg.inv(Pa) + np.linalg.inv(Pb))
-        occam = (-log_p0 - 0.5 * d * np.log(2 * np.pi) + 0.5 * np.linalg.slogdet(Pab)[1]
-                 - 0.5 * np.linalg.slogdet(Pa)[1] - 0.5 * np.linalg.slogdet(Pb)[1])
+        occam = _occam(Pa, Pb, np.linalg.inv(np.linalg.inv(Pa) + np.linalg.inv(Pb)), log_p0)
         strays = sum(np.log(cfg.dp_concentration) + log_p0 + 0.5 * d * np.log(2 * np.pi)
                      + 0.5 * np.linalg.slogdet(wcov[i])[1] for i in clash)
         na, nb = len(members[a]), len(members[b])
-        crp = gammaln(na + nb - len(clash)) - gammaln(na) - gammaln(nb) - np.log(cfg.dp_concentration)
-        ca = counts[a] + counts[b] - ev[clash].sum(axis=0)
-        cls = _log_mvbeta(alpha + ca) - _log_mvbeta(alpha + counts[a]) - _log_mvbeta(alpha + counts[b]) + base_cls
-        if -(new.error - sol.error) + occam + strays + crp + cls > 0:
+        prior = _join_prior(na + nb - len(clash), na, nb, counts[a] + counts[b] - ev[clash].sum(axis=0),
+                            counts[a], counts[b], alpha, cfg.dp_concentration)
+        if -(new.error - sol.error) + occam + strays + prior > 0:
             assign, sol = trial, new
             keep[b] = False
             keep.update({int(k): False for k in stray})  # the strays are not solved: the next association places them
@@ -573,6 +588,9 @@ def run_nn(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: Progres
         assign[i] = best
     return _single_solve(p, poses, assign, cfg, "nn")
 
+
+# the order tables and figures list the methods in: baselines first, then np-graph, then the bound
+METHOD_ORDER = ("ol", "r-slam", "nn", "np-graph", "oracle")
 
 METHODS: dict[str, Callable[[Problem, np.ndarray, OptimizeConfig, Progress | None], MapResult]] = {
     "np-graph": run_np_graph,

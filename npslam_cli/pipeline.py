@@ -24,7 +24,7 @@ from npslam_cli.artifacts import (
 from npslam_cli.config import NpslamConfig
 from npslam_cli.errors import InputError
 from npslam_cli.mcap_io import write_map_mcap, write_measurement_mcap
-from npslam_cli.optimize import Progress, optimize, prepare, run_ol
+from npslam_cli.optimize import METHOD_ORDER, Progress, optimize, prepare, run_ol
 from npslam_cli.report import Report
 
 if TYPE_CHECKING:
@@ -150,7 +150,7 @@ class RunSummary:
     report: Report
 
 
-DEFAULT_METHODS = ("ol", "r-slam", "nn", "np-graph", "oracle")
+DEFAULT_METHODS = METHOD_ORDER
 
 
 def run(cfg: NpslamConfig, out: Path, log_dir: Path | None = None, methods: tuple[str, ...] = DEFAULT_METHODS,

@@ -65,9 +65,10 @@ def collect_runs(paths: list[Path]) -> tuple[dict[str, MapResult], Path | None]:
             subs = sorted(p.glob("optimize-*"))
             if not subs:
                 raise InputError(p, "an npslam run folder without optimize-* results")
-            order = ["ol", "r-slam", "nn", "np-graph", "oracle"]
+            from npslam_cli.optimize import METHOD_ORDER
+
             named = [(str(_stage_of(s)["config"]["optimize"]["method"]), s) for s in subs]
-            found += sorted(named, key=lambda ns: order.index(ns[0]) if ns[0] in order else len(order))
+            found += sorted(named, key=lambda ns: METHOD_ORDER.index(ns[0]) if ns[0] in METHOD_ORDER else len(METHOD_ORDER))
         elif meta["stage"] == "optimize":
             found.append((str(meta["config"]["optimize"]["method"]), p))
         elif meta["stage"] == "fbf-init":

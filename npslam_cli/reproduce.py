@@ -18,10 +18,10 @@ from rich.table import Table
 
 from npslam_cli.config import OptimizeConfig, SimulateConfig
 from npslam_cli.metrics import evaluate
-from npslam_cli.optimize import optimize
+from npslam_cli.optimize import METHOD_ORDER, optimize
 from npslam_cli.simulate import simulate
 
-METHODS = ("ol", "r-slam", "nn", "np-graph", "oracle")
+METHODS = METHOD_ORDER
 
 
 def _one(job: tuple[str, int]) -> list[dict[str, Any]]:

@@ -337,3 +337,24 @@ def test_tum_lists_intrinsics_file_and_odometry_file(shared_data, tmp_path):
     assert b.summary["odometry"] == str(src / "groundtruth.txt")
     pd.testing.assert_frame_equal(a.log.measurements, b.log.measurements)
     np.testing.assert_allclose(a.log.odometry[POSE_COLUMNS].to_numpy(), b.log.odometry[POSE_COLUMNS].to_numpy(), atol=1e-9)
+
+
+@pytest.mark.parametrize("case", ["empty rgb folder", "truncated mcap", "not an mcap", "missing"])
+def test_unreadable_recordings_one_line_error(tmp_path, case):
+    """Recordings that cannot be read at all: one line naming the file, exit code 1, no output folder."""
+    if case == "empty rgb folder":
+        rec = tmp_path / "rec"
+        (rec / "rgb").mkdir(parents=True)
+        (rec / "depth").mkdir()
+    elif case == "truncated mcap":
+        rec = tmp_path / "rec.mcap"
+        rec.write_bytes(b"\x89MCAP0\r\n")
+    elif case == "not an mcap":
+        rec = tmp_path / "rec.mcap"
+        rec.write_bytes(bytes(range(256)))
+    else:
+        rec = tmp_path / "nope"
+    r = CliRunner().invoke(app, ["detect-ingest", str(rec), str(tmp_path / "out"), "--intrinsics", "tum-fr3"])
+    assert r.exit_code == 1, r.output
+    assert len(r.output.strip().splitlines()) == 1 and str(rec) in r.output
+    assert not (tmp_path / "out").exists()

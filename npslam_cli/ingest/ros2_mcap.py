@@ -10,6 +10,7 @@ Every colour image is a frame; depth and detections are tied to it by header tim
 
 from __future__ import annotations
 
+import struct
 from collections import Counter, defaultdict
 from pathlib import Path
 from typing import Any
@@ -79,8 +80,10 @@ class Ros2Mcap:
                 reader = make_reader(stream, decoder_factories=[DecoderFactory()])
                 for sch, channel, _, ros_msg in reader.iter_decoded_messages():
                     msgs[channel.topic].append((sch.name if sch else "", ros_msg))
-        except (McapError, ValueError, KeyError) as exc:
-            raise InputError(path, f"not a readable ROS 2 MCAP ({exc})") from exc
+        except (McapError, ValueError, KeyError, OSError, EOFError, struct.error) as exc:
+            raise InputError(path, f"not a readable ROS 2 MCAP ({exc or type(exc).__name__})") from exc
+        if not msgs:
+            raise InputError(path, "the recording holds no messages")
         by_type: dict[str, list[str]] = defaultdict(list)
         for topic, lst in msgs.items():
             by_type[lst[0][0]].append(topic)

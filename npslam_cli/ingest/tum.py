@@ -99,11 +99,13 @@ class TumFolder:
             if not (path / "depth").is_dir():
                 raise InputError(path, "a TUM folder needs depth.txt or a depth/ folder")
             rgb_files, depth_files = _folder_images(path / "rgb"), _folder_images(path / "depth")
-            if rgb_files and all(_timed(s) is not None for s, _ in rgb_files):
+            if not rgb_files:
+                raise InputError(path / "rgb", "no colour images (.png, .jpg)")
+            if all(_timed(s) is not None for s, _ in rgb_files):
                 rgb = [(float(s), p) for s, p in rgb_files]
                 depth = [(float(s), p) for s, p in depth_files if _timed(s) is not None]
                 timed = True
-            elif rgb_files and all(_index(s) is not None for s, _ in rgb_files):
+            elif all(_index(s) is not None for s, _ in rgb_files):
                 by_index = {_index(s): p for s, p in depth_files}
                 pairs = [(int(_index(s) or 0) / INDEX_RATE_HZ, p, by_index.get(_index(s))) for s, p in rgb_files]
                 return sorted(pairs, key=lambda r: r[0]), False

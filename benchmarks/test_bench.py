@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from npslam_cli.associate import AssociationInput, associate
+from npslam_cli.optimize.associate import AssociationInput, associate
 from npslam_cli.class_model import dirichlet_prior, label_evidence
 from npslam_cli.config import OptimizeConfig, SimulateConfig
 from npslam_cli.optimize import optimize, prepare, solve

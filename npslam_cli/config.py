@@ -56,7 +56,7 @@ class NoiseConfig(_Section):
 class OptimizeConfig(_Section):
     """The nonparametric pose graph and its baselines (ALGORITHM.md, steps 1-4)."""
 
-    method: Literal["np-graph", "ol", "r-slam", "nn", "oracle"] = "np-graph"
+    method: Literal["np-graph", "ol", "r-slam", "nn", "mu2016", "oracle"] = "np-graph"
     dp_concentration: float = Field(1.0, gt=0, description="beta, the DP/CRP concentration")
     alpha_false: float = Field(0.5, gt=0, description="Dirichlet prior on label 0 (no object)")
     alpha_class: float = Field(0.1, gt=0, description="Dirichlet prior on each real label")

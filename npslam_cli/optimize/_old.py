@@ -18,7 +18,7 @@ from scipy.special import gammaln
 from scipy.stats import chi2
 
 from npslam_cli.artifacts import MapResult, MeasurementLog, cov_matrices
-from npslam_cli.associate import AssociationInput, associate, same_partition
+from npslam_cli.optimize.associate import AssociationInput, associate, same_partition
 from npslam_cli.class_model import class_posterior, dirichlet_prior, label_evidence
 from npslam_cli.config import OptimizeConfig
 from npslam_cli.errors import MethodError

@@ -1,0 +1,49 @@
+"""Step 0-4 of the method (np-graph) and its baselines, one module per part:
+
+- `problem`: the log as arrays (`prepare`) and step 3, the factor-graph solve (`solve`)
+- `np_graph`: the method's main loop, in the method's steps
+- `tracklets`, `closures`, `refine`: its association levels (detections to tracklets, tracklets
+  to objects with jointly consistent loop closures, batch refinement) and `scores` (pure numpy)
+- `associate`: the detection-level CRP sweep; `baselines`, `mu2016`: the methods compared
+- `tables`: the result tables
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+import pandas as pd
+
+from npslam_cli.artifacts import MapResult, MeasurementLog
+from npslam_cli.config import OptimizeConfig
+from npslam_cli.errors import MethodError
+from npslam_cli.geometry import POSE_COLUMNS
+from npslam_cli.optimize.baselines import run_nn, run_ol, run_oracle, run_r_slam
+from npslam_cli.optimize.mu2016 import run_mu2016
+from npslam_cli.optimize.np_graph import run_np_graph
+from npslam_cli.optimize.problem import Problem, Progress, Solution, prepare, solve
+
+__all__ = ["METHODS", "METHOD_ORDER", "Problem", "Progress", "Solution", "optimize", "prepare", "run_ol", "solve"]
+
+# the order tables and figures list the methods in: baselines first, then np-graph, then the bound
+METHOD_ORDER = ("ol", "r-slam", "nn", "mu2016", "np-graph", "oracle")
+
+METHODS: dict[str, Callable[[Problem, np.ndarray, OptimizeConfig, Progress | None], MapResult]] = {
+    "np-graph": run_np_graph,
+    "ol": run_ol,
+    "r-slam": run_r_slam,
+    "nn": run_nn,
+    "mu2016": run_mu2016,
+    "oracle": run_oracle,
+}
+
+
+def optimize(log: MeasurementLog, init_poses: pd.DataFrame, cfg: OptimizeConfig,
+             progress: Progress | None = None) -> MapResult:
+    """Run one method on a log, starting from the initialization's poses."""
+    p = prepare(log, cfg)
+    poses = init_poses.sort_values("frame")[POSE_COLUMNS].to_numpy(dtype=float)
+    if len(poses) != len(p.odometry):
+        raise MethodError("the initialization's poses do not match the log's frames")
+    return METHODS[cfg.method](p, poses, cfg, progress)

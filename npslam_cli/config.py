@@ -68,6 +68,16 @@ class OptimizeConfig(_Section):
     one_detection_per_frame: bool = Field(
         True, description="an object makes at most one detection per frame (mutual exclusion)"
     )
+    pass_gap: int = Field(10, ge=1, description="frames without a detection that end a pass over an object (a tracklet)")
+    chunk_frames: int = Field(10, ge=1, description="frames added to the incremental graph (ISAM2) per update")
+    closure_log_odds: float = Field(4.6, gt=0, description="a tracklet-to-object choice is taken only when every "
+                                    "hypothesis within this log posterior ratio of the best agrees with it (4.6 = 100:1)")
+    max_defer: int = Field(150, ge=0, description="frames a tracklet may wait for a clear decision; then it is a new object")
+    class_gate: float = Field(1e-3, gt=0, lt=1, description="skip objects whose class evidence ratio for a tracklet "
+                              "is below this (candidates of another class)")
+    local_sigma: float = Field(0.05, ge=0, description="local noise of a tracklet-object pairing beyond their means' (m)")
+    isam_extra_steps: int = Field(1, ge=0, description="extra ISAM2 iterations after a chunk with new associations")
+    refine_iters: int = Field(5, ge=0, description="batch refinement iterations after the incremental pass")
     merge_moves: bool = Field(True, description="split and merge moves tested by re-solving the graph "
                               "(optimize.split_objects, optimize.merge_objects)")
     merge_gate: float = Field(0.9999, gt=0, lt=1, description="chi-square gate on two objects' marginals for a merge")
@@ -75,7 +85,6 @@ class OptimizeConfig(_Section):
                                 "from the marginals how far apart two passes over one object can be solved")
     split_gate: float = Field(0.999, gt=0, lt=1, description="an object whose measurements fail this chi-square "
                               "test after the solve is tried as two (split move)")
-    pass_gap: int = Field(10, ge=1, description="frames without a detection that end a pass over an object (split moves)")
     max_merge_trials: int = Field(40, ge=0, description="re-solves per iteration for merge moves")
     base_measure: Literal["uniform"] = "uniform"
     base_margin: float = Field(1.0, ge=0, description="margin around the mapped area for p0 (m)")
@@ -91,6 +100,10 @@ class OptimizeConfig(_Section):
     )
     measurement_kernel_k: float = Field(3.0, gt=0, description="its parameter (whitened units)")
     lm_max_iterations: int = Field(100, ge=1)
+    mu2016_rounds: int = Field(5, ge=1, description="mu2016: association rounds, each a backward sweep and one batch solve")
+    mu2016_dp_alpha: float = Field(0.9, gt=0, description="mu2016: a detection joins the best object when "
+                                   "exp(-4 d^2) * count(label) exceeds this (DP_alpha), else starts a new one")
+    mu2016_fp_thre: int = Field(0, ge=0, description="mu2016: only objects with more detections than this enter the solve")
     noise: NoiseConfig = Field(default_factory=NoiseConfig)
 
 

@@ -137,3 +137,68 @@ class PoseGraph:
             self._marginals = gtsam.Marginals(self.graph, self.values)
         m = self._marginals
         return ({i: m.marginalCovariance(X(i)) for i in poses}, {k: m.marginalCovariance(L(k)) for k in objects})
+
+    def relative_object_covariance(self, a: int, b: int) -> np.ndarray:
+        """Covariance of the difference of objects a and b (from their joint marginal)."""
+        if self._marginals is None:
+            self._marginals = gtsam.Marginals(self.graph, self.values)
+        J = np.asarray(self._marginals.jointMarginalCovariance(gtsam.KeyVector([L(a), L(b)])).fullMatrix())
+        d = len(J) // 2
+        return np.asarray(J[:d, :d] + J[d:, d:] - J[:d, d:] - J[d:, :d])
+
+
+class IncrementalGraph(PoseGraph):
+    """The same variables and factors solved incrementally with gtsam's ISAM2.
+
+    Factors and values added since the last `update` are buffered (in `graph`/`values`, the
+    inherited add_* methods) and handed to ISAM2 together, so a long log is solved a chunk at a
+    time, each chunk initialised from the solved estimate before it. Relative uncertainty comes
+    from ISAM2's Bayes tree (`jointMarginalCovariance`), not from a full re-factorisation."""
+
+    def __init__(self, planar: bool, relinearize_threshold: float = 0.01) -> None:
+        super().__init__(planar)
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(relinearize_threshold)
+        self.isam = gtsam.ISAM2(params)
+        self.estimate = gtsam.Values()
+
+    def update(self, extra_steps: int = 0) -> None:
+        """Push the buffered factors and values into ISAM2 and refresh the estimate."""
+        self.isam.update(self.graph, self.values)
+        for _ in range(extra_steps):
+            self.isam.update()
+        self.graph = gtsam.NonlinearFactorGraph()
+        self.values = gtsam.Values()
+        self.estimate = self.isam.calculateEstimate()
+
+    def pose(self, i: int) -> Any:
+        """The current estimate of pose i (gtsam Pose2/Pose3), buffered values included."""
+        if self.values.exists(X(i)):
+            return self.values.atPose2(X(i)) if self.planar else self.values.atPose3(X(i))
+        return self.estimate.atPose2(X(i)) if self.planar else self.estimate.atPose3(X(i))
+
+    def pose_rows(self, ids: Iterable[int]) -> np.ndarray:
+        """(N, 7) pose rows of the asked poses."""
+        ps = [self.pose(i) for i in ids]
+        if self.planar:
+            return planar(np.array([q.x() for q in ps]), np.array([q.y() for q in ps]), np.array([q.theta() for q in ps]))
+        return from_matrices(np.stack([q.matrix() for q in ps]))
+
+    def object_positions(self, ids: Iterable[int]) -> dict[int, np.ndarray]:
+        """Solved positions (length 3) of the asked objects."""
+        out = {}
+        for k in ids:
+            p = self.estimate.atPoint2(L(k)) if self.planar else self.estimate.atPoint3(L(k))
+            v = np.zeros(3)
+            v[: len(p)] = p
+            out[int(k)] = v
+        return out
+
+    def has_object(self, k: int) -> bool:
+        return bool(self.estimate.exists(L(k)) or self.values.exists(L(k)))
+
+    def joint_covariance(self, pose: int, objects: list[int]) -> np.ndarray:
+        """Joint marginal covariance of pose `pose` (tangent) and the objects, in that order."""
+        keys = gtsam.KeyVector([X(pose)] + [L(k) for k in objects])
+        jm = self.isam.jointMarginalCovariance(keys)
+        return np.asarray(jm.fullMatrix())

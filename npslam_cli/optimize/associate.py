@@ -44,7 +44,7 @@ class AssociationResult:
     sweeps: int
 
 
-def _compact(assign: np.ndarray) -> np.ndarray:
+def compact(assign: np.ndarray) -> np.ndarray:
     """Relabel clusters 0..K-1 in order of their first measurement (deterministic ids)."""
     _, first = np.unique(assign, return_index=True)
     order = assign[np.sort(first)]
@@ -54,13 +54,13 @@ def _compact(assign: np.ndarray) -> np.ndarray:
 
 def same_partition(a: np.ndarray, b: np.ndarray) -> bool:
     """True when two assignments group the measurements identically."""
-    return bool(np.array_equal(_compact(a), _compact(b)))
+    return bool(np.array_equal(compact(a), compact(b)))
 
 
 def associate(inp: AssociationInput, init: np.ndarray, max_sweeps: int) -> AssociationResult:
     """MAP sweeps of the CRP association from `init` until no assignment changes."""
     n, d = inp.world.shape
-    assign = _compact(np.asarray(init))
+    assign = compact(np.asarray(init))
     cap = n + assign.max() + 2 if n else 1
     size = np.zeros(cap)
     sum_w = np.zeros((cap, d))
@@ -150,5 +150,5 @@ def associate(inp: AssociationInput, init: np.ndarray, max_sweeps: int) -> Assoc
         total_changed += changed
         if changed == 0:
             break
-    final = _compact(assign)
+    final = compact(assign)
     return AssociationResult(final, total_changed, sweeps)

@@ -1,5 +1,122 @@
-"""np-graph (being rewritten)."""
+"""np-graph: the nonparametric pose graph (ALGORITHM.md, steps 0-4), built to survive drift,
+perceptual aliasing and long logs.
 
-from npslam_cli.optimize._old import run_np_graph
+The objective is the paper's: the CRP prior over associations, the Dirichlet-categorical class
+evidence with label 0 for "no object", and the graph likelihood. It is maximised in levels,
+each one a named step below and recorded as one iteration:
 
-__all__ = ["run_np_graph"]
+0. fbf_init                 every detection its own object, dead-reckoned poses
+1. build_tracklets          detections to tracklets within passes (drift there is small)
+2. associate_incremental    tracklets to objects in time order on an ISAM2 graph, gated by the
+                            relative (joint-marginal) uncertainty, loop closures taken only as
+                            jointly consistent groups (closures.decide)
+3+. refine                  the paper's alternation on the whole log: solve, merge_duplicates,
+                            associate (single-detection CRP sweeps), class_posterior,
+                            prune_false_positives; until no assignment changes
+The final map is the Gaussian MAP given the final association.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from npslam_cli.artifacts import MapResult
+from npslam_cli.class_model import dirichlet_prior, label_evidence
+from npslam_cli.config import OptimizeConfig
+from npslam_cli.optimize.associate import AssociationInput, associate, compact, same_partition
+from npslam_cli.optimize.baselines import fbf_objects
+from npslam_cli.optimize.incremental import associate_incremental
+from npslam_cli.optimize.problem import Problem, Progress, Solution, base_log_density, solve
+from npslam_cli.optimize.refine import keep_flags, merge_duplicates
+from npslam_cli.optimize.tables import finish, iteration_frames, record, tables
+from npslam_cli.optimize.tracklets import build_tracklets
+
+
+class _History:
+    """Per-iteration records and tables (Figure 3 draws them)."""
+
+    def __init__(self, p: Problem, alpha: np.ndarray, ev: np.ndarray) -> None:
+        self.p, self.alpha, self.ev = p, alpha, ev
+        self.rows: list[dict[str, float]] = []
+        self.tabs: list = []
+
+    def add(self, poses: np.ndarray, assign: np.ndarray, locs: dict[int, np.ndarray], keep: dict[int, bool],
+            err: float, seconds: float, changed: int) -> None:
+        p_df, o_df, a_df = tables(self.p, poses, assign, locs, keep, self.alpha, self.ev)
+        record(self.rows, len(self.rows), len(o_df), int((a_df["object"] >= 0).sum()), err, seconds, changed)
+        self.tabs.append(iteration_frames(len(self.tabs), a_df, o_df, p_df))
+
+
+def _locations(p: Problem, poses: np.ndarray, assign: np.ndarray, solved: dict[int, np.ndarray]) -> dict[int, np.ndarray]:
+    """Solved locations, and the mean world point for objects left out of the graph."""
+    w, _ = p.world(poses)
+    locs = dict(solved)
+    for k in np.unique(assign[assign >= 0]).tolist():
+        if k not in locs:
+            v = np.zeros(3)
+            v[: p.dim] = w[assign == k].mean(axis=0)
+            locs[k] = v
+    return locs
+
+
+def prune_false_positives(assign: np.ndarray, keep: dict[int, bool]) -> np.ndarray:
+    """Step 4: measurements of objects that are not kept leave the graph (-1)."""
+    return np.array([k if keep.get(int(k), False) else -1 for k in assign], dtype=np.int64)
+
+
+def run_np_graph(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: Progress | None = None) -> MapResult:
+    """The nonparametric pose graph (see the module docstring)."""
+    alpha = dirichlet_prior(len(p.classes), cfg.alpha_false, cfg.alpha_class)
+    ev = label_evidence(p.label, p.score, len(p.classes), cfg.soft_counts)
+    n = len(p.det)
+    hist = _History(p, alpha, ev)
+    # 0. frame by frame
+    assign = np.arange(n, dtype=np.int64)
+    hist.add(poses, assign, fbf_objects(p, poses), {}, 0.0, 0.0, 0)
+    if n == 0:
+        return finish(p, poses, assign, {}, {}, alpha, ev, "np-graph", hist.rows, hist.tabs)
+    w0, _ = p.world(poses)
+    log_p0 = base_log_density(w0, cfg.base_margin)
+    # 1. tracklets
+    t0 = time.perf_counter()
+    tr = build_tracklets(p, poses, ev, alpha, cfg.dp_concentration, log_p0, cfg.gate_chi2, cfg.pass_gap, cfg.soft_counts)
+    assign = tr.of.copy()
+    keep = keep_flags(assign, ev, alpha, cfg)
+    hist.add(poses, assign, _locations(p, poses, assign, {}), keep, 0.0, time.perf_counter() - t0, n - len(tr))
+    # 2. tracklets to objects, incrementally
+    t0 = time.perf_counter()
+    inc = associate_incremental(p, poses, tr, ev, alpha, cfg, log_p0, progress)
+    assign, poses = inc.assign, inc.poses
+    keep = keep_flags(assign, ev, alpha, cfg)
+    hist.add(poses, assign, _locations(p, poses, assign, inc.locations), keep, 0.0, time.perf_counter() - t0,
+             len(tr) - len(np.unique(assign)))
+    # 3+. batch refinement: solve, merge, re-associate, class posterior, prune
+    sol: Solution | None = None
+    for it in range(cfg.refine_iters):
+        if progress:
+            progress("refine", it + 1, cfg.refine_iters)
+        t0 = time.perf_counter()
+        sol = solve(p, poses, prune_false_positives(assign, keep), cfg)
+        poses = sol.poses
+        prev = assign.copy()
+        assign, merged = merge_duplicates(p, sol, assign, keep, ev, alpha, cfg, log_p0)
+        w, c = p.world(poses)
+        inp = AssociationInput(w, c, p.label, p.score, ev, alpha, cfg.dp_concentration, log_p0, cfg.gate_chi2,
+                               cfg.soft_counts, None, p.frame_index if cfg.one_detection_per_frame else None)
+        assign = associate(inp, assign, cfg.max_sweeps).assignment
+        keep = keep_flags(assign, ev, alpha, cfg)
+        changed = 0 if same_partition(prev, assign) else int((compact(prev) != compact(assign)).sum())
+        hist.add(poses, assign, _locations(p, poses, assign, sol.locations), keep, sol.error,
+                 time.perf_counter() - t0, changed + merged)
+        if same_partition(prev, assign):
+            break
+    # the map: the Gaussian MAP given the final association
+    t0 = time.perf_counter()
+    sol = solve(p, poses, prune_false_positives(assign, keep), cfg)
+    locs = _locations(p, sol.poses, assign, sol.locations)
+    hist.rows.pop()
+    hist.tabs.pop()
+    hist.add(sol.poses, assign, locs, keep, sol.error, time.perf_counter() - t0, 0)
+    return finish(p, sol.poses, assign, locs, keep, alpha, ev, "np-graph", hist.rows, hist.tabs)

@@ -1,0 +1,296 @@
+"""Association level 2 driver: tracklets to objects in time order, on an incrementally solved graph.
+
+The log is replayed a chunk of frames at a time. Each chunk's poses enter gtsam's ISAM2
+initialised from the solved pose before them, so the estimate is always the MAP of what has
+been seen. A tracklet is decided once it is complete (or long enough), against the objects
+mapped so far: candidates are gated with the *relative* covariance of the tracklet's pose and
+the object (their joint marginal from ISAM2's Bayes tree), which stays small for objects seen
+recently and grows only across a loop. Every tracklet waiting for a decision is tested jointly
+(`closures.decide`); a choice is committed only when no close alternative disagrees with it,
+and its measurements go into the graph at once, so the next decisions see the corrected map.
+A tracklet still undecided after `max_defer` frames becomes an object of its own: a missed loop
+closure costs far less than a wrong one, and the batch refinement can still merge it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.stats import chi2
+
+from npslam_cli.class_model import class_posterior
+from npslam_cli.config import OptimizeConfig
+from npslam_cli.geometry import from_matrices, sensor_to_world, to_matrices
+from npslam_cli.graph import L, X, IncrementalGraph
+from npslam_cli.optimize.closures import NEW, Pending, decide
+from npslam_cli.optimize.problem import Problem, Progress
+from npslam_cli.optimize.scores import Drift, class_join, class_new, crp_join, crp_new
+from npslam_cli.optimize.tracklets import Tracklets
+
+READY = 8  # a tracklet this long is decided before it ends (its later detections follow it)
+
+
+@dataclass
+class MapObject:
+    members: list[int] = field(default_factory=list)
+    counts: np.ndarray | None = None
+    frames: set[int] = field(default_factory=set)
+    in_graph: bool = False
+    last: int = 0
+    bound: float = 0.0  # largest eigenvalue of its absolute marginal when last refreshed (an upper bound)
+
+
+@dataclass
+class IncrementalResult:
+    assign: np.ndarray  # object of each detection
+    keep: dict[int, bool]
+    poses: np.ndarray
+    locations: dict[int, np.ndarray]
+    n_closures: int
+    n_deferred_new: int
+
+
+def _jacobian(planar: bool, R: np.ndarray, o: np.ndarray) -> np.ndarray:
+    """d(R o + t)/d(pose tangent) in gtsam's order (Pose2: x y theta; Pose3: rotation, translation)."""
+    if planar:
+        return np.column_stack([R[:2, :2], R[:2, :2] @ np.array([-o[1], o[0]])])
+    sk = np.array([[0.0, -o[2], o[1]], [o[2], 0.0, -o[0]], [-o[1], o[0], 0.0]])
+    return np.hstack([-R @ sk, R])
+
+
+class _Replay:
+    """The state of the time-ordered pass (graph, objects, tracklets' progress)."""
+
+    def __init__(self, p: Problem, poses0: np.ndarray, tr: Tracklets, ev: np.ndarray, alpha: np.ndarray,
+                 cfg: OptimizeConfig, log_p0: float) -> None:
+        self.p, self.tr, self.ev, self.alpha, self.cfg, self.log_p0 = p, tr, ev, alpha, cfg, log_p0
+        self.d = p.dim
+        self.g = IncrementalGraph(p.planar)
+        self.rel = np.linalg.inv(to_matrices(p.odometry)[:-1]) @ to_matrices(p.odometry)[1:]
+        self.drift = Drift(poses0[:, : self.d], p.sigma_xy, p.sigma_theta)
+        self.objects: list[MapObject] = []
+        self.tr_obj = np.full(len(tr), -1, dtype=np.int64)
+        self.done = np.zeros(len(tr), dtype=np.int64)  # members already committed
+        self.thresh = chi2.ppf(cfg.gate_chi2, self.d)
+        self.closures = 0
+        self.deferred_new = 0
+        self.g.add_pose(0, p.odometry[0])
+        self.g.add_prior(0, p.odometry[0], p.prior_sigma)
+
+    # -- the graph ------------------------------------------------------------------------------
+    def add_poses(self, t0: int, t1: int) -> None:
+        T = to_matrices(self.g.pose_rows([t0 - 1]))[0]
+        rows = []
+        for t in range(t0, t1):
+            T = T @ self.rel[t - 1]
+            rows.append(T.copy())
+        for t, row in zip(range(t0, t1), from_matrices(np.stack(rows)), strict=True):
+            self.g.add_pose(t, row)
+            self.g.add_odometry(t - 1, t, self.p.odometry[t - 1], self.p.odometry[t], self.p.sigma_xy, self.p.sigma_theta)
+
+    def world(self, dets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """World points and covariances of detections under the current estimate."""
+        T = to_matrices(self.g.pose_rows(self.p.frame_index[dets].tolist()))
+        w = sensor_to_world(T, self.p.offset[dets])[:, : self.d]
+        R = T[:, : self.d, : self.d]
+        c = R @ self.p.cov[dets][:, : self.d, : self.d] @ np.transpose(R, (0, 2, 1))
+        return w, c
+
+    def kept(self, o: MapObject) -> bool:
+        assert o.counts is not None
+        post = class_posterior(self.alpha, o.counts)[0]
+        return bool(post[0] <= self.cfg.tau and len(o.members) >= self.cfg.min_measurements)
+
+    def _factors(self, k: int, dets: list[int]) -> None:
+        for i in dets:
+            self.g.add_measurement(int(self.p.frame_index[i]), k, self.p.offset[i], self.p.cov[i])
+
+    def commit(self, t: int, k: int, upto: int) -> None:
+        """Give tracklet t's members done..upto to object k (NEW: a new object)."""
+        dets = self.tr.members[t][self.done[t]:upto].tolist()
+        if not dets:
+            return
+        if k == NEW:
+            k = len(self.objects)
+            self.objects.append(MapObject(counts=np.zeros(self.ev.shape[1])))
+        self.tr_obj[t] = k
+        self.done[t] = upto
+        o = self.objects[k]
+        o.members += dets
+        assert o.counts is not None
+        o.counts = o.counts + self.ev[dets].sum(axis=0)
+        o.frames.update(self.p.frame_index[dets].tolist())
+        o.last = max(o.last, int(self.p.frame_index[dets].max()))
+        if o.in_graph:
+            self._factors(k, dets)
+        elif self.kept(o):
+            w, _ = self.world(np.array(o.members))
+            loc = np.zeros(3)
+            loc[: self.d] = w.mean(axis=0)
+            self.g.add_object(k, loc)
+            self._factors(k, o.members)
+            o.in_graph = True
+
+    # -- decisions ------------------------------------------------------------------------------
+    def pending_of(self, t: int, upto: int) -> tuple[Pending, int]:
+        """Tracklet t's known members as one pending decision with its gated candidates."""
+        dets = self.tr.members[t][:upto]
+        w, c = self.world(dets)
+        info = np.linalg.inv(c).sum(axis=0)
+        Cm = np.linalg.inv(info)
+        wm = Cm @ np.einsum("nij,nj->i", np.linalg.inv(c), w)
+        e = self.ev[dets].sum(axis=0)
+        m = len(dets)
+        new = crp_new(m, self.cfg.dp_concentration) + self.log_p0 + class_new(self.alpha, e)
+        rf = int(self.p.frame_index[dets[-1]])
+        frames = frozenset(self.p.frame_index[dets].tolist())
+        cands, priors, rs, Ss, rels = [], [], [], [], []
+        objs = [k for k, o in enumerate(self.objects) if not (o.frames & frames)]
+        if objs:
+            counts = np.stack([self.objects[k].counts for k in objs])  # type: ignore[misc]
+            cj = class_join(self.alpha, counts, e)
+            ok = cj - class_new(self.alpha, e) > np.log(self.cfg.class_gate)
+            objs = [k for k, good in zip(objs, ok, strict=True) if good]
+            cj = cj[ok]
+        else:
+            cj = np.zeros(0)
+        in_graph = [k for k in objs if self.objects[k].in_graph]
+        loose = [k for k in objs if not self.objects[k].in_graph]
+        px = self.g.isam.marginalCovariance(X(rf))
+        dp = len(px)
+        pose_bound = float(np.linalg.eigvalsh(px)[-1])
+        prior_of = dict(zip(objs, cj, strict=True))
+        if in_graph:
+            locs = self.g.object_positions(in_graph)
+            Tr = to_matrices(self.g.pose_rows([rf]))[0]
+            lever = 1.0 + float(np.sum((Tr[: self.d, 3] - wm) ** 2))
+            near = []
+            for k in in_graph:
+                r = locs[k][: self.d] - wm
+                # Var(a - b) <= 2 Var(a) + 2 Var(b): a cheap bound on the relative covariance from absolute marginals
+                bound = 2.0 * (lever * pose_bound + self.objects[k].bound) + float(np.trace(Cm)) + self.cfg.local_sigma**2
+                if float(r @ r) <= self.thresh * bound:
+                    near.append(k)
+            if near:
+                J = self.g.joint_covariance(rf, near)
+                o_loc = Tr[:3, :3].T @ (np.append(wm, 0.0)[:3] if self.d == 2 else wm) - Tr[:3, :3].T @ Tr[:3, 3]
+                Jx = _jacobian(self.p.planar, Tr[:3, :3], o_loc)
+                Pxx = J[:dp, :dp]
+                for n, k in enumerate(near):
+                    s = dp + n * self.d
+                    Pll, Pxl = J[s:s + self.d, s:s + self.d], J[:dp, s:s + self.d]
+                    rel = Jx @ Pxx @ Jx.T + Pll - Jx @ Pxl - Pxl.T @ Jx.T
+                    self._add_cand(k, locs[k][: self.d] - wm, Cm, rel, prior_of[k], m, cands, priors, rs, Ss, rels)
+        for k in loose:
+            ow, oc = self.world(np.array(self.objects[k].members))
+            om = ow.mean(axis=0)
+            rel = float(self.drift.variance(self.objects[k].last, rf)) * np.eye(self.d) + oc.mean(axis=0) / len(ow)
+            self._add_cand(k, om - wm, Cm, rel, prior_of[k], m, cands, priors, rs, Ss, rels)
+        d = self.d
+        return Pending(new, cands, np.array(priors), np.array(rs).reshape(-1, d), np.array(Ss).reshape(-1, d, d),
+                       np.array(rels).reshape(-1, d, d), frames), rf
+
+    def _add_cand(self, k: int, r: np.ndarray, Cm: np.ndarray, rel: np.ndarray, cj: float, m: int,
+                  cands: list[int], priors: list[float], rs: list[np.ndarray], Ss: list[np.ndarray],
+                  rels: list[np.ndarray]) -> None:
+        o = self.objects[k]
+        S = Cm + self.cfg.local_sigma**2 * np.eye(self.d)
+        tot = S + rel
+        if float(r @ np.linalg.solve(tot, r)) > self.thresh:
+            return
+        cands.append(k)
+        priors.append(float(crp_join(np.array([len(o.members)]), m)[0] + cj))
+        rs.append(r)
+        Ss.append(S)
+        rels.append(0.5 * (rel + rel.T))
+
+    # -- the pass -------------------------------------------------------------------------------
+    def refresh(self, touched: set[int]) -> None:
+        for k in touched:
+            if self.objects[k].in_graph:
+                self.objects[k].bound = float(np.linalg.eigvalsh(self.g.isam.marginalCovariance(L(k)))[-1])
+
+    def decide_ready(self, ready: list[tuple[int, int]], now: int, final: bool) -> set[int]:
+        """Decide the ready tracklets (tracklet, known members) jointly; returns the objects touched."""
+        pend, refs, alone = [], [], []
+        for t, upto in ready:
+            pd_, rf = self.pending_of(t, upto)
+            if pd_.cand:
+                pend.append((t, upto, pd_))
+                refs.append(rf)
+            else:
+                alone.append((t, upto))
+        touched: set[int] = set()
+        for t, upto in alone:
+            self.commit(t, NEW, upto)
+            touched.add(int(self.tr_obj[t]))
+        if not pend:
+            return touched
+        group_ref = max(refs)
+        items = []
+        for (_, _, pd_), rf in zip(pend, refs, strict=True):
+            w = float(self.drift.variance(rf, group_ref))
+            items.append(Pending(pd_.new_score, pd_.cand, pd_.prior, pd_.r, pd_.S + w * np.eye(self.d)[None], pd_.rel, pd_.frames))
+        conflicts = {(a, b) for a in range(len(items)) for b in range(a + 1, len(items)) if items[a].frames & items[b].frames}
+        dec = decide(items, self.cfg.closure_log_odds, conflicts)
+        for n, ((t, upto, _), rf) in enumerate(zip(pend, refs, strict=True)):
+            if dec.certain[n]:
+                k = dec.choice[n]
+                self.closures += k != NEW
+                self.commit(t, k, upto)
+                touched.add(int(self.tr_obj[t]))
+            elif final or now - rf > self.cfg.max_defer:
+                self.deferred_new += 1
+                self.commit(t, NEW, upto)
+                touched.add(int(self.tr_obj[t]))
+        return touched
+
+
+def associate_incremental(p: Problem, poses0: np.ndarray, tr: Tracklets, ev: np.ndarray, alpha: np.ndarray,
+                          cfg: OptimizeConfig, log_p0: float, progress: Progress | None = None) -> IncrementalResult:
+    """Tracklets to objects in time order on an ISAM2 graph (see the module docstring)."""
+    rp = _Replay(p, poses0, tr, ev, alpha, cfg, log_p0)
+    n_frames = len(p.odometry)
+    first = np.array([int(p.frame_index[m[0]]) for m in tr.members], dtype=np.int64)
+    by_start = np.argsort(first, kind="stable")
+    frames_of = [p.frame_index[m] for m in tr.members]
+    chunk = cfg.chunk_frames
+    starts = list(range(1, max(n_frames, 2), chunk))
+    live: list[int] = []  # tracklets started and not yet wholly committed
+    nxt = 0
+    rp.g.update()
+    for c, t0 in enumerate(starts):
+        t1 = min(t0 + chunk, n_frames)
+        if progress and c % 20 == 0:
+            progress("associate", c, len(starts))
+        rp.add_poses(t0, t1)
+        final = t1 >= n_frames
+        horizon = n_frames if final else t1
+        while nxt < len(by_start) and first[by_start[nxt]] < horizon:
+            live.append(int(by_start[nxt]))
+            nxt += 1
+        known = {t: int(np.searchsorted(frames_of[t], horizon)) for t in live}
+        touched: set[int] = set()
+        for t, upto in known.items():  # detections of decided tracklets follow their object
+            if rp.tr_obj[t] >= 0 and upto > rp.done[t]:
+                rp.commit(t, int(rp.tr_obj[t]), upto)
+                touched.add(int(rp.tr_obj[t]))
+        rp.g.update()
+        ready = [(t, upto) for t, upto in known.items() if rp.tr_obj[t] < 0
+                 and (upto == len(tr.members[t]) or upto >= READY)]
+        if ready:
+            touched |= rp.decide_ready(ready, t1, final)
+            rp.g.update(extra_steps=cfg.isam_extra_steps)
+        rp.refresh(touched)
+        live = [t for t in live if rp.done[t] < len(tr.members[t])]
+        if final:
+            break
+    assign = np.full(len(p.det), -1, dtype=np.int64)
+    keep: dict[int, bool] = {}
+    for k, o in enumerate(rp.objects):
+        assign[o.members] = k
+        keep[k] = o.in_graph and rp.kept(o)
+    poses = rp.g.pose_rows(range(n_frames))
+    locs = rp.g.object_positions([k for k, o in enumerate(rp.objects) if o.in_graph])
+    return IncrementalResult(assign, keep, poses, locs, rp.closures, rp.deferred_new)

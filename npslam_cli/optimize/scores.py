@@ -1,0 +1,73 @@
+"""The terms of the method's posterior, in pure numpy: CRP, Dirichlet-multinomial class evidence,
+Gaussian location evidence and the odometry drift that bounds relative uncertainty."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.special import gammaln
+
+
+def log_mvbeta(a: np.ndarray) -> np.ndarray:
+    """log of the multivariate beta function, row by row."""
+    a = np.atleast_2d(a)
+    return np.asarray(gammaln(a).sum(axis=1) - gammaln(a.sum(axis=1)))
+
+
+def class_join(alpha: np.ndarray, obj_counts: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """log p(labels of a group | the labels already on each object), Dirichlet-multinomial (rows of obj_counts)."""
+    obj_counts = np.atleast_2d(obj_counts)
+    return np.asarray(log_mvbeta(alpha + obj_counts + counts) - log_mvbeta(alpha + obj_counts))
+
+
+def class_new(alpha: np.ndarray, counts: np.ndarray) -> float:
+    """log p(labels of a group | a new object): the Dirichlet prior alone."""
+    return float(class_join(alpha, np.zeros_like(alpha), counts)[0])
+
+
+def crp_join(n_obj: np.ndarray, m: int) -> np.ndarray:
+    """CRP: log of seating m customers one after another at tables holding n_obj (shared terms dropped)."""
+    return np.asarray(gammaln(np.asarray(n_obj, float) + m) - gammaln(np.asarray(n_obj, float)))
+
+
+def crp_new(m: int, beta: float) -> float:
+    """CRP: log of opening a table for m customers (the same shared terms dropped)."""
+    return float(np.log(beta) + gammaln(m))
+
+
+def log_gauss(r: np.ndarray, S: np.ndarray) -> np.ndarray:
+    """log N(r; 0, S) for stacks r (..., d) and S (..., d, d)."""
+    d = r.shape[-1]
+    sign, logdet = np.linalg.slogdet(S)
+    m2 = np.einsum("...i,...ij,...j->...", r, np.linalg.inv(S), r)
+    return np.asarray(-0.5 * (m2 + logdet + d * np.log(2.0 * np.pi)))
+
+
+def mahalanobis2(r: np.ndarray, S: np.ndarray) -> np.ndarray:
+    return np.asarray(np.einsum("...i,...ij,...j->...", r, np.linalg.inv(S), r))
+
+
+class Drift:
+    """First-order odometry drift between two frames of a trajectory, in O(1) per query.
+
+    A heading error e_k at step k moves every later position by e_k x (p_t - p_k), so the
+    position variance accumulated from frame a to frame b is
+    n sigma_xy^2 + sigma_theta^2 sum_{k=a}^{b-1} |p_b - p_k|^2 (isotropic), and the sum comes
+    from prefix sums of p_k and |p_k|^2."""
+
+    def __init__(self, positions: np.ndarray, sigma_xy: float, sigma_theta: float) -> None:
+        p = np.asarray(positions, float)
+        self.p = p
+        self.s1 = np.vstack([np.zeros(p.shape[1]), np.cumsum(p, axis=0)])
+        self.s2 = np.concatenate([[0.0], np.cumsum((p**2).sum(axis=1))])
+        self.vxy = sigma_xy**2
+        self.vth = sigma_theta**2
+
+    def variance(self, a: np.ndarray | int, b: np.ndarray | int) -> np.ndarray:
+        """Isotropic position variance of frame b relative to frame a (order does not matter)."""
+        a, b = np.minimum(a, b), np.maximum(a, b)
+        n = (b - a).astype(float) if isinstance(b, np.ndarray) else float(b - a)
+        pb = self.p[b]
+        s1 = self.s1[b] - self.s1[a]
+        s2 = self.s2[b] - self.s2[a]
+        lever = n * (pb**2).sum(axis=-1) - 2.0 * (pb * s1).sum(axis=-1) + s2
+        return np.asarray(n * self.vxy + self.vth * np.maximum(lever, 0.0))

@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from npslam_cli.errors import ConfigError
 
@@ -16,9 +16,21 @@ class _Section(BaseModel):
 
 
 class SimulateConfig(_Section):
-    """The paper's simulation (ALGORITHM.md, 'The paper's simulation')."""
+    """The paper's simulation (ALGORITHM.md, 'The paper's simulation') and the other presets.
 
-    preset: Literal["paper", "hard"] = "paper"
+    A preset's own defaults (`PRESET_DEFAULTS`) replace the fields the user did not set; which
+    fields a preset uses is in its generator's docstring (`npslam_cli.simulate.simulate_*`).
+    """
+
+    PRESET_DEFAULTS: ClassVar[dict[str, dict[str, Any]]] = {
+        # three laps of the office loop (32.34 m), dead reckoning drifting ~1.4 m RMS (seeds 0-9)
+        "aliasing": {"n_poses": 970, "odom_sigma_xy": 0.015, "odom_sigma_theta": 0.0075, "meas_sigma": 0.1,
+                     "p_detect": 0.9, "p_confuse": 0.1, "p_false_positive": 0.1, "fp_score_max": 0.4},
+        # the noise the authors add to their file (main_simulation.m)
+        "mu2016": {"odom_sigma_xy": 0.02, "odom_sigma_theta": 0.01, "meas_sigma": 0.1},
+    }
+
+    preset: Literal["paper", "hard", "aliasing", "tiles", "mu2016"] = "paper"
     seed: int = 0
     n_classes: int = Field(5, ge=1)
     objects_per_class: int = Field(3, ge=1)
@@ -32,10 +44,20 @@ class SimulateConfig(_Section):
     fov_deg: float = Field(70.0, gt=0, le=360)
     meas_sigma: float = Field(0.1, ge=0, description="position measurement noise (m)")
     p_detect: float = Field(0.95, ge=0, le=1, description="chance a visible object is detected")
-    # hard preset only
-    p_confuse: float = Field(0.15, ge=0, le=1, description="chance a label is replaced (hard)")
-    p_false_positive: float = Field(0.08, ge=0, le=1, description="false detections per frame (hard)")
-    fp_score_max: float = Field(0.4, ge=0, le=1, description="false positives score below this (hard)")
+    # hard and aliasing presets only
+    p_confuse: float = Field(0.15, ge=0, le=1, description="chance a label is replaced (hard, aliasing)")
+    p_false_positive: float = Field(0.08, ge=0, le=1, description="false detections per frame (hard, aliasing)")
+    fp_score_max: float = Field(0.4, ge=0, le=1, description="false positives score below this (hard, aliasing)")
+    tiles: int = Field(1, ge=1, description="tiles preset: paper scenes visited one after the other")
+    source: str | None = Field(None, description="mu2016 preset: the folder holding simulation.mat, or the file "
+                               "(default: ../shared/data/mu2016_simulation beside the current folder or the repo)")
+
+    @model_validator(mode="after")
+    def _preset_defaults(self) -> SimulateConfig:
+        for name, value in self.PRESET_DEFAULTS.get(self.preset, {}).items():
+            if name not in self.model_fields_set:
+                setattr(self, name, value)
+        return self
 
 
 class FbfConfig(_Section):

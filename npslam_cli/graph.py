@@ -142,9 +142,8 @@ class PoseGraph:
         """Covariance of the difference of objects a and b (from their joint marginal)."""
         if self._marginals is None:
             self._marginals = gtsam.Marginals(self.graph, self.values)
-        J = np.asarray(self._marginals.jointMarginalCovariance(gtsam.KeyVector([L(a), L(b)])).fullMatrix())
-        d = len(J) // 2
-        return np.asarray(J[:d, :d] + J[d:, d:] - J[:d, d:] - J[d:, :d])
+        jm = self._marginals.jointMarginalCovariance(gtsam.KeyVector([L(a), L(b)]))
+        return np.asarray(jm.at(L(a), L(a)) + jm.at(L(b), L(b)) - jm.at(L(a), L(b)) - jm.at(L(b), L(a)))
 
 
 class IncrementalGraph(PoseGraph):
@@ -159,6 +158,7 @@ class IncrementalGraph(PoseGraph):
         super().__init__(planar)
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(relinearize_threshold)
+        params.relinearizeSkip = 1
         self.isam = gtsam.ISAM2(params)
         self.estimate = gtsam.Values()
 
@@ -194,11 +194,27 @@ class IncrementalGraph(PoseGraph):
             out[int(k)] = v
         return out
 
+    def pose_matrices(self) -> np.ndarray:
+        """(N, 4, 4) every solved pose, in pose-id order (one vectorised read of the estimate)."""
+        if self.planar:
+            p = gtsam.utilities.extractPose2(self.estimate)
+            c, s = np.cos(p[:, 2]), np.sin(p[:, 2])
+            T = np.tile(np.eye(4), (len(p), 1, 1))
+            T[:, 0, 0], T[:, 0, 1], T[:, 1, 0], T[:, 1, 1] = c, -s, s, c
+            T[:, 0, 3], T[:, 1, 3] = p[:, 0], p[:, 1]
+            return T
+        p = gtsam.utilities.extractPose3(self.estimate)
+        T = np.tile(np.eye(4), (len(p), 1, 1))
+        T[:, :3, :3] = p[:, :9].reshape(-1, 3, 3)
+        T[:, :3, 3] = p[:, 9:]
+        return T
+
     def has_object(self, k: int) -> bool:
         return bool(self.estimate.exists(L(k)) or self.values.exists(L(k)))
 
     def joint_covariance(self, pose: int, objects: list[int]) -> np.ndarray:
         """Joint marginal covariance of pose `pose` (tangent) and the objects, in that order."""
-        keys = gtsam.KeyVector([X(pose)] + [L(k) for k in objects])
-        jm = self.isam.jointMarginalCovariance(keys)
-        return np.asarray(jm.fullMatrix())
+        keys = [X(pose)] + [L(k) for k in objects]
+        jm = self.isam.jointMarginalCovariance(gtsam.KeyVector(keys))
+        # fullMatrix() orders the blocks by sorted key, not as asked: assemble them by key
+        return np.block([[np.asarray(jm.at(a, b)) for b in keys] for a in keys])

@@ -1,16 +1,23 @@
 """The paper's simulation: objects on a plane, a robot that passes through them several times,
 noisy odometry, range- and field-of-view-limited noisy position measurements, and (preset
-`hard`) confused labels and low-score false positives."""
+`hard`) confused labels and low-score false positives. Also the presets `aliasing` (an office
+of look-alike objects), `tiles` (the paper's world repeated) and `mu2016` (the authors' own
+simulated scene, `npslam_cli.datasets.mu2016_sim`)."""
 
 from __future__ import annotations
+
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
+from npslam_cli import scenes
 from npslam_cli.artifacts import MeasurementLog
 from npslam_cli.config import SimulateConfig
+from npslam_cli.errors import InputError
 from npslam_cli.geometry import planar
 
+Row = tuple[int, str, float, float, float, int]  # frame, label, score, x, y, gt_object
 CLASS_NAMES = ["chair", "screen", "keyboard", "cup", "toy_car", "lamp", "plant", "book", "bottle", "bag"]
 
 
@@ -100,45 +107,50 @@ def _visible(pose: np.ndarray, pts: np.ndarray, cfg: SimulateConfig) -> tuple[np
     return vis, local
 
 
-def simulate(cfg: SimulateConfig) -> MeasurementLog:
-    """The paper's simulation as a measurement log with ground truth; deterministic in `cfg.seed`."""
-    rng = np.random.default_rng(cfg.seed)
-    objects = place_objects(cfg, rng)
-    names = class_names(cfg)
-    truth = lawnmower_path(cfg)
-    odom = noisy_odometry(truth, cfg, rng)
-    hard = cfg.preset == "hard"
+def observe(truth: np.ndarray, objects: pd.DataFrame, names: list[str], cfg: SimulateConfig, rng: np.random.Generator,
+            confuse: bool = False, clutter: bool = False, phantoms: np.ndarray | None = None) -> list[Row]:
+    """Detections from the true poses: each visible object seen with chance `p_detect`, score U(0.6, 1),
+    position noise `meas_sigma`; with `confuse`, the label replaced by another class with chance
+    `p_confuse` (score U(0.4, 0.8)); with `clutter`, detections of `phantoms` (chance 0.3 each when in
+    view) and Poisson(`p_false_positive`) random false positives per frame, scored U(0.05, `fp_score_max`)."""
     obj_xy = objects[["x", "y"]].to_numpy()
     obj_label = objects["label"].to_numpy()
-    # A hard scene also has a few spots that fool the detector again and again (posters, reflections).
-    phantoms = rng.uniform(1.0, cfg.area - 1.0, size=(2 if hard else 0, 2))
-    rows: list[tuple[int, str, float, float, float, int]] = []
+    obj_id = objects["object"].to_numpy()
+    rows: list[Row] = []
     for t, pose in enumerate(truth):
         vis, local = _visible(pose, obj_xy, cfg)
         for k in np.flatnonzero(vis):
             if rng.random() >= cfg.p_detect:
                 continue
             label, score = str(obj_label[k]), float(rng.uniform(0.6, 1.0))
-            if hard and rng.random() < cfg.p_confuse:
+            if confuse and rng.random() < cfg.p_confuse:
                 label = names[(names.index(label) + int(rng.integers(1, len(names)))) % len(names)]
                 score = float(rng.uniform(0.4, 0.8))
             o = local[k] + rng.normal(0.0, cfg.meas_sigma, 2)
-            rows.append((t, label, score, float(o[0]), float(o[1]), int(k)))
-        if not hard:
+            rows.append((t, label, score, float(o[0]), float(o[1]), int(obj_id[k])))
+        if not clutter:
             continue
-        pvis, plocal = _visible(pose, phantoms, cfg)
-        for k in np.flatnonzero(pvis):
-            if rng.random() < 0.3:
-                o = plocal[k] + rng.normal(0.0, cfg.meas_sigma, 2)
-                rows.append((t, names[int(rng.integers(len(names)))], float(rng.uniform(0.05, cfg.fp_score_max)),
-                             float(o[0]), float(o[1]), -1))
+        if phantoms is not None and len(phantoms):
+            pvis, plocal = _visible(pose, phantoms, cfg)
+            for k in np.flatnonzero(pvis):
+                if rng.random() < 0.3:
+                    o = plocal[k] + rng.normal(0.0, cfg.meas_sigma, 2)
+                    rows.append((t, names[int(rng.integers(len(names)))], float(rng.uniform(0.05, cfg.fp_score_max)),
+                                 float(o[0]), float(o[1]), -1))
         for _ in range(rng.poisson(cfg.p_false_positive)):
             r = rng.uniform(0.5, cfg.max_range)
             b = rng.uniform(-1.0, 1.0) * np.radians(cfg.fov_deg) / 2.0
             rows.append((t, names[int(rng.integers(len(names)))], float(rng.uniform(0.05, cfg.fp_score_max)),
                          float(r * np.cos(b)), float(r * np.sin(b)), -1))
+    return rows
+
+
+def build_log(cfg: SimulateConfig, truth: np.ndarray, odom: np.ndarray, rows: list[Row], names: list[str],
+              objects: pd.DataFrame) -> MeasurementLog:
+    """The measurement log of a simulated scene (the robot drives at 1 m/s: stamps are arc length)."""
+    n = len(truth)
     frame = np.array([r[0] for r in rows], dtype=np.int64)
-    stamps = np.arange(cfg.n_poses) * (cfg.step / 1.0)  # the robot drives at 1 m/s
+    stamps = np.arange(n) * (cfg.step / 1.0)
     meas = pd.DataFrame({
         "det": np.arange(len(rows), dtype=np.int64),
         "frame": frame,
@@ -154,16 +166,100 @@ def simulate(cfg: SimulateConfig) -> MeasurementLog:
     def pose_table(p: np.ndarray) -> pd.DataFrame:
         df = pd.DataFrame(planar(p[:, 0], p[:, 1], p[:, 2]), columns=["x", "y", "z", "qx", "qy", "qz", "qw"])
         df.insert(0, "stamp", stamps)
-        df.insert(0, "frame", np.arange(cfg.n_poses, dtype=np.int64))
+        df.insert(0, "frame", np.arange(n, dtype=np.int64))
         return df
 
+    source = f"npslam simulate --preset {cfg.preset} --seed {cfg.seed}"
+    if cfg.preset == "tiles":
+        source += f" (simulate.tiles={cfg.tiles})"
     dataset = {
         "planar": True,
         "classes": names,
         "sensor": {"max_range": cfg.max_range, "fov_deg": cfg.fov_deg},
         "noise": {"odom_sigma_xy": cfg.odom_sigma_xy, "odom_sigma_theta": cfg.odom_sigma_theta,
                   "meas_sigma": cfg.meas_sigma},
-        "source": f"npslam simulate --preset {cfg.preset} --seed {cfg.seed}",
+        "source": source,
         "frame_id": "base_link",
     }
     return MeasurementLog(meas, pose_table(odom), dataset, pose_table(truth), objects)
+
+
+def simulate_paper(cfg: SimulateConfig) -> MeasurementLog:
+    """Presets `paper` and `hard`: the paper's scene (`place_objects`, `lawnmower_path`); `hard` adds
+    label confusions, two phantom spots and random low-score false positives."""
+    rng = np.random.default_rng(cfg.seed)
+    objects = place_objects(cfg, rng)
+    names = class_names(cfg)
+    truth = lawnmower_path(cfg)
+    odom = noisy_odometry(truth, cfg, rng)
+    hard = cfg.preset == "hard"
+    # A hard scene also has a few spots that fool the detector again and again (posters, reflections).
+    phantoms = rng.uniform(1.0, cfg.area - 1.0, size=(2 if hard else 0, 2))
+    rows = observe(truth, objects, names, cfg, rng, confuse=hard, clutter=hard, phantoms=phantoms)
+    return build_log(cfg, truth, odom, rows, names, objects)
+
+
+def simulate_aliasing(cfg: SimulateConfig) -> MeasurementLog:
+    """Preset `aliasing`: an office of look-alike objects (`scenes.aliasing_objects`: ten chairs in two
+    rows and four screens in a row, 1.2 m apart, and a plant, a lamp and a bag), driven around on a
+    closed loop (`scenes.office_loop`, `n_poses` poses, three laps by default) whose dead reckoning
+    drifts by more than the chairs' spacing. Labels are confused (`p_confuse`), random low-score false
+    positives added (`p_false_positive`, `fp_score_max`). Fixed: the layout and route. Used: seed,
+    n_poses, step, odom_sigma_*, max_range, fov_deg, meas_sigma, p_detect, p_confuse,
+    p_false_positive, fp_score_max (the preset's own defaults in `SimulateConfig.PRESET_DEFAULTS`)."""
+    rng = np.random.default_rng(cfg.seed)
+    truth = scenes.sample_curve(scenes.office_loop(), cfg.n_poses, cfg.step, closed=True)
+    odom = noisy_odometry(truth, cfg, rng)
+    objects = scenes.aliasing_objects(rng)
+    names = list(scenes.ALIASING_CLASSES)
+    rows = observe(truth, objects, names, cfg, rng, confuse=True, clutter=True)
+    return build_log(cfg, truth, odom, rows, names, objects)
+
+
+def simulate_tiles(cfg: SimulateConfig) -> MeasurementLog:
+    """Preset `tiles`: `tiles` independent paper scenes side by side (tile k's square offset by
+    k * (area + 2 m) along x, its objects from `place_objects`, ids k * n ... k * n + n - 1), one
+    lawnmower over each (`scenes.tiles_path`, 608 poses per 10 m tile) joined by straight transits,
+    one odometry chain, the paper's detection model. Used: seed, tiles, n_classes,
+    objects_per_class, area, min_object_separation, step, odom_sigma_*, max_range, fov_deg,
+    meas_sigma, p_detect; not n_poses (the path's length follows from the tiles)."""
+    rng = np.random.default_rng(cfg.seed)
+    per_tile = [place_objects(cfg, rng) for _ in range(cfg.tiles)]
+    n = len(per_tile[0])
+    for k, df in enumerate(per_tile):
+        df["object"] += k * n
+        df["x"] += k * (cfg.area + scenes.TILE_GAP)
+    objects = pd.concat(per_tile, ignore_index=True)
+    truth = scenes.tiles_path(cfg.area, cfg.tiles, cfg.step)
+    odom = noisy_odometry(truth, cfg, rng)
+    names = class_names(cfg)
+    rows = observe(truth, objects, names, cfg, rng)
+    return build_log(cfg, truth, odom, rows, names, objects)
+
+
+def mu2016_source(cfg: SimulateConfig) -> Path:
+    """The authors' simulation file: `simulate.source`, else ../shared/data/mu2016_simulation beside
+    the current folder or beside the repository."""
+    if cfg.source is not None:
+        return Path(cfg.source)
+    rel = Path("..") / "shared" / "data" / "mu2016_simulation"
+    candidates = [Path.cwd() / rel, Path(__file__).resolve().parent.parent / rel]
+    for c in candidates:
+        if (c / "simulation.mat").is_file():
+            return c.resolve()
+    raise InputError(candidates[0], "no simulation.mat here nor beside the repository "
+                     "(set simulate.source to the mu2016_simulation folder or its simulation.mat)")
+
+
+def simulate(cfg: SimulateConfig) -> MeasurementLog:
+    """The simulation of `cfg.preset` as a measurement log with ground truth; deterministic in `cfg.seed`."""
+    if cfg.preset == "aliasing":
+        return simulate_aliasing(cfg)
+    if cfg.preset == "tiles":
+        return simulate_tiles(cfg)
+    if cfg.preset == "mu2016":
+        from npslam_cli.datasets.mu2016_sim import load_mu2016
+
+        return load_mu2016(mu2016_source(cfg), seed=cfg.seed, odom_sigma_xy=cfg.odom_sigma_xy,
+                           odom_sigma_theta=cfg.odom_sigma_theta, meas_sigma=cfg.meas_sigma)
+    return simulate_paper(cfg)

@@ -1,4 +1,5 @@
-"""The paper's simulation: counts, determinism, the hard preset's confusions and false positives."""
+"""The simulation presets: counts, determinism, the hard preset's confusions and false positives, the
+aliasing office, the tiles preset."""
 
 from __future__ import annotations
 
@@ -6,6 +7,7 @@ import numpy as np
 import pandas as pd
 
 from npslam_cli.config import SimulateConfig
+from npslam_cli.scenes import loop_length
 from npslam_cli.simulate import simulate
 
 
@@ -57,3 +59,82 @@ def test_hard_preset_has_false_positives_and_confusions():
     real = m[m["gt_object"] >= 0]
     wrong = (real["label"].to_numpy() != truth.loc[real["gt_object"]].to_numpy()).mean()
     assert 0.05 < wrong < 0.3
+
+
+def _dead_reckoning_ate(log) -> float:
+    """Unaligned RMS position error of the odometry against the true poses."""
+    d = log.odometry[["x", "y"]].to_numpy() - log.gt_poses[["x", "y"]].to_numpy()
+    return float(np.sqrt((d**2).sum(axis=1).mean()))
+
+
+def test_paper_and_hard_presets_ignore_the_new_fields():
+    """The new fields and preset defaults leave the paper and hard presets as they were."""
+    assert SimulateConfig().model_dump() == SimulateConfig(preset="paper").model_dump()
+    assert SimulateConfig(preset="hard").n_poses == 850 and SimulateConfig(preset="hard").p_detect == 0.95
+
+
+def test_aliasing_layout_and_drift():
+    """17 objects: 10 chairs and 4 screens 1.2 m apart, 3 singles; odometry drifts past the spacing."""
+    logs = [simulate(SimulateConfig(seed=s, preset="aliasing")) for s in (0, 1)]
+    objects = logs[0].gt_objects
+    assert len(objects) == 17
+    counts = objects["label"].value_counts()
+    assert counts["chair"] == 10 and counts["screen"] == 4
+    assert all(counts[c] == 1 for c in ("plant", "lamp", "bag"))
+    assert logs[0].dataset["classes"] == ["chair", "screen", "plant", "lamp", "bag"]
+    for label in ("chair", "screen"):
+        xy = objects.loc[objects["label"] == label, ["x", "y"]].to_numpy()
+        d = np.linalg.norm(xy[:, None] - xy[None], axis=2) + np.eye(len(xy)) * 1e9
+        assert np.allclose(d.min(axis=1), 1.2, atol=0.25)
+    for log in logs:
+        assert _dead_reckoning_ate(log) > 1.0
+        steps = np.linalg.norm(np.diff(log.gt_poses[["x", "y"]].to_numpy(), axis=0), axis=1)
+        assert np.allclose(steps, 0.1, atol=1e-3)
+        # three laps of a closed loop: the true path comes back to its start
+        g = log.gt_poses[["x", "y"]].to_numpy()
+        assert np.linalg.norm(g[-1] - g[0]) < 0.2
+        assert log.dataset["noise"] == {"odom_sigma_xy": 0.015, "odom_sigma_theta": 0.0075, "meas_sigma": 0.1}
+
+
+def test_aliasing_detections():
+    """Every object is seen on every lap; ~10% confused labels; low-score clutter without an object."""
+    log = simulate(SimulateConfig(seed=0, preset="aliasing"))
+    m = log.measurements
+    assert abs(len(log.odometry) * 0.1 - 3 * loop_length()) < 0.1  # three laps by default
+    lap = (m["frame"] * 0.1 // loop_length()).astype(int)
+    real = m[m["gt_object"] >= 0]
+    assert (real.groupby(lap[real.index])["gt_object"].nunique() == 17).all()
+    fp = m[m["gt_object"] < 0]
+    assert 40 < len(fp) < 200 and fp["score"].max() < 0.4
+    truth = log.gt_objects.set_index("object")["label"]
+    wrong = real["label"].to_numpy() != truth.loc[real["gt_object"]].to_numpy()
+    assert 0.05 < wrong.mean() < 0.15
+    assert real["score"][wrong].max() <= 0.8
+
+
+def test_aliasing_deterministic_and_overridable():
+    """Same seed, same log; a field the user sets wins over the preset's default."""
+    a = simulate(SimulateConfig(seed=4, preset="aliasing"))
+    b = simulate(SimulateConfig(seed=4, preset="aliasing"))
+    pd.testing.assert_frame_equal(a.measurements, b.measurements)
+    pd.testing.assert_frame_equal(a.odometry, b.odometry)
+    cfg = SimulateConfig(preset="aliasing", n_poses=200, p_detect=1.0)
+    assert (cfg.n_poses, cfg.p_detect, cfg.p_confuse) == (200, 1.0, 0.1)
+    assert len(simulate(cfg).odometry) == 200
+
+
+def test_tiles():
+    """K tiles: 15 K objects with unique ids, about K times the poses, one smooth path; deterministic."""
+    one, two = simulate(SimulateConfig(seed=0, preset="tiles")), simulate(SimulateConfig(seed=0, preset="tiles", tiles=2))
+    assert len(one.gt_objects) == 15 and len(two.gt_objects) == 30
+    assert two.gt_objects["object"].is_unique and set(two.measurements["gt_object"]) == set(range(30))
+    assert 1.9 < len(two.odometry) / len(one.odometry) < 2.3
+    assert 500 <= len(one.odometry) <= 900 and 600 <= len(one.measurements) <= 1300
+    assert two.gt_objects["x"].max() > 12.0  # the second tile is beside the first
+    steps = np.linalg.norm(np.diff(two.gt_poses[["x", "y"]].to_numpy(), axis=0), axis=1)
+    assert np.allclose(steps, 0.1, atol=1e-3)
+    again = simulate(SimulateConfig(seed=0, preset="tiles", tiles=2))
+    pd.testing.assert_frame_equal(two.measurements, again.measurements)
+    pd.testing.assert_frame_equal(two.odometry, again.odometry)
+    # tile 0 does not depend on how many tiles follow
+    pd.testing.assert_frame_equal(one.gt_objects, two.gt_objects.iloc[:15])

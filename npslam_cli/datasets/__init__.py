@@ -16,25 +16,49 @@ class Dataloader(Protocol):
         """True when `path` is in this loader's format."""
         ...
 
-    def load(self, path: Path) -> MeasurementLog:
-        """The recording as a measurement log."""
+    def load(self, path: Path, seed: int = 0) -> MeasurementLog:
+        """The recording as a measurement log (`seed`: the noise draw of a simulated dataset; recorded
+        data ignore it)."""
         ...
 
 
+class _Recorded(Protocol):
+    name: str
+
+    def detect(self, path: Path) -> bool: ...
+
+    def load(self, path: Path) -> MeasurementLog: ...
+
+
+class _IgnoresSeed:
+    """A loader of recorded data behind the Dataloader Protocol: takes `seed` and ignores it."""
+
+    def __init__(self, loader: _Recorded) -> None:
+        self._loader = loader
+        self.name = loader.name
+
+    def detect(self, path: Path) -> bool:
+        return self._loader.detect(path)
+
+    def load(self, path: Path, seed: int = 0) -> MeasurementLog:
+        return self._loader.load(path)
+
+
 def _registry() -> dict[str, Dataloader]:
+    from npslam_cli.datasets.mu2016_sim import Mu2016Simulation
     from npslam_cli.datasets.stata import StataObjects
 
-    return {"mu2016-stata": StataObjects()}
+    return {"mu2016-sim": Mu2016Simulation(), "mu2016-stata": _IgnoresSeed(StataObjects())}
 
 
-def load_dataset(path: Path, fmt: str | None = None) -> MeasurementLog:
-    """Load a recording by its format name, or the first loader that recognises it."""
+def load_dataset(path: Path, fmt: str | None = None, seed: int = 0) -> MeasurementLog:
+    """Load a recording by its format name, or the first loader that recognises it (`seed`: see Dataloader.load)."""
     reg = _registry()
     if fmt is not None:
         if fmt not in reg:
             raise InputError(path, f"unknown format {fmt!r} (known: {', '.join(reg)})")
-        return reg[fmt].load(Path(path))
+        return reg[fmt].load(Path(path), seed=seed)
     for loader in reg.values():
         if loader.detect(Path(path)):
-            return loader.load(Path(path))
+            return loader.load(Path(path), seed=seed)
     raise InputError(path, "not a measurement log (no measurements.parquet) nor a known dataset format")

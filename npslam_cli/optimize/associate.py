@@ -52,6 +52,17 @@ def compact(assign: np.ndarray) -> np.ndarray:
     return np.array([remap[int(c)] for c in assign], dtype=np.int64)
 
 
+def n_moved(before: np.ndarray, after: np.ndarray) -> int:
+    """Measurements that changed object: those not in the majority of their new object's former ids."""
+    if not len(before):
+        return 0
+    pairs, counts = np.unique(np.column_stack([after, before]), axis=0, return_counts=True)
+    best: dict[int, int] = {}
+    for (a, _), c in zip(pairs.tolist(), counts.tolist(), strict=True):
+        best[a] = max(best.get(a, 0), c)
+    return int(len(before) - sum(best.values()))
+
+
 def same_partition(a: np.ndarray, b: np.ndarray) -> bool:
     """True when two assignments group the measurements identically."""
     return bool(np.array_equal(compact(a), compact(b)))

@@ -29,6 +29,7 @@ from npslam_cli.optimize.scores import Drift, class_join, class_new, crp_join, c
 from npslam_cli.optimize.tracklets import Tracklets
 
 READY = 8  # a tracklet this long is decided before it ends (its later detections follow it)
+SEARCH_GATE = 1.0 - 1e-9  # candidates: the gate bounds the search; the joint posterior decides
 
 
 @dataclass
@@ -72,7 +73,7 @@ class _Replay:
         self.objects: list[MapObject] = []
         self.tr_obj = np.full(len(tr), -1, dtype=np.int64)
         self.done = np.zeros(len(tr), dtype=np.int64)  # members already committed
-        self.thresh = chi2.ppf(cfg.gate_chi2, self.d)
+        self.thresh = chi2.ppf(SEARCH_GATE, self.d)
         self.closures = 0
         self.deferred_new = 0
         self.g.add_pose(0, p.odometry[0])
@@ -80,7 +81,7 @@ class _Replay:
 
     # -- the graph ------------------------------------------------------------------------------
     def add_poses(self, t0: int, t1: int) -> None:
-        T = to_matrices(self.g.pose_rows([t0 - 1]))[0]
+        T = self.T[t0 - 1]
         rows = []
         for t in range(t0, t1):
             T = T @ self.rel[t - 1]
@@ -89,9 +90,14 @@ class _Replay:
             self.g.add_pose(t, row)
             self.g.add_odometry(t - 1, t, self.p.odometry[t - 1], self.p.odometry[t], self.p.sigma_xy, self.p.sigma_theta)
 
+    def update(self, extra_steps: int = 0) -> None:
+        """Solve the buffered chunk (ISAM2) and cache every pose of the estimate."""
+        self.g.update(extra_steps)
+        self.T = self.g.pose_matrices()
+
     def world(self, dets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """World points and covariances of detections under the current estimate."""
-        T = to_matrices(self.g.pose_rows(self.p.frame_index[dets].tolist()))
+        T = self.T[self.p.frame_index[dets]]
         w = sensor_to_world(T, self.p.offset[dets])[:, : self.d]
         R = T[:, : self.d, : self.d]
         c = R @ self.p.cov[dets][:, : self.d, : self.d] @ np.transpose(R, (0, 2, 1))
@@ -163,7 +169,7 @@ class _Replay:
         prior_of = dict(zip(objs, cj, strict=True))
         if in_graph:
             locs = self.g.object_positions(in_graph)
-            Tr = to_matrices(self.g.pose_rows([rf]))[0]
+            Tr = self.T[rf]
             lever = 1.0 + float(np.sum((Tr[: self.d, 3] - wm) ** 2))
             near = []
             for k in in_graph:
@@ -259,12 +265,13 @@ def associate_incremental(p: Problem, poses0: np.ndarray, tr: Tracklets, ev: np.
     starts = list(range(1, max(n_frames, 2), chunk))
     live: list[int] = []  # tracklets started and not yet wholly committed
     nxt = 0
-    rp.g.update()
+    rp.update()
     for c, t0 in enumerate(starts):
         t1 = min(t0 + chunk, n_frames)
         if progress and c % 20 == 0:
             progress("associate", c, len(starts))
         rp.add_poses(t0, t1)
+        rp.update()
         final = t1 >= n_frames
         horizon = n_frames if final else t1
         while nxt < len(by_start) and first[by_start[nxt]] < horizon:
@@ -276,12 +283,12 @@ def associate_incremental(p: Problem, poses0: np.ndarray, tr: Tracklets, ev: np.
             if rp.tr_obj[t] >= 0 and upto > rp.done[t]:
                 rp.commit(t, int(rp.tr_obj[t]), upto)
                 touched.add(int(rp.tr_obj[t]))
-        rp.g.update()
         ready = [(t, upto) for t, upto in known.items() if rp.tr_obj[t] < 0
                  and (upto == len(tr.members[t]) or upto >= READY)]
         if ready:
             touched |= rp.decide_ready(ready, t1, final)
-            rp.g.update(extra_steps=cfg.isam_extra_steps)
+        if touched:
+            rp.update(cfg.isam_extra_steps)
         rp.refresh(touched)
         live = [t for t in live if rp.done[t] < len(tr.members[t])]
         if final:
@@ -291,6 +298,6 @@ def associate_incremental(p: Problem, poses0: np.ndarray, tr: Tracklets, ev: np.
     for k, o in enumerate(rp.objects):
         assign[o.members] = k
         keep[k] = o.in_graph and rp.kept(o)
-    poses = rp.g.pose_rows(range(n_frames))
+    poses = from_matrices(rp.T)
     locs = rp.g.object_positions([k for k, o in enumerate(rp.objects) if o.in_graph])
     return IncrementalResult(assign, keep, poses, locs, rp.closures, rp.deferred_new)

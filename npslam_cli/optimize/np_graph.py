@@ -25,13 +25,18 @@ import numpy as np
 from npslam_cli.artifacts import MapResult
 from npslam_cli.class_model import dirichlet_prior, label_evidence
 from npslam_cli.config import OptimizeConfig
-from npslam_cli.optimize.associate import AssociationInput, associate, compact, same_partition
+from npslam_cli.optimize.associate import AssociationInput, associate, n_moved, same_partition
 from npslam_cli.optimize.baselines import fbf_objects
 from npslam_cli.optimize.incremental import associate_incremental
 from npslam_cli.optimize.problem import Problem, Progress, Solution, base_log_density, solve
 from npslam_cli.optimize.refine import keep_flags, merge_duplicates
 from npslam_cli.optimize.tables import finish, iteration_frames, record, tables
 from npslam_cli.optimize.tracklets import build_tracklets
+
+
+# The refinement's detection sweeps gate only to bound the search (6.4 sigma in 2D): inside it the
+# CRP score decides, so a detection in the tail of its object's noise is not forced into a new one.
+SEARCH_GATE = 1.0 - 1e-9
 
 
 class _History:
@@ -84,14 +89,14 @@ def run_np_graph(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: P
     tr = build_tracklets(p, poses, ev, alpha, cfg.dp_concentration, log_p0, cfg.gate_chi2, cfg.pass_gap, cfg.soft_counts)
     assign = tr.of.copy()
     keep = keep_flags(assign, ev, alpha, cfg)
-    hist.add(poses, assign, _locations(p, poses, assign, {}), keep, 0.0, time.perf_counter() - t0, n - len(tr))
+    hist.add(poses, assign, _locations(p, poses, assign, {}), keep, 0.0, time.perf_counter() - t0, n_moved(np.arange(n), assign))
     # 2. tracklets to objects, incrementally
     t0 = time.perf_counter()
     inc = associate_incremental(p, poses, tr, ev, alpha, cfg, log_p0, progress)
     assign, poses = inc.assign, inc.poses
     keep = keep_flags(assign, ev, alpha, cfg)
     hist.add(poses, assign, _locations(p, poses, assign, inc.locations), keep, 0.0, time.perf_counter() - t0,
-             len(tr) - len(np.unique(assign)))
+             n_moved(tr.of, assign))
     # 3+. batch refinement: solve, merge, re-associate, class posterior, prune
     sol: Solution | None = None
     for it in range(cfg.refine_iters):
@@ -101,15 +106,15 @@ def run_np_graph(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: P
         sol = solve(p, poses, prune_false_positives(assign, keep), cfg)
         poses = sol.poses
         prev = assign.copy()
-        assign, merged = merge_duplicates(p, sol, assign, keep, ev, alpha, cfg, log_p0)
+        assign, _ = merge_duplicates(p, sol, assign, keep, ev, alpha, cfg, log_p0)
         w, c = p.world(poses)
-        inp = AssociationInput(w, c, p.label, p.score, ev, alpha, cfg.dp_concentration, log_p0, cfg.gate_chi2,
+        inp = AssociationInput(w, c, p.label, p.score, ev, alpha, cfg.dp_concentration, log_p0, SEARCH_GATE,
                                cfg.soft_counts, None, p.frame_index if cfg.one_detection_per_frame else None)
         assign = associate(inp, assign, cfg.max_sweeps).assignment
         keep = keep_flags(assign, ev, alpha, cfg)
-        changed = 0 if same_partition(prev, assign) else int((compact(prev) != compact(assign)).sum())
+        changed = n_moved(prev, assign)
         hist.add(poses, assign, _locations(p, poses, assign, sol.locations), keep, sol.error,
-                 time.perf_counter() - t0, changed + merged)
+                 time.perf_counter() - t0, changed)
         if same_partition(prev, assign):
             break
     # the map: the Gaussian MAP given the final association

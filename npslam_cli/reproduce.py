@@ -30,8 +30,8 @@ from npslam_cli.simulate import simulate
 
 METHODS = METHOD_ORDER
 PRESETS = ("paper", "hard", "aliasing", "tiles")
-# tiles: K = 10 copies of the scene (150 objects). nn and r-slam stay in: on a 13,500-detection planar
-# log they took 5 s and 7 s (mu2016 21 s, its five batch solves), so nothing needs skipping.
+# tiles: K = 10 copies of the scene (150 objects). nn and r-slam stay in: on tiles seed 0 (8418 detections)
+# nn took 18 s and r-slam 1 s, against np-graph 22 s, oracle 17 s and mu2016 90 s (five batch solves).
 PRESET_OPTIONS: dict[str, dict[str, Any]] = {"tiles": {"tiles": 10}}
 
 Row = dict[str, Any]
@@ -157,8 +157,8 @@ def print_tables(console: Console, result: dict[str, Any], presets: tuple[str, .
         summ = result[f"summary_{preset}"] = summary(result["rows"], preset)
         judged = [m for m in ("np-graph", "mu2016") if m in summ]
         if judged and CRITERIA.get(preset):
-            a = Table(title=f"preset {preset}: acceptance, seeds passing of {summ['seeds']}"
-                            + (f" (np-graph {'accepted' if summ.get('accepted') else 'NOT accepted'})" if "np-graph" in summ else ""))
+            verdict = "" if "np-graph" not in summ else ", np-graph " + ("accepted" if summ["accepted"] else "NOT accepted")
+            a = Table(title=f"{preset}: seeds passing (of {summ['seeds']}){verdict}")
             for col in ["criterion", *judged]:
                 a.add_column(col, justify="right")
             for name, _ in CRITERIA[preset]:

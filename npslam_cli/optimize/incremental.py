@@ -38,6 +38,7 @@ class MapObject:
     counts: np.ndarray | None = None
     frames: set[int] = field(default_factory=set)
     in_graph: bool = False
+    n_tracklets: int = 0
     last: int = 0
     bound: float = 0.0  # largest eigenvalue of its absolute marginal when last refreshed (an upper bound)
 
@@ -120,9 +121,10 @@ class _Replay:
         if k == NEW:
             k = len(self.objects)
             self.objects.append(MapObject(counts=np.zeros(self.ev.shape[1])))
+        o = self.objects[k]
+        o.n_tracklets += int(self.done[t] == 0)
         self.tr_obj[t] = k
         self.done[t] = upto
-        o = self.objects[k]
         o.members += dets
         assert o.counts is not None
         o.counts = o.counts + self.ev[dets].sum(axis=0)
@@ -148,7 +150,7 @@ class _Replay:
         wm = Cm @ np.einsum("nij,nj->i", np.linalg.inv(c), w)
         e = self.ev[dets].sum(axis=0)
         m = len(dets)
-        new = crp_new(m, self.cfg.dp_concentration) + self.log_p0 + class_new(self.alpha, e)
+        new = crp_new(self.cfg.dp_concentration) + self.log_p0 + class_new(self.alpha, e)
         rf = int(self.p.frame_index[dets[-1]])
         frames = frozenset(self.p.frame_index[dets].tolist())
         cands, priors, rs, Ss, rels = [], [], [], [], []
@@ -206,7 +208,7 @@ class _Replay:
         if float(r @ np.linalg.solve(tot, r)) > self.thresh:
             return
         cands.append(k)
-        priors.append(float(crp_join(np.array([len(o.members)]), m)[0] + cj))
+        priors.append(float(crp_join(np.array([o.n_tracklets]))[0] + cj))
         rs.append(r)
         Ss.append(S)
         rels.append(0.5 * (rel + rel.T))

@@ -106,7 +106,7 @@ def run_np_graph(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: P
         sol = solve(p, poses, prune_false_positives(assign, keep), cfg)
         poses = sol.poses
         prev = assign.copy()
-        assign, _ = merge_duplicates(p, sol, assign, keep, ev, alpha, cfg, log_p0)
+        assign, _ = merge_duplicates(p, sol, assign, keep, ev, alpha, cfg, log_p0, tr.of)
         w, c = p.world(poses)
         inp = AssociationInput(w, c, p.label, p.score, ev, alpha, cfg.dp_concentration, log_p0, SEARCH_GATE,
                                cfg.soft_counts, None, p.frame_index if cfg.one_detection_per_frame else None)

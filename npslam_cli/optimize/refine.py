@@ -7,7 +7,7 @@ pruning. Merges are scored with what the solve gives, not by re-solving per cand
 Bayes factor of one object over two is
 
     log N(l_a - l_b; 0, P_a-b) - log p0                      (Laplace: their relative marginal)
-    + log G(n_a + n_b) - log G(n_a) - log G(n_b) - log beta  (CRP)
+    + log G(t_a + t_b) - log G(t_a) - log G(t_b) - log beta  (CRP over passes: t = tracklets)
     + log B(alpha + c_a + c_b) - log B(alpha + c_a) - log B(alpha + c_b) + log B(alpha)  (class)
 
 and a merge is taken when it exceeds `closure_log_odds` and the two never share a frame.
@@ -16,13 +16,12 @@ and a merge is taken when it exceeds `closure_log_odds` and the two never share 
 from __future__ import annotations
 
 import numpy as np
-from scipy.special import gammaln
 from scipy.stats import chi2
 
 from npslam_cli.class_model import class_posterior
 from npslam_cli.config import OptimizeConfig
 from npslam_cli.optimize.problem import Problem, Solution
-from npslam_cli.optimize.scores import log_gauss, log_mvbeta
+from npslam_cli.optimize.scores import crp_merge, log_gauss, log_mvbeta
 
 
 def keep_flags(assign: np.ndarray, ev: np.ndarray, alpha: np.ndarray, cfg: OptimizeConfig) -> dict[int, bool]:
@@ -38,7 +37,7 @@ def keep_flags(assign: np.ndarray, ev: np.ndarray, alpha: np.ndarray, cfg: Optim
 
 
 def merge_duplicates(p: Problem, sol: Solution, assign: np.ndarray, keep: dict[int, bool], ev: np.ndarray,
-                     alpha: np.ndarray, cfg: OptimizeConfig, log_p0: float) -> tuple[np.ndarray, int]:
+                     alpha: np.ndarray, cfg: OptimizeConfig, log_p0: float, passes: np.ndarray) -> tuple[np.ndarray, int]:
     """Join pairs of kept objects of one class whose Bayes factor says they are one (see the module docstring)."""
     d = p.dim
     kept = sorted(k for k, v in keep.items() if v and k in sol.locations)
@@ -48,6 +47,7 @@ def merge_duplicates(p: Problem, sol: Solution, assign: np.ndarray, keep: dict[i
     counts = {k: ev[members[k]].sum(axis=0) for k in kept}
     label = {k: int(np.argmax(class_posterior(alpha, counts[k])[0][1:])) for k in kept}
     frames = {k: set(p.frame_index[members[k]].tolist()) for k in kept}
+    n_pass = {k: len(np.unique(passes[members[k]])) for k in kept}
     pos = np.stack([sol.locations[k][:d] for k in kept])
     _, pm = sol.graph.marginal_covariances([], kept)
     big = {k: float(np.linalg.eigvalsh(pm[k][:d, :d])[-1]) for k in kept}
@@ -60,8 +60,7 @@ def merge_duplicates(p: Problem, sol: Solution, assign: np.ndarray, keep: dict[i
             if label[a] != label[b] or float(r @ r) > thresh * 2.0 * (big[a] + big[b]) or frames[a] & frames[b]:
                 continue
             S = sol.graph.relative_object_covariance(a, b)[:d, :d]
-            na, nb = len(members[a]), len(members[b])
-            crp = gammaln(na + nb) - gammaln(na) - gammaln(nb) - np.log(cfg.dp_concentration)
+            crp = crp_merge(n_pass[a], n_pass[b], cfg.dp_concentration)
             cls = (log_mvbeta(alpha + counts[a] + counts[b]) - log_mvbeta(alpha + counts[a]) - log_mvbeta(alpha + counts[b])
                    + log_mvbeta(alpha))[0]
             bf = float(log_gauss(r, S)) - log_p0 + crp + cls

@@ -24,14 +24,23 @@ def class_new(alpha: np.ndarray, counts: np.ndarray) -> float:
     return float(class_join(alpha, np.zeros_like(alpha), counts)[0])
 
 
-def crp_join(n_obj: np.ndarray, m: int) -> np.ndarray:
-    """CRP: log of seating m customers one after another at tables holding n_obj (shared terms dropped)."""
-    return np.asarray(gammaln(np.asarray(n_obj, float) + m) - gammaln(np.asarray(n_obj, float)))
+def crp_join(n_obj: np.ndarray) -> np.ndarray:
+    """CRP over passes: log p(a tracklet joins an object of n_obj tracklets), shared terms dropped.
+
+    A customer is a tracklet (one pass over an object), not a detection: an object's weight is
+    how often it was seen, not how long each look lasted, so a long look at one chair does not
+    pull every later chair onto it."""
+    return np.asarray(np.log(np.asarray(n_obj, float)))
 
 
-def crp_new(m: int, beta: float) -> float:
-    """CRP: log of opening a table for m customers (the same shared terms dropped)."""
-    return float(np.log(beta) + gammaln(m))
+def crp_new(beta: float) -> float:
+    """CRP over passes: log p(a tracklet opens a new object), the same shared terms dropped."""
+    return float(np.log(beta))
+
+
+def crp_merge(na: int, nb: int, beta: float) -> float:
+    """CRP over passes: log ratio of one object of na + nb tracklets over two of na and nb."""
+    return float(gammaln(na + nb) - gammaln(na) - gammaln(nb) - np.log(beta))
 
 
 def log_gauss(r: np.ndarray, S: np.ndarray) -> np.ndarray:

@@ -212,9 +212,9 @@ class IncrementalGraph(PoseGraph):
     def has_object(self, k: int) -> bool:
         return bool(self.estimate.exists(L(k)) or self.values.exists(L(k)))
 
-    def joint_covariance(self, pose: int, objects: list[int]) -> np.ndarray:
-        """Joint marginal covariance of pose `pose` (tangent) and the objects, in that order."""
-        keys = [X(pose)] + [L(k) for k in objects]
+    def joint_covariance(self, poses: list[int], objects: list[int]) -> np.ndarray:
+        """Joint marginal covariance of the poses (tangent) and the objects, in that order."""
+        keys = [X(i) for i in poses] + [L(k) for k in objects]
         jm = self.isam.jointMarginalCovariance(gtsam.KeyVector(keys))
         # fullMatrix() orders the blocks by sorted key, not as asked: assemble them by key
         return np.block([[np.asarray(jm.at(a, b)) for b in keys] for a in keys])

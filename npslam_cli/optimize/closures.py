@@ -1,24 +1,25 @@
-"""Association level 2: the consistency test for loop closures, in pure numpy.
+"""Association level 2: the joint compatibility test for loop closures, in pure numpy.
 
 Re-observing a mapped place is one event, so the tracklets waiting for a decision are matched to
-the map jointly. A hypothesis H gives each pending tracklet i an object j or "new". Its score
-is the method's posterior over that choice:
+the map jointly (JCBB, Neira & Tardos 2001, scored with the method's posterior). A hypothesis H
+gives each pending tracklet i an object j or "new"; its log posterior is
 
-    L(H) = sum_{i new} [log beta + log Gamma(m_i) + log p0 + class_new_i]
-         + sum_{(i,j) in H} [log Gamma(n_j + m_i) - log Gamma(n_j) + class_join_ij]
-         + log  integral  prod_{(i,j) in H} N(r_ij; delta, S_ij)  N(delta; 0, Sigma_delta)  d delta
+    L(H) = sum_{i new} [log beta + log p0 + class_new_i]
+         + sum_{(i,j) in H} [log t_j + class_join_ij]            (CRP over passes, Dirichlet labels)
+         + log N(r_H; 0, G_HH + S_H)
 
-with r_ij the object's position minus the tracklet's (both in the current estimate), S_ij their
-local noise, and delta the one correction shared by every pairing: the drift of this stretch of
-trajectory relative to the old map. Its prior Sigma_delta is the pairings' relative covariance
-(the joint marginal of pose and object, from the graph). Sharing delta is what rules out a
-"shifted by one" hypothesis along a row of identical chairs: shifted, the chairs still pair up,
-but the other objects seen in the same window no longer do.
+with r_H the stacked differences object minus tracklet in the current estimate, G_HH their joint
+covariance from the graph (every pairing's pose and object, jointly marginalised: drift shared
+by the pairings is counted once) and S_H the pairings' own noise. The joint Gaussian is what
+rules out a "shifted by one" hypothesis along a row of identical chairs: shifted, each chair
+still pairs up, but the shift the chairs need and the one the other objects in view need differ
+by more than their shared drift allows.
 
-Hypotheses are seeded with delta = 0 and with the delta each single pairing implies (RANSAC's
-one-point seed), assigned greedily under that delta, re-centred on the posterior delta and
-scored exactly (the integral is Gaussian). A pairing is taken only when every hypothesis within
-`log_odds` of the best agrees with it; the rest wait for more evidence.
+Hypotheses are generated like RANSAC's one-point seeds: for delta = 0 and for the offset each
+single pairing implies, every tracklet takes its best object under that offset (co-visible
+tracklets never share one), re-centred on the pairings' mean offset, and each distinct
+assignment is scored exactly. A choice is taken only when every hypothesis within `log_odds`
+of the best agrees with it; the others wait for more evidence.
 """
 
 from __future__ import annotations
@@ -30,18 +31,19 @@ import numpy as np
 from npslam_cli.optimize.scores import log_gauss
 
 NEW = -1
+_SEED_SIGMA = 0.15  # spread of a pairing around a seed offset while generating hypotheses (m)
 
 
 @dataclass
 class Pending:
     """One tracklet waiting for a decision and its gated candidates."""
 
-    new_score: float  # log beta + log Gamma(m) + log p0 + class_new
+    new_score: float  # log beta + log p0 + class_new
     cand: list[int]  # object ids
     prior: np.ndarray  # (c,) CRP + class join terms
     r: np.ndarray  # (c, d) object position - tracklet position
-    S: np.ndarray  # (c, d, d) local noise of the pairing
-    rel: np.ndarray  # (c, d, d) relative covariance (drift) of the pairing
+    S: np.ndarray  # (c, d, d) the pairing's own noise
+    rows: np.ndarray  # (c,) block row of each pairing in the group's joint covariance G
     frames: frozenset[int] = field(default_factory=frozenset)
 
 
@@ -55,69 +57,72 @@ class Decision:
     n_hypotheses: int
 
 
-def _score(pend: list[Pending], choice: list[int]) -> tuple[float, np.ndarray]:
-    """L(H) and the posterior mean of delta under H."""
+def score(pend: list[Pending], G: np.ndarray, choice: list[int]) -> float:
+    """L(H) of one hypothesis (see the module docstring)."""
     total = 0.0
-    rs, Ss, rels = [], [], []
+    r, rows, S = [], [], []
     for t, j in zip(pend, choice, strict=True):
         if j == NEW:
             total += t.new_score
             continue
         c = t.cand.index(j)
         total += float(t.prior[c])
-        rs.append(t.r[c])
-        Ss.append(t.S[c])
-        rels.append(t.rel[c])
-    if not rs:
-        return total, np.zeros(pend[0].r.shape[1] if pend and len(pend[0].r) else 2)
-    r, S = np.array(rs), np.array(Ss)
-    D = np.mean(rels, axis=0) + 1e-9 * np.eye(r.shape[1])
-    Si = np.linalg.inv(S)
-    Lam = np.linalg.inv(D) + Si.sum(axis=0)
-    b = np.einsum("nij,nj->i", Si, r)
-    mean = np.linalg.solve(Lam, b)
-    ll = float(log_gauss(r, S).sum()) + 0.5 * float(b @ mean)
-    ll += -0.5 * float(np.linalg.slogdet(D)[1]) - 0.5 * float(np.linalg.slogdet(Lam)[1])
-    return total + ll, mean
+        r.append(t.r[c])
+        rows.append(int(t.rows[c]))
+        S.append(t.S[c])
+    if not r:
+        return total
+    d = len(r[0])
+    idx = np.concatenate([np.arange(b * d, (b + 1) * d) for b in rows])
+    C = G[np.ix_(idx, idx)].copy()
+    for n, s in enumerate(S):
+        C[n * d:(n + 1) * d, n * d:(n + 1) * d] += s
+    return total + float(log_gauss(np.concatenate(r), C))
 
 
 def _assign(pend: list[Pending], delta: np.ndarray, conflicts: set[tuple[int, int]]) -> list[int]:
-    """Each tracklet's best choice given delta, greedily by gain, with no two co-visible tracklets on one object."""
+    """Each tracklet's best choice given an offset, greedily by gain; co-visible tracklets never share an object."""
     gains = []
     for i, t in enumerate(pend):
         if not t.cand:
             continue
-        g = t.prior + log_gauss(t.r - delta[None], t.S) - t.new_score
-        for c in np.argsort(-g):
-            if g[c] > 0:
-                gains.append((float(g[c]), i, t.cand[int(c)]))
+        spread = t.S + _SEED_SIGMA**2 * np.eye(t.r.shape[1])[None]
+        g = t.prior + log_gauss(t.r - delta[None], spread) - t.new_score
+        gains += [(float(g[c]), i, t.cand[c]) for c in range(len(g)) if g[c] > 0]
     gains.sort(key=lambda x: (-x[0], x[1], x[2]))
     choice = [NEW] * len(pend)
     taken: dict[int, list[int]] = {}
     for _, i, j in gains:
-        if choice[i] != NEW:
-            continue
-        if any((min(i, o), max(i, o)) in conflicts for o in taken.get(j, [])):
+        if choice[i] != NEW or any((min(i, o), max(i, o)) in conflicts for o in taken.get(j, [])):
             continue
         choice[i] = j
         taken.setdefault(j, []).append(i)
     return choice
 
 
-def decide(pend: list[Pending], log_odds: float, conflicts: set[tuple[int, int]] | None = None,
-           refine_steps: int = 3) -> Decision:
-    """The jointly consistent assignment of the pending tracklets (see the module docstring)."""
+def _mean_offset(pend: list[Pending], choice: list[int]) -> np.ndarray | None:
+    rs = [t.r[t.cand.index(j)] for t, j in zip(pend, choice, strict=True) if j != NEW]
+    return np.mean(rs, axis=0) if rs else None
+
+
+def decide(pend: list[Pending], G: np.ndarray, log_odds: float, conflicts: set[tuple[int, int]] | None = None,
+           refine_steps: int = 2) -> Decision:
+    """The jointly compatible assignment of the pending tracklets (see the module docstring)."""
     conflicts = conflicts or set()
     d = next((t.r.shape[1] for t in pend if len(t.r)), 2)
     seeds = [np.zeros(d)] + [t.r[c] for t in pend for c in range(len(t.cand))]
-    hyps: dict[tuple[int, ...], float] = {tuple([NEW] * len(pend)): _score(pend, [NEW] * len(pend))[0]}
+    none = tuple([NEW] * len(pend))
+    hyps: dict[tuple[int, ...], float] = {none: score(pend, G, list(none))}
     for delta in seeds:
         for _ in range(refine_steps):
             choice = _assign(pend, delta, conflicts)
             key = tuple(choice)
-            if key in hyps:
+            if key not in hyps:
+                hyps[key] = score(pend, G, choice)
+            nxt = _mean_offset(pend, choice)
+            if nxt is None or np.allclose(nxt, delta):
                 break
-            hyps[key], delta = _score(pend, choice)
+            delta = nxt
     ranked = sorted(hyps.items(), key=lambda kv: (-kv[1], kv[0]))
     best, top = ranked[0]
     margin = top - ranked[1][1] if len(ranked) > 1 else np.inf

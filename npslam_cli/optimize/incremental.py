@@ -22,10 +22,11 @@ from scipy.stats import chi2
 from npslam_cli.class_model import class_posterior
 from npslam_cli.config import OptimizeConfig
 from npslam_cli.geometry import from_matrices, sensor_to_world, to_matrices
-from npslam_cli.graph import L, X, IncrementalGraph
-from npslam_cli.optimize.closures import NEW, Pending, decide
+from npslam_cli.graph import IncrementalGraph, L
+from npslam_cli.optimize.candidates import group, look
+from npslam_cli.optimize.closures import NEW, decide
 from npslam_cli.optimize.problem import Problem, Progress
-from npslam_cli.optimize.scores import Drift, class_join, class_new, crp_join, crp_new
+from npslam_cli.optimize.scores import Drift
 from npslam_cli.optimize.tracklets import Tracklets
 
 READY = 8  # a tracklet this long is decided before it ends (its later detections follow it)
@@ -51,14 +52,6 @@ class IncrementalResult:
     locations: dict[int, np.ndarray]
     n_closures: int
     n_deferred_new: int
-
-
-def _jacobian(planar: bool, R: np.ndarray, o: np.ndarray) -> np.ndarray:
-    """d(R o + t)/d(pose tangent) in gtsam's order (Pose2: x y theta; Pose3: rotation, translation)."""
-    if planar:
-        return np.column_stack([R[:2, :2], R[:2, :2] @ np.array([-o[1], o[0]])])
-    sk = np.array([[0.0, -o[2], o[1]], [o[2], 0.0, -o[0]], [-o[1], o[0], 0.0]])
-    return np.hstack([-R @ sk, R])
 
 
 class _Replay:
@@ -95,6 +88,7 @@ class _Replay:
         """Solve the buffered chunk (ISAM2) and cache every pose of the estimate."""
         self.g.update(extra_steps)
         self.T = self.g.pose_matrices()
+        self._pos: dict[int, np.ndarray] = {}
 
     def world(self, dets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """World points and covariances of detections under the current estimate."""
@@ -140,78 +134,21 @@ class _Replay:
             self._factors(k, o.members)
             o.in_graph = True
 
-    # -- decisions ------------------------------------------------------------------------------
-    def pending_of(self, t: int, upto: int) -> tuple[Pending, int]:
-        """Tracklet t's known members as one pending decision with its gated candidates."""
-        dets = self.tr.members[t][:upto]
-        w, c = self.world(dets)
-        info = np.linalg.inv(c).sum(axis=0)
-        Cm = np.linalg.inv(info)
-        wm = Cm @ np.einsum("nij,nj->i", np.linalg.inv(c), w)
-        e = self.ev[dets].sum(axis=0)
-        m = len(dets)
-        new = crp_new(self.cfg.dp_concentration) + self.log_p0 + class_new(self.alpha, e)
-        rf = int(self.p.frame_index[dets[-1]])
-        frames = frozenset(self.p.frame_index[dets].tolist())
-        cands, priors, rs, Ss, rels = [], [], [], [], []
-        objs = [k for k, o in enumerate(self.objects) if not (o.frames & frames)]
-        if objs:
-            counts = np.stack([self.objects[k].counts for k in objs])  # type: ignore[misc]
-            cj = class_join(self.alpha, counts, e)
-            ok = cj - class_new(self.alpha, e) > np.log(self.cfg.class_gate)
-            objs = [k for k, good in zip(objs, ok, strict=True) if good]
-            cj = cj[ok]
-        else:
-            cj = np.zeros(0)
-        in_graph = [k for k in objs if self.objects[k].in_graph]
-        loose = [k for k in objs if not self.objects[k].in_graph]
-        px = self.g.isam.marginalCovariance(X(rf))
-        dp = len(px)
-        pose_bound = float(np.linalg.eigvalsh(px)[-1])
-        prior_of = dict(zip(objs, cj, strict=True))
-        if in_graph:
-            locs = self.g.object_positions(in_graph)
-            Tr = self.T[rf]
-            lever = 1.0 + float(np.sum((Tr[: self.d, 3] - wm) ** 2))
-            near = []
-            for k in in_graph:
-                r = locs[k][: self.d] - wm
-                # Var(a - b) <= 2 Var(a) + 2 Var(b): a cheap bound on the relative covariance from absolute marginals
-                bound = 2.0 * (lever * pose_bound + self.objects[k].bound) + float(np.trace(Cm)) + self.cfg.local_sigma**2
-                if float(r @ r) <= self.thresh * bound:
-                    near.append(k)
-            if near:
-                J = self.g.joint_covariance(rf, near)
-                o_loc = Tr[:3, :3].T @ (np.append(wm, 0.0)[:3] if self.d == 2 else wm) - Tr[:3, :3].T @ Tr[:3, 3]
-                Jx = _jacobian(self.p.planar, Tr[:3, :3], o_loc)
-                Pxx = J[:dp, :dp]
-                for n, k in enumerate(near):
-                    s = dp + n * self.d
-                    Pll, Pxl = J[s:s + self.d, s:s + self.d], J[:dp, s:s + self.d]
-                    rel = Jx @ Pxx @ Jx.T + Pll - Jx @ Pxl - Pxl.T @ Jx.T
-                    self._add_cand(k, locs[k][: self.d] - wm, Cm, rel, prior_of[k], m, cands, priors, rs, Ss, rels)
-        for k in loose:
-            ow, oc = self.world(np.array(self.objects[k].members))
-            om = ow.mean(axis=0)
-            rel = float(self.drift.variance(self.objects[k].last, rf)) * np.eye(self.d) + oc.mean(axis=0) / len(ow)
-            self._add_cand(k, om - wm, Cm, rel, prior_of[k], m, cands, priors, rs, Ss, rels)
-        d = self.d
-        return Pending(new, cands, np.array(priors), np.array(rs).reshape(-1, d), np.array(Ss).reshape(-1, d, d),
-                       np.array(rels).reshape(-1, d, d), frames), rf
+    # -- what the candidates need -------------------------------------------------------------
+    def position(self, k: int) -> np.ndarray:
+        """Object k's position now: solved, or the mean of its detections for an object outside the graph."""
+        if k not in self._pos:
+            o = self.objects[k]
+            if o.in_graph:
+                self._pos[k] = self.g.object_positions([k])[k][: self.d]
+            else:
+                self._pos[k] = self.world(np.array(o.members))[0].mean(axis=0)
+        return self._pos[k]
 
-    def _add_cand(self, k: int, r: np.ndarray, Cm: np.ndarray, rel: np.ndarray, cj: float, m: int,
-                  cands: list[int], priors: list[float], rs: list[np.ndarray], Ss: list[np.ndarray],
-                  rels: list[np.ndarray]) -> None:
+    def loose_variance(self, k: int, rf: int) -> float:
+        """Isotropic variance of an object outside the graph relative to pose rf: the drift since it was seen."""
         o = self.objects[k]
-        S = Cm + self.cfg.local_sigma**2 * np.eye(self.d)
-        tot = S + rel
-        if float(r @ np.linalg.solve(tot, r)) > self.thresh:
-            return
-        cands.append(k)
-        priors.append(float(crp_join(np.array([o.n_tracklets]))[0] + cj))
-        rs.append(r)
-        Ss.append(S)
-        rels.append(0.5 * (rel + rel.T))
+        return float(self.drift.variance(o.last, rf)) + self.p.cov[o.members[0]][0, 0] / len(o.members)
 
     # -- the pass -------------------------------------------------------------------------------
     def refresh(self, touched: set[int]) -> None:
@@ -221,37 +158,35 @@ class _Replay:
 
     def decide_ready(self, ready: list[tuple[int, int]], now: int, final: bool) -> set[int]:
         """Decide the ready tracklets (tracklet, known members) jointly; returns the objects touched."""
-        pend, refs, alone = [], [], []
-        for t, upto in ready:
-            pd_, rf = self.pending_of(t, upto)
-            if pd_.cand:
-                pend.append((t, upto, pd_))
-                refs.append(rf)
-            else:
-                alone.append((t, upto))
+        looks = [look(self, t, upto) for t, upto in ready]
         touched: set[int] = set()
-        for t, upto in alone:
-            self.commit(t, NEW, upto)
-            touched.add(int(self.tr_obj[t]))
-        if not pend:
+        # Likely false positives and tracklets with nowhere to go are decided on their own, at once:
+        # they never enter the graph, so they take no part in a loop closure.
+        alone = [lk for lk in looks if not lk.cand or lk.false_alone]
+        joint = [lk for lk in looks if lk.cand and not lk.false_alone]
+        for lk in alone:
+            k = NEW
+            if lk.cand:
+                pend, G = group(self, [lk])
+                k = decide(pend, G, 0.0).choice[0]
+            self.commit(lk.t, k, lk.upto)
+            touched.add(int(self.tr_obj[lk.t]))
+        if not joint:
             return touched
-        group_ref = max(refs)
-        items = []
-        for (_, _, pd_), rf in zip(pend, refs, strict=True):
-            w = float(self.drift.variance(rf, group_ref))
-            items.append(Pending(pd_.new_score, pd_.cand, pd_.prior, pd_.r, pd_.S + w * np.eye(self.d)[None], pd_.rel, pd_.frames))
-        conflicts = {(a, b) for a in range(len(items)) for b in range(a + 1, len(items)) if items[a].frames & items[b].frames}
-        dec = decide(items, self.cfg.closure_log_odds, conflicts)
-        for n, ((t, upto, _), rf) in enumerate(zip(pend, refs, strict=True)):
-            if dec.certain[n]:
+        pend, G = group(self, joint)
+        conflicts = {(a, b) for a in range(len(pend)) for b in range(a + 1, len(pend)) if pend[a].frames & pend[b].frames}
+        dec = decide(pend, G, self.cfg.closure_log_odds, conflicts)
+        for n, lk in enumerate(joint):
+            if dec.certain[n] or not pend[n].cand:
                 k = dec.choice[n]
                 self.closures += k != NEW
-                self.commit(t, k, upto)
-                touched.add(int(self.tr_obj[t]))
-            elif final or now - rf > self.cfg.max_defer:
+            elif final or now - lk.rf > self.cfg.max_defer:
                 self.deferred_new += 1
-                self.commit(t, NEW, upto)
-                touched.add(int(self.tr_obj[t]))
+                k = NEW
+            else:
+                continue
+            self.commit(lk.t, k, lk.upto)
+            touched.add(int(self.tr_obj[lk.t]))
         return touched
 
 

@@ -33,7 +33,6 @@ from npslam_cli.optimize.refine import keep_flags, merge_duplicates
 from npslam_cli.optimize.tables import finish, iteration_frames, record, tables
 from npslam_cli.optimize.tracklets import build_tracklets
 
-
 # The refinement's detection sweeps gate only to bound the search (6.4 sigma in 2D): inside it the
 # CRP score decides, so a detection in the tail of its object's noise is not forced into a new one.
 SEARCH_GATE = 1.0 - 1e-9

@@ -1,0 +1,137 @@
+"""Candidates for the loop-closure test: a tracklet's view of the map and the joint covariance of
+its pairings, from the incrementally solved graph.
+
+Each ready tracklet is summarised by its information-weighted world mean under the current
+estimate, pinned to the pose of its latest detection (its reference pose). Its candidates are
+the objects of a compatible class (Dirichlet evidence ratio above `class_gate`) that never
+share a frame with it and lie within a search gate. For objects in the graph the gate and the
+test use the *relative* covariance of the pairing, r = l_j - (R_ref o + t_ref):
+
+    Cov(r_a, r_b) = P(l_a, l_b) - P(l_a, x_b) J_b^T - J_a P(x_a, l_b) + J_a P(x_a, x_b) J_b^T
+
+from one joint marginal over every reference pose and candidate object of the group (ISAM2's
+Bayes tree), so shared drift is counted once. Objects left out of the graph (likely false
+positives) use the odometry drift since they were last seen and no cross terms.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from npslam_cli.class_model import class_posterior
+from npslam_cli.graph import X
+from npslam_cli.optimize.closures import Pending
+from npslam_cli.optimize.scores import class_join, class_new, crp_join, crp_new
+
+if TYPE_CHECKING:
+    from npslam_cli.optimize.incremental import _Replay
+
+
+@dataclass
+class Look:
+    """A ready tracklet as the map sees it now."""
+
+    t: int
+    upto: int
+    wm: np.ndarray  # world mean
+    Cm: np.ndarray  # its covariance (measurement noise only)
+    rf: int  # reference pose
+    Jx: np.ndarray  # d(world mean)/d(reference pose tangent)
+    frames: frozenset[int]
+    new_score: float
+    cand: list[int]
+    prior: np.ndarray
+    false_alone: bool  # its own label-0 posterior exceeds tau: a likely false positive
+
+
+def jacobian(planar: bool, R: np.ndarray, o: np.ndarray) -> np.ndarray:
+    """d(R o + t)/d(pose tangent) in gtsam's order (Pose2: x y theta; Pose3: rotation, translation)."""
+    if planar:
+        return np.column_stack([R[:2, :2], R[:2, :2] @ np.array([-o[1], o[0]])])
+    sk = np.array([[0.0, -o[2], o[1]], [o[2], 0.0, -o[0]], [-o[1], o[0], 0.0]])
+    return np.hstack([-R @ sk, R])
+
+
+def look(rp: _Replay, t: int, upto: int) -> Look:
+    """Tracklet t's known members against the map: summary and prefiltered candidates."""
+    d, cfg = rp.d, rp.cfg
+    dets = rp.tr.members[t][:upto]
+    w, c = rp.world(dets)
+    ci = np.linalg.inv(c)
+    Cm = np.linalg.inv(ci.sum(axis=0))
+    wm = Cm @ np.einsum("nij,nj->i", ci, w)
+    e = rp.ev[dets].sum(axis=0)
+    rf = int(rp.p.frame_index[dets[-1]])
+    frames = frozenset(rp.p.frame_index[dets].tolist())
+    Tr = rp.T[rf]
+    o = Tr[:3, :3].T @ (np.append(wm, 0.0) if d == 2 else wm) - Tr[:3, :3].T @ Tr[:3, 3]
+    Jx = jacobian(rp.p.planar, Tr[:3, :3], o)
+    cn = class_new(rp.alpha, e)
+    objs = [k for k, ob in enumerate(rp.objects) if not (ob.frames & frames)]
+    cand: list[int] = []
+    prior: list[float] = []
+    if objs:
+        cj = class_join(rp.alpha, np.stack([rp.objects[k].counts for k in objs]), e)  # type: ignore[misc]
+        px = float(np.linalg.eigvalsh(rp.g.isam.marginalCovariance(X(rf)))[-1])
+        lever = 1.0 + float(o @ o)
+        for k, cjk in zip(objs, cj, strict=True):
+            if cjk - cn <= np.log(cfg.class_gate):
+                continue
+            ob = rp.objects[k]
+            r = rp.position(k) - wm
+            # Var(a - b) <= 2 Var(a) + 2 Var(b): a cheap bound on the relative covariance
+            bound = (2.0 * (lever * px + ob.bound) if ob.in_graph else rp.loose_variance(k, rf)) + float(np.trace(Cm))
+            if float(r @ r) <= rp.thresh * (bound + cfg.local_sigma**2):
+                cand.append(k)
+                prior.append(float(crp_join(np.array([ob.n_tracklets]))[0] + cjk))
+    post0 = class_posterior(rp.alpha, e)[0][0]
+    new = crp_new(cfg.dp_concentration) + rp.log_p0 + cn
+    return Look(t, upto, wm, Cm, rf, Jx, frames, new, cand, np.array(prior), bool(post0 > cfg.tau))
+
+
+def group(rp: _Replay, looks: list[Look]) -> tuple[list[Pending], np.ndarray]:
+    """The looks as pending decisions with the joint covariance G of all their pairings (gated)."""
+    d = rp.d
+    pairs = [(n, c) for n, lk in enumerate(looks) for c in range(len(lk.cand))]
+    in_graph = sorted({lk.cand[c] for n, c in pairs for lk in [looks[n]] if rp.objects[lk.cand[c]].in_graph})
+    refs = sorted({lk.rf for lk in looks if any(rp.objects[k].in_graph for k in lk.cand)})
+    dp = 3 if rp.p.planar else 6
+    col_x = {f: n * dp for n, f in enumerate(refs)}
+    col_l = {k: len(refs) * dp + n * d for n, k in enumerate(in_graph)}
+    D = len(refs) * dp + len(in_graph) * d
+    A = np.zeros((len(pairs) * d, D))
+    loose = np.zeros((len(pairs) * d, len(pairs) * d))
+    for b, (n, c) in enumerate(pairs):
+        lk, k = looks[n], looks[n].cand[c]
+        rows = slice(b * d, (b + 1) * d)
+        if rp.objects[k].in_graph:
+            A[rows, col_l[k]:col_l[k] + d] = np.eye(d)
+            A[rows, col_x[lk.rf]:col_x[lk.rf] + dp] = -lk.Jx
+        else:
+            loose[rows, rows] = rp.loose_variance(k, lk.rf) * np.eye(d)
+    P = rp.g.joint_covariance(refs, in_graph) if D else np.zeros((0, 0))
+    G = A @ P @ A.T + loose
+    G = 0.5 * (G + G.T)
+    local = rp.cfg.local_sigma**2 * np.eye(d)
+    pend = []
+    for n, lk in enumerate(looks):
+        keep_c, rows, rs, Ss = [], [], [], []
+        for b, (m, c) in enumerate(pairs):
+            if m != n:
+                continue
+            k = lk.cand[c]
+            r = rp.position(k) - lk.wm
+            S = lk.Cm + local
+            tot = G[b * d:(b + 1) * d, b * d:(b + 1) * d] + S
+            if float(r @ np.linalg.solve(tot, r)) <= rp.thresh:
+                keep_c.append(c)
+                rows.append(b)
+                rs.append(r)
+                Ss.append(S)
+        pend.append(Pending(lk.new_score, [lk.cand[c] for c in keep_c], lk.prior[keep_c] if keep_c else np.zeros(0),
+                            np.array(rs).reshape(-1, d), np.array(Ss).reshape(-1, d, d), np.array(rows, dtype=np.int64),
+                            lk.frames))
+    return pend, G

@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 SHARED ?= ../shared/data
 
-.PHONY: install run test lint bench reproduce-sim reproduce-office reproduce-cabinet clean
+.PHONY: install run test lint bench reproduce-sim reproduce-paper reproduce-office reproduce-cabinet clean
 
 $(STAMP): pyproject.toml
 	@if ! ldconfig -p 2>/dev/null | grep -q libusb-1.0.so.0; then \
@@ -34,14 +34,20 @@ lint: $(STAMP)
 bench: $(STAMP)
 	$(PY) -m pytest -q benchmarks --benchmark-only
 
-# seed 0 through every stage (report under runs/reproduce-sim/seed0/report), then the 10-seed table
+# seed 0 through every stage (report under runs/reproduce-sim/seed0/report), then the 10-seed tables and
+# acceptance summaries of the presets paper, hard, aliasing and tiles (K=10), every method
 reproduce-sim: $(STAMP)
-	$(VENV)/bin/npslam run --out runs/reproduce-sim/seed0 --force
+	$(VENV)/bin/npslam run --out runs/reproduce-sim/seed0 --methods ol,r-slam,nn,mu2016,np-graph,oracle --force
 	$(PY) -m npslam_cli.reproduce sim --out runs/reproduce-sim
+
+# the authors' simulation (../shared/data/mu2016_simulation, preset mu2016): seeds 0-9 in the table and
+# summary, and a full run with report.html for seeds 0-2 (runs/reproduce-paper/seedN/report)
+reproduce-paper: $(STAMP)
+	$(PY) -m npslam_cli.reproduce paper --out runs/reproduce-paper --seeds 0-9 --reports 0-2
 
 # the authors' Stata office log (no ground truth: the metrics that need none); report under runs/reproduce-office/report
 reproduce-office: $(STAMP)
-	$(VENV)/bin/npslam run $(SHARED)/mu2016_stata_objects --out runs/reproduce-office --methods ol,r-slam,np-graph --force
+	$(VENV)/bin/npslam run $(SHARED)/mu2016_stata_objects --out runs/reproduce-office --methods ol,r-slam,mu2016,np-graph --force
 
 # TUM fr3/cabinet keyframes: detect-ingest (RGB-D odometry) -> fbf-init -> optimize (each method) -> report.
 # Hard label counts: YOLOv2's scores at its 0.15 threshold are not probabilities (see the README).

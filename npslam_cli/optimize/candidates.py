@@ -83,7 +83,7 @@ def look(rp: _Replay, t: int, upto: int) -> Look:
             ob = rp.objects[k]
             r = rp.position(k) - wm
             # Var(a - b) <= 2 Var(a) + 2 Var(b): a cheap bound on the relative covariance
-            bound = (2.0 * (lever * px + ob.bound) if ob.in_graph else rp.loose_variance(k, rf)) + float(np.trace(Cm))
+            bound = (2.0 * (lever * px + ob.bound) if rp.solved(k) else rp.loose_variance(k, rf)) + float(np.trace(Cm))
             if float(r @ r) <= rp.thresh * (bound + cfg.local_sigma**2):
                 cand.append(k)
                 prior.append(float(crp_join(np.array([ob.n_tracklets]))[0] + cjk))
@@ -96,8 +96,8 @@ def group(rp: _Replay, looks: list[Look]) -> tuple[list[Pending], np.ndarray]:
     """The looks as pending decisions with the joint covariance G of all their pairings (gated)."""
     d = rp.d
     pairs = [(n, c) for n, lk in enumerate(looks) for c in range(len(lk.cand))]
-    in_graph = sorted({lk.cand[c] for n, c in pairs for lk in [looks[n]] if rp.objects[lk.cand[c]].in_graph})
-    refs = sorted({lk.rf for lk in looks if any(rp.objects[k].in_graph for k in lk.cand)})
+    in_graph = sorted({looks[n].cand[c] for n, c in pairs if rp.solved(looks[n].cand[c])})
+    refs = sorted({lk.rf for lk in looks if any(rp.solved(k) for k in lk.cand)})
     dp = 3 if rp.p.planar else 6
     col_x = {f: n * dp for n, f in enumerate(refs)}
     col_l = {k: len(refs) * dp + n * d for n, k in enumerate(in_graph)}
@@ -107,7 +107,7 @@ def group(rp: _Replay, looks: list[Look]) -> tuple[list[Pending], np.ndarray]:
     for b, (n, c) in enumerate(pairs):
         lk, k = looks[n], looks[n].cand[c]
         rows = slice(b * d, (b + 1) * d)
-        if rp.objects[k].in_graph:
+        if rp.solved(k):
             A[rows, col_l[k]:col_l[k] + d] = np.eye(d)
             A[rows, col_x[lk.rf]:col_x[lk.rf] + dp] = -lk.Jx
         else:

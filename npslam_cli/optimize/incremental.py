@@ -139,11 +139,15 @@ class _Replay:
         """Object k's position now: solved, or the mean of its detections for an object outside the graph."""
         if k not in self._pos:
             o = self.objects[k]
-            if o.in_graph:
+            if self.solved(k):
                 self._pos[k] = self.g.object_positions([k])[k][: self.d]
             else:
                 self._pos[k] = self.world(np.array(o.members))[0].mean(axis=0)
         return self._pos[k]
+
+    def solved(self, k: int) -> bool:
+        """Object k has a variable in the solved graph (not only in the buffer of the next update)."""
+        return self.objects[k].in_graph and bool(self.g.estimate.exists(L(k)))
 
     def loose_variance(self, k: int, rf: int) -> float:
         """Isotropic variance of an object outside the graph relative to pose rf: the drift since it was seen."""

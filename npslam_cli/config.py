@@ -134,6 +134,9 @@ class ReportConfig(_Section):
 
     match_gate: float = Field(0.5, gt=0, description="object matching gate (m)")
     rpe_delta: int = Field(10, ge=1, description="RPE step in frames")
+    align: Literal["always", "auto", "none"] = Field(
+        "always", description="align the estimate to the ground truth before ATE and object matching (Umeyama, "
+                              "SE(2) planar / SE(3)): always (evo's --align), auto (only when their frames differ), none")
 
 
 class IngestConfig(_Section):

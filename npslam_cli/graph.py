@@ -163,26 +163,16 @@ class IncrementalGraph(PoseGraph):
         self.estimate = gtsam.Values()
 
     def update(self, extra_steps: int = 0) -> None:
-        """Push the buffered factors and values into ISAM2 and refresh the estimate."""
+        """Push the buffered factors and values into ISAM2 (the estimate is read lazily, by key)."""
         self.isam.update(self.graph, self.values)
         for _ in range(extra_steps):
             self.isam.update()
         self.graph = gtsam.NonlinearFactorGraph()
         self.values = gtsam.Values()
+
+    def solve_all(self) -> None:
+        """Read the whole estimate (for the final poses and objects)."""
         self.estimate = self.isam.calculateEstimate()
-
-    def pose(self, i: int) -> Any:
-        """The current estimate of pose i (gtsam Pose2/Pose3), buffered values included."""
-        if self.values.exists(X(i)):
-            return self.values.atPose2(X(i)) if self.planar else self.values.atPose3(X(i))
-        return self.estimate.atPose2(X(i)) if self.planar else self.estimate.atPose3(X(i))
-
-    def pose_rows(self, ids: Iterable[int]) -> np.ndarray:
-        """(N, 7) pose rows of the asked poses."""
-        ps = [self.pose(i) for i in ids]
-        if self.planar:
-            return planar(np.array([q.x() for q in ps]), np.array([q.y() for q in ps]), np.array([q.theta() for q in ps]))
-        return from_matrices(np.stack([q.matrix() for q in ps]))
 
     def object_positions(self, ids: Iterable[int]) -> dict[int, np.ndarray]:
         """Solved positions (length 3) of the asked objects."""
@@ -209,12 +199,37 @@ class IncrementalGraph(PoseGraph):
         T[:, :3, 3] = p[:, 9:]
         return T
 
-    def has_object(self, k: int) -> bool:
-        return bool(self.estimate.exists(L(k)) or self.values.exists(L(k)))
-
     def joint_covariance(self, poses: list[int], objects: list[int]) -> np.ndarray:
         """Joint marginal covariance of the poses (tangent) and the objects, in that order."""
         keys = [X(i) for i in poses] + [L(k) for k in objects]
-        jm = self.isam.jointMarginalCovariance(gtsam.KeyVector(keys))
-        # fullMatrix() orders the blocks by sorted key, not as asked: assemble them by key
-        return np.block([[np.asarray(jm.at(a, b)) for b in keys] for a in keys])
+        if not keys:
+            return np.zeros((0, 0))
+        # ISAM2's joint marginal lays its blocks out in the order the keys were asked in
+        return np.asarray(self.isam.jointMarginalCovariance(gtsam.KeyVector(keys)).fullMatrix())
+
+    def add_tie(self, a: int, b: int, sigma: float = 0.01) -> None:
+        """Objects a and b are one: a zero-offset factor between them (ISAM2 cannot merge variables)."""
+        d = 2 if self.planar else 3
+        noise = gtsam.noiseModel.Isotropic.Sigma(d, sigma)
+        if self.planar:
+            self.graph.add(gtsam.BetweenFactorPoint2(L(a), L(b), gtsam.Point2(0.0, 0.0), noise))
+        else:
+            self.graph.add(gtsam.BetweenFactorPoint3(L(a), L(b), gtsam.Point3(0.0, 0.0, 0.0), noise))
+
+    def pose_matrix(self, i: int) -> np.ndarray:
+        """4x4 matrix of pose i (solved, or its initial value while buffered)."""
+        buffered = self.values.exists(X(i))
+        if self.planar:
+            p = self.values.atPose2(X(i)) if buffered else self.isam.calculateEstimatePose2(X(i))
+            c, s = np.cos(p.theta()), np.sin(p.theta())
+            return np.array([[c, -s, 0.0, p.x()], [s, c, 0.0, p.y()], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
+        q = self.values.atPose3(X(i)) if buffered else self.isam.calculateEstimatePose3(X(i))
+        return np.asarray(q.matrix())
+
+    def object_position(self, k: int) -> np.ndarray:
+        """Solved position of object k (length 2 or 3)."""
+        p = self.isam.calculateEstimatePoint2(L(k)) if self.planar else self.isam.calculateEstimatePoint3(L(k))
+        return np.asarray(p, dtype=float)
+
+    def is_solved(self, key_object: int) -> bool:
+        return bool(self.isam.valueExists(L(key_object)))

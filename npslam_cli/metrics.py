@@ -33,13 +33,14 @@ def alignment(est: pd.DataFrame, ref: pd.DataFrame, align: str = "auto",
     """The alignment used ("none", "se2", "se3") and the 4x4 transform taking the estimate's
     frame to the reference's (evo's Umeyama on the time-associated positions), or None.
 
-    align: "auto" aligns only when the frames differ (SE(2) for planar logs, SE(3) otherwise),
-    "se2"/"se3" always, "none" never.
+    align: "always" aligns (SE(2) for planar logs, SE(3) otherwise; evo's `--align`), "auto" only
+    when the frames differ, "se2"/"se3" with that group, "none" never.
     """
     from evo.core import sync
     from evo.core.geometry import umeyama_alignment
 
-    kind = align if align != "auto" else (("se2" if planar else "se3") if frames_differ(est, ref) else "none")
+    group = "se2" if planar else "se3"
+    kind = {"always": group, "auto": group if frames_differ(est, ref) else "none"}.get(align, align)
     if kind == "none":
         return kind, None
     r, e = sync.associate_trajectories(_evo_traj(ref), _evo_traj(est), max_diff=0.02)
@@ -119,13 +120,16 @@ def map_statistics(result: MapResult) -> dict[str, Any]:
             "iterations": int(result.iterations["iteration"].max()) if result.iterations is not None else 0}
 
 
-def evaluate(result: MapResult, log: MeasurementLog, gate: float = 0.5, rpe_delta: int = 10) -> dict[str, Any]:
-    """Every metric the log allows; `skipped` says which were left out and why."""
+def evaluate(result: MapResult, log: MeasurementLog, gate: float = 0.5, rpe_delta: int = 10,
+             align: str = "always") -> dict[str, Any]:
+    """Every metric the log allows; `skipped` says which were left out and why. Trajectory and objects are
+    compared after `alignment` (default: always, as evo's APE with --align; the gauge of a long log's
+    map is not observable)."""
     out: dict[str, Any] = {"method": result.method, **map_statistics(result)}
     skipped: dict[str, str] = {}
     objects = result.objects
     if log.gt_poses is not None:
-        kind, T = alignment(result.poses, log.gt_poses, "auto", log.planar)
+        kind, T = alignment(result.poses, log.gt_poses, align, log.planar)
         out.update(trajectory_errors(result.poses, log.gt_poses, rpe_delta=rpe_delta, planar=log.planar, aligned=(kind, T)))
         if T is not None:  # objects live in the estimate's frame: compare them in the reference's
             objects = objects.copy()

@@ -110,13 +110,13 @@ def _transform_points(df: pd.DataFrame, T: np.ndarray) -> pd.DataFrame:
     return out
 
 
-def aligned(result: MapResult, log: MeasurementLog) -> tuple[MapResult, str]:
-    """The result in the ground truth's frame (evo's alignment, as for the ATE) when the frames differ."""
+def aligned(result: MapResult, log: MeasurementLog, align: str = "always") -> tuple[MapResult, str]:
+    """The result in the ground truth's frame (evo's alignment, as for the ATE; see metrics.alignment)."""
     from npslam_cli.metrics import alignment
 
     if log.gt_poses is None:
         return result, "none"
-    kind, T = alignment(result.poses, log.gt_poses, "auto", log.planar)
+    kind, T = alignment(result.poses, log.gt_poses, align, log.planar)
     if T is None:
         return result, kind
     return dataclasses.replace(
@@ -126,7 +126,7 @@ def aligned(result: MapResult, log: MeasurementLog) -> tuple[MapResult, str]:
 
 
 def draw_figures(log: MeasurementLog, results: dict[str, MapResult], metrics: dict[str, dict[str, Any]],
-                 folder: Path) -> tuple[list[str], dict[str, str]]:
+                 folder: Path, align: str = "always") -> tuple[list[str], dict[str, str]]:
     """Every figure the runs allow, into `folder`; the names drawn and, for the rest, why not."""
     from npslam_cli import figures
     from npslam_cli.config import OptimizeConfig
@@ -135,13 +135,13 @@ def draw_figures(log: MeasurementLog, results: dict[str, MapResult], metrics: di
     folder.mkdir(parents=True, exist_ok=True)
     drawn: list[str] = []
     skipped: dict[str, str] = {}
-    results = {n: aligned(r, log)[0] for n, r in results.items()}
+    results = {n: aligned(r, log, align)[0] for n, r in results.items()}
     if log.gt_poses is not None:
         figures.ground_truth_scene(log, folder / "ground_truth.png")
         drawn.append("ground_truth.png")
     else:
         skipped["ground_truth.png"] = "the log has no ground-truth poses"
-    fbf = results.get("fbf") or aligned(optimize(log, log.odometry, OptimizeConfig(method="ol")), log)[0]
+    fbf = results.get("fbf") or aligned(optimize(log, log.odometry, OptimizeConfig(method="ol")), log, align)[0]
     figures.fbf_scene(log, fbf, folder / "fbf_init.png")
     drawn.append("fbf_init.png")
     iterative = {n: r for n, r in results.items() if r.iterations is not None and len(r.iterations) > 2}
@@ -244,12 +244,12 @@ def build_report(cfg: NpslamConfig, log: MeasurementLog, results: dict[str, MapR
     from npslam_cli.mcap_io import write_report_mcap
     from npslam_cli.metrics import evaluate
 
-    metrics = {n: evaluate(r, log, cfg.report.match_gate, cfg.report.rpe_delta) for n, r in results.items()}
+    metrics = {n: evaluate(r, log, cfg.report.match_gate, cfg.report.rpe_delta, cfg.report.align) for n, r in results.items()}
     skipped = dict(next(iter(metrics.values()))["skipped"]) if metrics else {}
     skipped = {f"{k} metrics": v for k, v in skipped.items()}
     for m in metrics.values():
         m.pop("skipped", None)
-    drawn, fig_skipped = draw_figures(log, results, metrics, folder / "figures")
+    drawn, fig_skipped = draw_figures(log, results, metrics, folder / "figures", cfg.report.align)
     rep = Report(log, results, metrics, drawn, {**skipped, **fig_skipped})
     write_json({"methods": metrics, "skipped": rep.skipped, "figures": drawn}, folder / "metrics.json")
     (folder / "report.md").write_text(markdown(rep))

@@ -17,7 +17,7 @@ SINGLES = (("plant", 13.4, 3.6), ("lamp", -2.6, 3.6), ("bag", 5.4, 0.0))
 ALIASING_CLASSES = ["chair", "screen", "plant", "lamp", "bag"]
 LOOP = (-1.4, 1.8, 12.2, 5.4, 1.2)  # x0, y0, x1, y1, corner radius
 LAYOUT_JITTER = 0.05  # per-seed jitter of every object (m)
-TILE_GAP = 2.0  # free space between two tiles of the tiles preset (m)
+TILE_GAP = 0.0  # tiles side by side (m): the last rows of one tile see the first objects of the next
 
 
 def aliasing_objects(rng: np.random.Generator) -> pd.DataFrame:

@@ -66,11 +66,11 @@ def look(rp: _Replay, t: int, upto: int) -> Look:
     e = rp.ev[dets].sum(axis=0)
     rf = int(rp.p.frame_index[dets[-1]])
     frames = frozenset(rp.p.frame_index[dets].tolist())
-    Tr = rp.T[rf]
+    Tr = rp.pose_matrices(np.array([rf]))[0]
     o = Tr[:3, :3].T @ (np.append(wm, 0.0) if d == 2 else wm) - Tr[:3, :3].T @ Tr[:3, 3]
     Jx = jacobian(rp.p.planar, Tr[:3, :3], o)
     cn = class_new(rp.alpha, e)
-    objs = [k for k, ob in enumerate(rp.objects) if not (ob.frames & frames)]
+    objs = [k for k, ob in enumerate(rp.objects) if ob.members and rp.alive(k) and not (ob.frames & frames)]
     cand: list[int] = []
     prior: list[float] = []
     if objs:
@@ -82,8 +82,12 @@ def look(rp: _Replay, t: int, upto: int) -> Look:
                 continue
             ob = rp.objects[k]
             r = rp.position(k) - wm
-            # Var(a - b) <= 2 Var(a) + 2 Var(b): a cheap bound on the relative covariance
-            bound = (2.0 * (lever * px + ob.bound) if rp.solved(k) else rp.loose_variance(k, rf)) + float(np.trace(Cm))
+            # Two cheap upper bounds on the relative covariance: Var(a - b) <= 2 Var(a) + 2 Var(b) from the
+            # absolute marginals, and the odometry drift since the object was last seen (more data only shrinks it)
+            bound = rp.loose_variance(k, rf)
+            if rp.solved(k):
+                bound = min(bound, 2.0 * (lever * px + ob.bound))
+            bound += float(np.trace(Cm))
             if float(r @ r) <= rp.thresh * (bound + cfg.local_sigma**2):
                 cand.append(k)
                 prior.append(float(crp_join(np.array([ob.n_tracklets]))[0] + cjk))
@@ -106,19 +110,22 @@ def group(rp: _Replay, looks: list[Look]) -> tuple[list[Pending], np.ndarray]:
     loose = np.zeros((len(pairs) * d, len(pairs) * d))
     for b, (n, c) in enumerate(pairs):
         lk, k = looks[n], looks[n].cand[c]
-        rows = slice(b * d, (b + 1) * d)
+        blk = slice(b * d, (b + 1) * d)
         if rp.solved(k):
-            A[rows, col_l[k]:col_l[k] + d] = np.eye(d)
-            A[rows, col_x[lk.rf]:col_x[lk.rf] + dp] = -lk.Jx
+            A[blk, col_l[k]:col_l[k] + d] = np.eye(d)
+            A[blk, col_x[lk.rf]:col_x[lk.rf] + dp] = -lk.Jx
         else:
-            loose[rows, rows] = rp.loose_variance(k, lk.rf) * np.eye(d)
+            loose[blk, blk] = rp.loose_variance(k, lk.rf) * np.eye(d)
     P = rp.g.joint_covariance(refs, in_graph) if D else np.zeros((0, 0))
     G = A @ P @ A.T + loose
     G = 0.5 * (G + G.T)
     local = rp.cfg.local_sigma**2 * np.eye(d)
     pend = []
     for n, lk in enumerate(looks):
-        keep_c, rows, rs, Ss = [], [], [], []
+        keep_c: list[int] = []
+        rows: list[int] = []
+        rs: list[np.ndarray] = []
+        Ss: list[np.ndarray] = []
         for b, (m, c) in enumerate(pairs):
             if m != n:
                 continue

@@ -2,14 +2,16 @@
 
 The log is replayed a chunk of frames at a time. Each chunk's poses enter gtsam's ISAM2
 initialised from the solved pose before them, so the estimate is always the MAP of what has
-been seen. A tracklet is decided once it is complete (or long enough), against the objects
-mapped so far: candidates are gated with the *relative* covariance of the tracklet's pose and
-the object (their joint marginal from ISAM2's Bayes tree), which stays small for objects seen
-recently and grows only across a loop. Every tracklet waiting for a decision is tested jointly
-(`closures.decide`); a choice is committed only when no close alternative disagrees with it,
-and its measurements go into the graph at once, so the next decisions see the corrected map.
-A tracklet still undecided after `max_defer` frames becomes an object of its own: a missed loop
-closure costs far less than a wrong one, and the batch refinement can still merge it.
+been seen. A tracklet is decided once it is complete (or long enough) and its poses are solved,
+against the objects mapped so far: candidates are gated and tested with the *relative*
+covariance of the tracklet's pose and each object (their joint marginal from ISAM2's Bayes
+tree), which stays small for objects seen recently and grows only across a loop. Every
+tracklet waiting for a decision is tested jointly (`closures.decide`); a choice is committed
+only when no close alternative disagrees with it, and its measurements go into the graph at
+once, so the next decisions see the corrected map. Two objects that the corrected map shows to
+be one (`duplicates.merge_online`) are tied together. A tracklet still undecided after
+`max_defer` frames becomes an object of its own: a missed loop closure costs far less than a
+wrong one.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from npslam_cli.geometry import from_matrices, sensor_to_world, to_matrices
 from npslam_cli.graph import IncrementalGraph, L
 from npslam_cli.optimize.candidates import group, look
 from npslam_cli.optimize.closures import NEW, decide
+from npslam_cli.optimize.duplicates import merge_online
 from npslam_cli.optimize.problem import Problem, Progress
 from npslam_cli.optimize.scores import Drift
 from npslam_cli.optimize.tracklets import Tracklets
@@ -42,6 +45,7 @@ class MapObject:
     n_tracklets: int = 0
     last: int = 0
     bound: float = 0.0  # largest eigenvalue of its absolute marginal when last refreshed (an upper bound)
+    merged_into: int = -1
 
 
 @dataclass
@@ -52,6 +56,7 @@ class IncrementalResult:
     locations: dict[int, np.ndarray]
     n_closures: int
     n_deferred_new: int
+    n_merged: int
 
 
 class _Replay:
@@ -68,14 +73,15 @@ class _Replay:
         self.tr_obj = np.full(len(tr), -1, dtype=np.int64)
         self.done = np.zeros(len(tr), dtype=np.int64)  # members already committed
         self.thresh = chi2.ppf(SEARCH_GATE, self.d)
-        self.closures = 0
-        self.deferred_new = 0
+        self.closures = self.deferred_new = self.merged = 0
+        self._T: dict[int, np.ndarray] = {}
+        self._pos: dict[int, np.ndarray] = {}
         self.g.add_pose(0, p.odometry[0])
         self.g.add_prior(0, p.odometry[0], p.prior_sigma)
 
     # -- the graph ------------------------------------------------------------------------------
     def add_poses(self, t0: int, t1: int) -> None:
-        T = self.T[t0 - 1]
+        T = self.pose_matrices(np.array([t0 - 1]))[0]
         rows = []
         for t in range(t0, t1):
             T = T @ self.rel[t - 1]
@@ -85,14 +91,18 @@ class _Replay:
             self.g.add_odometry(t - 1, t, self.p.odometry[t - 1], self.p.odometry[t], self.p.sigma_xy, self.p.sigma_theta)
 
     def update(self, extra_steps: int = 0) -> None:
-        """Solve the buffered chunk (ISAM2) and cache every pose of the estimate."""
+        """Solve the buffered chunk (ISAM2); cached poses and positions are read again when asked."""
         self.g.update(extra_steps)
-        self.T = self.g.pose_matrices()
-        self._pos: dict[int, np.ndarray] = {}
+        self._T, self._pos = {}, {}
+
+    def pose_matrices(self, frames: np.ndarray) -> np.ndarray:
+        for f in set(frames.tolist()) - self._T.keys():
+            self._T[f] = self.g.pose_matrix(f)
+        return np.stack([self._T[f] for f in frames.tolist()])
 
     def world(self, dets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """World points and covariances of detections under the current estimate."""
-        T = self.T[self.p.frame_index[dets]]
+        T = self.pose_matrices(self.p.frame_index[dets])
         w = sensor_to_world(T, self.p.offset[dets])[:, : self.d]
         R = T[:, : self.d, : self.d]
         c = R @ self.p.cov[dets][:, : self.d, : self.d] @ np.transpose(R, (0, 2, 1))
@@ -107,11 +117,9 @@ class _Replay:
         for i in dets:
             self.g.add_measurement(int(self.p.frame_index[i]), k, self.p.offset[i], self.p.cov[i])
 
-    def commit(self, t: int, k: int, upto: int) -> None:
-        """Give tracklet t's members done..upto to object k (NEW: a new object)."""
+    def commit(self, t: int, k: int, upto: int) -> int:
+        """Give tracklet t's members done..upto to object k (NEW: a new object); returns the object."""
         dets = self.tr.members[t][self.done[t]:upto].tolist()
-        if not dets:
-            return
         if k == NEW:
             k = len(self.objects)
             self.objects.append(MapObject(counts=np.zeros(self.ev.shape[1])))
@@ -119,6 +127,8 @@ class _Replay:
         o.n_tracklets += int(self.done[t] == 0)
         self.tr_obj[t] = k
         self.done[t] = upto
+        if not dets:
+            return k
         o.members += dets
         assert o.counts is not None
         o.counts = o.counts + self.ev[dets].sum(axis=0)
@@ -133,65 +143,82 @@ class _Replay:
             self.g.add_object(k, loc)
             self._factors(k, o.members)
             o.in_graph = True
+        return k
+
+    def absorb(self, a: int, b: int) -> None:
+        """Object b is object a: its detections, labels and passes move to a, and the graph ties them."""
+        oa, ob = self.objects[a], self.objects[b]
+        assert oa.counts is not None and ob.counts is not None
+        oa.members += ob.members
+        oa.counts = oa.counts + ob.counts
+        oa.frames |= ob.frames
+        oa.n_tracklets += ob.n_tracklets
+        oa.last = max(oa.last, ob.last)
+        self.tr_obj[self.tr_obj == b] = a
+        ob.members, ob.frames, ob.merged_into = [], set(), a
+        self.g.add_tie(a, b)
+        self.merged += 1
 
     # -- what the candidates need -------------------------------------------------------------
+    def solved(self, k: int) -> bool:
+        """Object k has a variable in the solved graph (not only in the buffer of the next update)."""
+        return self.objects[k].in_graph and self.g.is_solved(k)
+
+    def alive(self, k: int) -> bool:
+        return self.objects[k].merged_into < 0
+
     def position(self, k: int) -> np.ndarray:
         """Object k's position now: solved, or the mean of its detections for an object outside the graph."""
         if k not in self._pos:
-            o = self.objects[k]
             if self.solved(k):
-                self._pos[k] = self.g.object_positions([k])[k][: self.d]
+                self._pos[k] = self.g.object_position(k)
             else:
-                self._pos[k] = self.world(np.array(o.members))[0].mean(axis=0)
+                self._pos[k] = self.world(np.array(self.objects[k].members))[0].mean(axis=0)
         return self._pos[k]
 
-    def solved(self, k: int) -> bool:
-        """Object k has a variable in the solved graph (not only in the buffer of the next update)."""
-        return self.objects[k].in_graph and bool(self.g.estimate.exists(L(k)))
-
     def loose_variance(self, k: int, rf: int) -> float:
-        """Isotropic variance of an object outside the graph relative to pose rf: the drift since it was seen."""
+        """Isotropic variance of an object relative to pose rf from the drift since it was seen (an upper bound)."""
         o = self.objects[k]
         return float(self.drift.variance(o.last, rf)) + self.p.cov[o.members[0]][0, 0] / len(o.members)
 
-    # -- the pass -------------------------------------------------------------------------------
     def refresh(self, touched: set[int]) -> None:
         for k in touched:
-            if self.objects[k].in_graph:
+            if self.solved(k) and self.alive(k):
                 self.objects[k].bound = float(np.linalg.eigvalsh(self.g.isam.marginalCovariance(L(k)))[-1])
 
-    def decide_ready(self, ready: list[tuple[int, int]], now: int, final: bool) -> set[int]:
-        """Decide the ready tracklets (tracklet, known members) jointly; returns the objects touched."""
+    # -- decisions ------------------------------------------------------------------------------
+    def decide_ready(self, ready: list[tuple[int, int]], now: int, final: bool) -> tuple[set[int], int]:
+        """Decide the ready tracklets (tracklet, known members) jointly; the objects touched, closures made."""
         looks = [look(self, t, upto) for t, upto in ready]
         touched: set[int] = set()
+        closures = 0
         # Likely false positives and tracklets with nowhere to go are decided on their own, at once:
         # they never enter the graph, so they take no part in a loop closure.
-        alone = [lk for lk in looks if not lk.cand or lk.false_alone]
+        for lk in looks:
+            if not lk.cand or lk.false_alone:
+                k = NEW
+                if lk.cand:
+                    pend, G = group(self, [lk])
+                    k = decide(pend, G, 0.0).choice[0]
+                touched.add(self.commit(lk.t, k, lk.upto))
         joint = [lk for lk in looks if lk.cand and not lk.false_alone]
-        for lk in alone:
-            k = NEW
-            if lk.cand:
-                pend, G = group(self, [lk])
-                k = decide(pend, G, 0.0).choice[0]
-            self.commit(lk.t, k, lk.upto)
-            touched.add(int(self.tr_obj[lk.t]))
         if not joint:
-            return touched
+            return touched, closures
         pend, G = group(self, joint)
         conflicts = {(a, b) for a in range(len(pend)) for b in range(a + 1, len(pend)) if pend[a].frames & pend[b].frames}
         dec = decide(pend, G, self.cfg.closure_log_odds, conflicts)
         for n, lk in enumerate(joint):
             if dec.certain[n] or not pend[n].cand:
                 k = dec.choice[n]
-                self.closures += k != NEW
+                closures += k != NEW
             elif final or now - lk.rf > self.cfg.max_defer:
                 self.deferred_new += 1
                 k = NEW
             else:
                 continue
-            self.commit(lk.t, k, lk.upto)
-            touched.add(int(self.tr_obj[lk.t]))
-        return touched
+            touched.add(self.commit(lk.t, k, lk.upto))
+        self.closures += closures
+        return touched, closures
 
 
 def associate_incremental(p: Problem, poses0: np.ndarray, tr: Tracklets, ev: np.ndarray, alpha: np.ndarray,
@@ -202,43 +229,50 @@ def associate_incremental(p: Problem, poses0: np.ndarray, tr: Tracklets, ev: np.
     first = np.array([int(p.frame_index[m[0]]) for m in tr.members], dtype=np.int64)
     by_start = np.argsort(first, kind="stable")
     frames_of = [p.frame_index[m] for m in tr.members]
-    chunk = cfg.chunk_frames
-    starts = list(range(1, max(n_frames, 2), chunk))
+    starts = list(range(1, n_frames, cfg.chunk_frames)) + [n_frames]  # the last step only decides
     live: list[int] = []  # tracklets started and not yet wholly committed
     nxt = 0
     rp.update()
     for c, t0 in enumerate(starts):
-        t1 = min(t0 + chunk, n_frames)
+        final = t0 >= n_frames
+        t1 = n_frames if final else min(t0 + cfg.chunk_frames, n_frames)
         if progress and c % 20 == 0:
             progress("associate", c, len(starts))
-        rp.add_poses(t0, t1)
-        rp.update()
-        final = t1 >= n_frames
-        horizon = n_frames if final else t1
-        while nxt < len(by_start) and first[by_start[nxt]] < horizon:
+        if not final:
+            rp.add_poses(t0, t1)
+        while nxt < len(by_start) and first[by_start[nxt]] < t1:
             live.append(int(by_start[nxt]))
             nxt += 1
-        known = {t: int(np.searchsorted(frames_of[t], horizon)) for t in live}
         touched: set[int] = set()
-        for t, upto in known.items():  # detections of decided tracklets follow their object
+        for t in live:  # detections of decided tracklets follow their object (their poses may be buffered)
+            upto = int(np.searchsorted(frames_of[t], t1))
             if rp.tr_obj[t] >= 0 and upto > rp.done[t]:
-                rp.commit(t, int(rp.tr_obj[t]), upto)
-                touched.add(int(rp.tr_obj[t]))
-        ready = [(t, upto) for t, upto in known.items() if rp.tr_obj[t] < 0
-                 and (upto == len(tr.members[t]) or upto >= READY)]
+                touched.add(rp.commit(t, int(rp.tr_obj[t]), upto))
+        # decisions need solved poses: members before t0 (all of them on the final step)
+        ready = []
+        for t in live:
+            upto = int(np.searchsorted(frames_of[t], t0))
+            if rp.tr_obj[t] < 0 and upto > 0 and (upto == len(tr.members[t]) or upto >= READY):
+                ready.append((t, upto))
+        closures = 0
         if ready:
-            touched |= rp.decide_ready(ready, t1, final)
-        if touched:
-            rp.update(cfg.isam_extra_steps)
+            new, closures = rp.decide_ready(ready, t0, final)
+            touched |= new
+        rp.update(cfg.isam_extra_steps if closures else 0)
         rp.refresh(touched)
+        if touched:
+            touched = merge_online(rp, touched)
+            if touched:
+                rp.update()
+                rp.refresh(touched)
         live = [t for t in live if rp.done[t] < len(tr.members[t])]
-        if final:
-            break
     assign = np.full(len(p.det), -1, dtype=np.int64)
     keep: dict[int, bool] = {}
     for k, o in enumerate(rp.objects):
-        assign[o.members] = k
-        keep[k] = o.in_graph and rp.kept(o)
-    poses = from_matrices(rp.T)
-    locs = rp.g.object_positions([k for k, o in enumerate(rp.objects) if o.in_graph])
-    return IncrementalResult(assign, keep, poses, locs, rp.closures, rp.deferred_new)
+        if o.members:
+            assign[o.members] = k
+            keep[k] = o.in_graph and rp.kept(o)
+    rp.g.solve_all()
+    poses = from_matrices(rp.g.pose_matrices())
+    locs = rp.g.object_positions([k for k, o in enumerate(rp.objects) if o.in_graph and o.members])
+    return IncrementalResult(assign, keep, poses, locs, rp.closures, rp.deferred_new, rp.merged)

@@ -133,3 +133,44 @@ def base_log_density(w: np.ndarray, margin: float) -> float:
     return float(-np.sum(np.log(np.maximum(ext, 1e-3))))
 
 
+
+
+def solve_incremental(p: Problem, poses: np.ndarray, assign: np.ndarray, cfg: OptimizeConfig, chunk: int = 50) -> Solution:
+    """The same MAP as `solve`, built a chunk of frames at a time with ISAM2 (each chunk initialised
+    from the solved pose before it), then refined by one batch LM: on a long log batch LM from dead
+    reckoning starts outside its basin."""
+    from npslam_cli.geometry import from_matrices
+    from npslam_cli.graph import IncrementalGraph
+
+    g = IncrementalGraph(p.planar)
+    rel = np.linalg.inv(to_matrices(p.odometry)[:-1]) @ to_matrices(p.odometry)[1:]
+    g.add_pose(0, p.odometry[0])
+    g.add_prior(0, p.odometry[0], p.prior_sigma)
+    order = np.argsort(p.frame_index, kind="stable")
+    order = order[assign[order] >= 0]
+    seen: set[int] = set()
+    pos = 0
+    T = to_matrices(p.odometry[:1])[0]
+    n = len(p.odometry)
+    for t0 in range(1, max(n, 2), chunk):
+        t1 = min(t0 + chunk, n)
+        T = g.pose_matrix(t0 - 1)
+        for t in range(t0, t1):
+            T = T @ rel[t - 1]
+            g.add_pose(t, from_matrices(T[None])[0])
+            g.add_odometry(t - 1, t, p.odometry[t - 1], p.odometry[t], p.sigma_xy, p.sigma_theta)
+        while pos < len(order) and p.frame_index[order[pos]] < t1:
+            i = int(order[pos])
+            k = int(assign[i])
+            if k not in seen:
+                Ti = g.pose_matrix(int(p.frame_index[i]))
+                g.add_object(k, Ti[:3, :3] @ p.offset[i] + Ti[:3, 3])
+                seen.add(k)
+            g.add_measurement(int(p.frame_index[i]), k, p.offset[i], p.cov[i])
+            pos += 1
+        g.update()
+    g.solve_all()
+    init = from_matrices(g.pose_matrices())
+    if n == 1:
+        init = p.odometry.copy()
+    return solve(p, init, assign, cfg)

@@ -80,3 +80,12 @@ class Drift:
         s2 = self.s2[b] - self.s2[a]
         lever = n * (pb**2).sum(axis=-1) - 2.0 * (pb * s1).sum(axis=-1) + s2
         return np.asarray(n * self.vxy + self.vth * np.maximum(lever, 0.0))
+
+
+def merge_log_odds(r: np.ndarray, S: np.ndarray, passes_a: int, passes_b: int, counts_a: np.ndarray,
+                   counts_b: np.ndarray, alpha: np.ndarray, beta: float, log_p0: float) -> float:
+    """Log posterior ratio of one object over two (Laplace on their relative position r, covariance S):
+    log N(r; 0, S) - log p0 + CRP over passes + Dirichlet-multinomial label evidence."""
+    cls = (log_mvbeta(alpha + counts_a + counts_b) - log_mvbeta(alpha + counts_a) - log_mvbeta(alpha + counts_b)
+           + log_mvbeta(alpha))[0]
+    return float(log_gauss(r, S)) - log_p0 + crp_merge(passes_a, passes_b, beta) + float(cls)

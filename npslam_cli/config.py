@@ -111,7 +111,8 @@ class OptimizeConfig(_Section):
     base_measure: Literal["uniform"] = "uniform"
     base_margin: float = Field(1.0, ge=0, description="margin around the mapped area for p0 (m)")
     tau: float = Field(0.5, gt=0, lt=1, description="drop objects whose p(label 0) exceeds tau")
-    min_measurements: int = Field(1, ge=1, description="drop objects with fewer measurements")
+    min_measurements: int = Field(3, ge=1, description="drop objects with fewer measurements (m_min): a detection or two "
+                                  "alone is weak evidence of an object, and they are what a detection swap leaves behind")
     max_iters: int = Field(10, ge=1)
     max_sweeps: int = Field(20, ge=1, description="association sweeps per iteration")
     robust_kernel: Literal["cauchy", "huber", "dcs", "gemanmcclure"] = "gemanmcclure"

@@ -12,7 +12,7 @@ from npslam_cli.artifacts import MapResult
 from npslam_cli.class_model import dirichlet_prior, label_evidence
 from npslam_cli.config import OptimizeConfig
 from npslam_cli.errors import MethodError
-from npslam_cli.optimize.problem import Problem, Progress, solve
+from npslam_cli.optimize.problem import Problem, Progress, solve, solve_incremental
 from npslam_cli.optimize.tables import finish, iteration_frames, record, tables
 
 
@@ -36,11 +36,11 @@ def run_ol(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: Progres
 
 
 def _single_solve(p: Problem, poses: np.ndarray, assign: np.ndarray, cfg: OptimizeConfig, method: str,
-                  robust: str | None = None) -> MapResult:
+                  robust: str | None = None, incremental: bool = False) -> MapResult:
     alpha = dirichlet_prior(len(p.classes), cfg.alpha_false, cfg.alpha_class)
     ev = label_evidence(p.label, p.score, len(p.classes), cfg.soft_counts)
     t0 = time.perf_counter()
-    sol = solve(p, poses, assign, cfg, robust)
+    sol = solve_incremental(p, poses, assign, cfg) if incremental else solve(p, poses, assign, cfg, robust)
     poses, locs, err = sol.poses, sol.locations, sol.error
     history: list[dict[str, float]] = []
     pose_df, obj_df, assoc = tables(p, poses, assign, locs, {}, alpha, ev)
@@ -57,7 +57,9 @@ def run_oracle(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: Pro
     """The true association (gt_object; -1 = false positive, left out)."""
     if p.gt_object is None:
         raise MethodError("the oracle needs a log with a gt_object column (true object of each measurement)")
-    return _single_solve(p, poses, p.gt_object.astype(np.int64), cfg, "oracle")
+    # built incrementally, then refined by batch LM: the true association's optimum even where batch LM
+    # from dead reckoning would start outside its basin (long logs)
+    return _single_solve(p, poses, p.gt_object.astype(np.int64), cfg, "oracle", incremental=True)
 
 
 def run_nn(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: Progress | None = None) -> MapResult:

@@ -96,8 +96,12 @@ def look(rp: _Replay, t: int, upto: int) -> Look:
     return Look(t, upto, wm, Cm, rf, Jx, frames, new, cand, np.array(prior), bool(post0 > cfg.tau))
 
 
-def group(rp: _Replay, looks: list[Look]) -> tuple[list[Pending], np.ndarray]:
-    """The looks as pending decisions with the joint covariance G of all their pairings (gated)."""
+def group(rp: _Replay, looks: list[Look], thresh: float | None = None,
+          local_only: bool = False) -> tuple[list[Pending], np.ndarray]:
+    """The looks as pending decisions with the joint covariance G of all their pairings, each pairing
+    gated at `thresh` (default: the search gate) on its relative covariance; with `local_only` the
+    drift is left out (G = 0): the pairing must fit the map as it is, it may not close a loop."""
+    thresh = rp.thresh if thresh is None else thresh
     d = rp.d
     pairs = [(n, c) for n, lk in enumerate(looks) for c in range(len(lk.cand))]
     in_graph = sorted({looks[n].cand[c] for n, c in pairs if rp.solved(looks[n].cand[c])})
@@ -116,9 +120,12 @@ def group(rp: _Replay, looks: list[Look]) -> tuple[list[Pending], np.ndarray]:
             A[blk, col_x[lk.rf]:col_x[lk.rf] + dp] = -lk.Jx
         else:
             loose[blk, blk] = rp.loose_variance(k, lk.rf) * np.eye(d)
-    P = rp.g.joint_covariance(refs, in_graph) if D else np.zeros((0, 0))
-    G = A @ P @ A.T + loose
-    G = 0.5 * (G + G.T)
+    if local_only:
+        G = np.zeros((len(pairs) * d, len(pairs) * d))
+    else:
+        P = rp.g.joint_covariance(refs, in_graph) if D else np.zeros((0, 0))
+        G = A @ P @ A.T + loose
+        G = 0.5 * (G + G.T)
     local = rp.cfg.local_sigma**2 * np.eye(d)
     pend = []
     for n, lk in enumerate(looks):
@@ -133,7 +140,7 @@ def group(rp: _Replay, looks: list[Look]) -> tuple[list[Pending], np.ndarray]:
             r = rp.position(k) - lk.wm
             S = lk.Cm + local
             tot = G[b * d:(b + 1) * d, b * d:(b + 1) * d] + S
-            if float(r @ np.linalg.solve(tot, r)) <= rp.thresh:
+            if float(r @ np.linalg.solve(tot, r)) <= thresh:
                 keep_c.append(c)
                 rows.append(b)
                 rs.append(r)

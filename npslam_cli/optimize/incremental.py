@@ -73,6 +73,7 @@ class _Replay:
         self.tr_obj = np.full(len(tr), -1, dtype=np.int64)
         self.done = np.zeros(len(tr), dtype=np.int64)  # members already committed
         self.thresh = chi2.ppf(SEARCH_GATE, self.d)
+        self.gate = chi2.ppf(cfg.gate_chi2, self.d)
         self.closures = self.deferred_new = self.merged = 0
         self._T: dict[int, np.ndarray] = {}
         self._pos: dict[int, np.ndarray] = {}
@@ -192,14 +193,14 @@ class _Replay:
         looks = [look(self, t, upto) for t, upto in ready]
         touched: set[int] = set()
         closures = 0
-        # Likely false positives and tracklets with nowhere to go are decided on their own, at once:
-        # they never enter the graph, so they take no part in a loop closure.
+        # Likely false positives and tracklets with nowhere to go are decided on their own, at once. A likely
+        # false positive never closes a loop: it joins an object only where it fits the map as it is.
         for lk in looks:
             if not lk.cand or lk.false_alone:
                 k = NEW
                 if lk.cand:
-                    pend, G = group(self, [lk])
-                    k = decide(pend, G, 0.0).choice[0]
+                    pend, G = group(self, [lk], self.gate, local_only=True)
+                    k = decide(pend, G, 0.0).choice[0] if pend[0].cand else NEW
                 touched.add(self.commit(lk.t, k, lk.upto))
         joint = [lk for lk in looks if lk.cand and not lk.false_alone]
         if not joint:

@@ -33,10 +33,6 @@ from npslam_cli.optimize.refine import keep_flags, merge_duplicates
 from npslam_cli.optimize.tables import finish, iteration_frames, record, tables
 from npslam_cli.optimize.tracklets import build_tracklets
 
-# The refinement's detection sweeps gate only to bound the search (6.4 sigma in 2D): inside it the
-# CRP score decides, so a detection in the tail of its object's noise is not forced into a new one.
-SEARCH_GATE = 1.0 - 1e-9
-
 
 class _History:
     """Per-iteration records and tables (Figure 3 draws them)."""
@@ -107,7 +103,7 @@ def run_np_graph(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: P
         prev = assign.copy()
         assign, _ = merge_duplicates(p, sol, assign, keep, ev, alpha, cfg, log_p0, tr.of)
         w, c = p.world(poses)
-        inp = AssociationInput(w, c, p.label, p.score, ev, alpha, cfg.dp_concentration, log_p0, SEARCH_GATE,
+        inp = AssociationInput(w, c, p.label, p.score, ev, alpha, cfg.dp_concentration, log_p0, cfg.gate_chi2,
                                cfg.soft_counts, None, p.frame_index if cfg.one_detection_per_frame else None)
         assign = associate(inp, assign, cfg.max_sweeps).assignment
         keep = keep_flags(assign, ev, alpha, cfg)

@@ -158,7 +158,6 @@ class IncrementalGraph(PoseGraph):
         super().__init__(planar)
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(relinearize_threshold)
-        params.relinearizeSkip = 1
         self.isam = gtsam.ISAM2(params)
         self.estimate = gtsam.Values()
 

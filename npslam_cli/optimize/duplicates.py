@@ -37,15 +37,20 @@ def merge_online(rp: _Replay, touched: set[int]) -> set[int]:
         if a not in labels or a in used:
             continue
         oa = rp.objects[a]
-        scored: list[tuple[float, int]] = []
+        near: list[tuple[float, int]] = []
         for b in mapped:
             ob = rp.objects[b]
             if b == a or b in used or labels[b] != labels[a] or oa.frames & ob.frames:
                 continue
             r = rp.position(a) - rp.position(b)
             bound = min(2.0 * (oa.bound + ob.bound), float(rp.drift.variance(oa.last, ob.last))) + cfg.local_sigma**2
-            if float(r @ r) > rp.thresh * bound:
-                continue
+            if float(r @ r) <= rp.thresh * bound:
+                near.append((float(r @ r) / bound, b))
+        # the two nearest (in their bound's units) are the partner and its rival: enough to see if one is clearly it
+        scored: list[tuple[float, int]] = []
+        for _, b in sorted(near)[:2]:
+            ob = rp.objects[b]
+            r = rp.position(a) - rp.position(b)
             J = rp.g.joint_covariance([], [a, b])
             d = rp.d
             S = J[:d, :d] + J[d:, d:] - J[:d, d:] - J[d:, :d] + cfg.local_sigma**2 * np.eye(d)

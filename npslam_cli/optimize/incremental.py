@@ -256,16 +256,19 @@ def associate_incremental(p: Problem, poses0: np.ndarray, tr: Tracklets, ev: np.
             if rp.tr_obj[t] < 0 and upto > 0 and (upto == len(tr.members[t]) or upto >= READY):
                 ready.append((t, upto))
         closures = 0
+        new: set[int] = set()
         if ready:
             new, closures = rp.decide_ready(ready, t0, final)
             touched |= new
         rp.update(cfg.isam_extra_steps if closures else 0)
         rp.refresh(touched)
-        if touched:
-            touched = merge_online(rp, touched)
-            if touched:
+        # duplicates: objects given a new pass, and after a loop closure (the map moved) every object seen now
+        suspects = touched if closures else new
+        if suspects:
+            merged = merge_online(rp, suspects)
+            if merged:
                 rp.update()
-                rp.refresh(touched)
+                rp.refresh(merged)
         live = [t for t in live if rp.done[t] < len(tr.members[t])]
     assign = np.full(len(p.det), -1, dtype=np.int64)
     keep: dict[int, bool] = {}

@@ -91,7 +91,7 @@ class OptimizeConfig(_Section):
         True, description="an object makes at most one detection per frame (mutual exclusion)"
     )
     pass_gap: int = Field(10, ge=1, description="frames without a detection that end a pass over an object (a tracklet)")
-    chunk_frames: int = Field(10, ge=1, description="frames added to the incremental graph (ISAM2) per update")
+    chunk_frames: int = Field(20, ge=1, description="frames added to the incremental graph (ISAM2) per update")
     closure_log_odds: float = Field(4.6, gt=0, description="a tracklet-to-object choice is taken only when every "
                                     "hypothesis within this log posterior ratio of the best agrees with it (4.6 = 100:1)")
     max_defer: int = Field(150, ge=0, description="frames a tracklet may wait for a clear decision; then it is a new object")

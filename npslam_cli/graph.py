@@ -7,13 +7,14 @@ BearingRangeFactor with the covariance carried into bearing/range by first-order
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable
 from typing import Any
 
 import gtsam
 import numpy as np
 
-from npslam_cli.geometry import from_matrices, planar, to_matrices, yaw_of
+from npslam_cli.geometry import from_matrices, planar
 
 X = gtsam.symbol_shorthand.X
 L = gtsam.symbol_shorthand.L
@@ -50,10 +51,10 @@ class PoseGraph:
         self.object_ids.append(k)
 
     def _pose(self, row: np.ndarray) -> Any:
-        row = np.asarray(row, dtype=float)
-        if self.planar:
-            return gtsam.Pose2(row[0], row[1], float(yaw_of(row[None])[0]))
-        return gtsam.Pose3(to_matrices(row[None])[0])
+        x, y, z, qx, qy, qz, qw = (float(v) for v in row[:7])
+        if self.planar:  # the heading of the quaternion, as geometry.yaw_of, in scalar math (called per factor)
+            return gtsam.Pose2(x, y, math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz)))
+        return gtsam.Pose3(gtsam.Rot3.Quaternion(qw, qx, qy, qz), gtsam.Point3(x, y, z))
 
     # -- factors ---------------------------------------------------------------------------
     def add_prior(self, i: int, pose: np.ndarray, sigma: float) -> None:

@@ -80,24 +80,37 @@ def score(pend: list[Pending], G: np.ndarray, choice: list[int]) -> float:
     return total + float(log_gauss(np.concatenate(r), C))
 
 
-def _assign(pend: list[Pending], delta: np.ndarray, conflicts: set[tuple[int, int]]) -> list[int]:
-    """Each tracklet's best choice given an offset, greedily by gain; co-visible tracklets never share an object."""
-    gains = []
-    for i, t in enumerate(pend):
-        if not t.cand:
-            continue
-        spread = t.S + _SEED_SIGMA**2 * np.eye(t.r.shape[1])[None]
-        g = t.prior + log_gauss(t.r - delta[None], spread) - t.new_score
-        gains += [(float(g[c]), i, t.cand[c]) for c in range(len(g)) if g[c] > 0]
-    gains.sort(key=lambda x: (-x[0], x[1], x[2]))
-    choice = [NEW] * len(pend)
-    taken: dict[int, list[int]] = {}
-    for _, i, j in gains:
-        if choice[i] != NEW or any((min(i, o), max(i, o)) in conflicts for o in taken.get(j, [])):
-            continue
-        choice[i] = j
-        taken.setdefault(j, []).append(i)
-    return choice
+class _Seeds:
+    """Every pairing of the group stacked once, so that assigning under an offset is one vectorised step."""
+
+    def __init__(self, pend: list[Pending]) -> None:
+        rows = [(i, c) for i, t in enumerate(pend) for c in range(len(t.cand))]
+        self.i = np.array([i for i, _ in rows], dtype=np.int64)
+        self.obj = np.array([pend[i].cand[c] for i, c in rows], dtype=np.int64)
+        d = next((t.r.shape[1] for t in pend if len(t.r)), 2)
+        self.r = np.array([pend[i].r[c] for i, c in rows]).reshape(-1, d)
+        spread = np.array([pend[i].S[c] for i, c in rows]).reshape(-1, d, d) + _SEED_SIGMA**2 * np.eye(d)[None]
+        self.Si = np.linalg.inv(spread) if len(rows) else spread
+        logdet = np.linalg.slogdet(spread)[1] if len(rows) else np.zeros(0)
+        prior = np.array([pend[i].prior[c] - pend[i].new_score for i, c in rows])
+        self.const = prior - 0.5 * (logdet + d * np.log(2.0 * np.pi)) if len(rows) else np.zeros(0)
+        self.n = len(pend)
+
+    def assign(self, delta: np.ndarray, conflicts: set[tuple[int, int]]) -> list[int]:
+        """Each tracklet's best choice given an offset, greedily by gain; co-visible tracklets never share an object."""
+        e = self.r - delta[None]
+        gain = self.const - 0.5 * np.einsum("ni,nij,nj->n", e, self.Si, e)
+        choice = [NEW] * self.n
+        taken: dict[int, list[int]] = {}
+        for q in np.lexsort((self.obj, self.i, -gain)):
+            if gain[q] <= 0:
+                break
+            i, j = int(self.i[q]), int(self.obj[q])
+            if choice[i] != NEW or any((min(i, o), max(i, o)) in conflicts for o in taken.get(j, [])):
+                continue
+            choice[i] = j
+            taken.setdefault(j, []).append(i)
+        return choice
 
 
 def _mean_offset(pend: list[Pending], choice: list[int]) -> np.ndarray | None:
@@ -110,12 +123,17 @@ def decide(pend: list[Pending], G: np.ndarray, log_odds: float, conflicts: set[t
     """The jointly compatible assignment of the pending tracklets (see the module docstring)."""
     conflicts = conflicts or set()
     d = next((t.r.shape[1] for t in pend if len(t.r)), 2)
+    stack = _Seeds(pend)
     seeds = [np.zeros(d)] + [t.r[c] for t in pend for c in range(len(t.cand))]
     none = tuple([NEW] * len(pend))
     hyps: dict[tuple[int, ...], float] = {none: score(pend, G, list(none))}
+    tried: list[np.ndarray] = []
     for delta in seeds:
+        if any(float(np.sum((delta - u) ** 2)) < _SEED_SIGMA**2 for u in tried):
+            continue  # an offset this close to one tried already gives the same assignment
+        tried.append(delta)
         for _ in range(refine_steps):
-            choice = _assign(pend, delta, conflicts)
+            choice = stack.assign(delta, conflicts)
             key = tuple(choice)
             if key not in hyps:
                 hyps[key] = score(pend, G, choice)

@@ -98,10 +98,17 @@ def associate(inp: AssociationInput, init: np.ndarray, max_sweeps: int) -> Assoc
         for j in range(n):
             key = (int(assign[j]), int(inp.frames[j]))
             seen[key] = seen.get(key, 0) + 1
+    # the points do not move during the sweeps: neighbours and the "new object" score once
+    neighbours = [np.asarray(nb, dtype=np.int64) for nb in tree.query_ball_point(inp.world, radius)] if tree else []
+    zero = np.zeros((1, counts.shape[1]))
+    new_score = np.array([log_beta + inp.log_p0 + float(log_predictive(inp.alpha, zero, int(inp.labels[i]),
+                                                                         float(inp.scores[i]), inp.soft)[0]) for i in range(n)])
     total_changed, sweeps = 0, 0
+    todo = np.arange(n)
     for sweeps in range(1, max_sweeps + 1):  # noqa: B007
         changed = 0
-        for i in range(n):
+        touched = np.zeros(cap, dtype=bool)  # clusters that gained or lost a member in this sweep
+        for i in todo.tolist():
             k_old = assign[i]
             size[k_old] -= 1.0
             sum_w[k_old] -= inp.world[i]
@@ -114,16 +121,13 @@ def associate(inp: AssociationInput, init: np.ndarray, max_sweeps: int) -> Assoc
                 sum_w[k_old] = 0.0
                 sum_c[k_old] = 0.0
                 counts[k_old] = 0.0
-            assert tree is not None
-            neigh = tree.query_ball_point(inp.world[i], radius[i])
-            cands = np.unique(assign[[j for j in neigh if j != i]]) if len(neigh) > 1 else np.zeros(0, np.int64)
+            neigh = neighbours[i]
+            cands = np.unique(assign[neigh[neigh != i]]) if len(neigh) > 1 else np.zeros(0, np.int64)
             cands = cands[size[cands] > 0.5]
             if inp.frames is not None and len(cands):
                 f = int(inp.frames[i])
                 cands = cands[[seen.get((int(k), f), 0) == 0 for k in cands]]
-            best_k, best = -1, log_beta + inp.log_p0 + float(
-                log_predictive(inp.alpha, np.zeros((1, counts.shape[1])), int(inp.labels[i]), float(inp.scores[i]), inp.soft)[0]
-            )
+            best_k, best = -1, float(new_score[i])
             if len(cands):
                 nk = size[cands]
                 mu = sum_w[cands] / nk[:, None]
@@ -146,6 +150,7 @@ def associate(inp: AssociationInput, init: np.ndarray, max_sweeps: int) -> Assoc
                 best_k = k_old if size[k_old] < 0.5 else free.pop()
             if best_k != k_old:
                 changed += 1
+                touched[k_old] = touched[best_k] = True
                 fixed_cov.pop(int(k_old), None)
                 fixed_cov.pop(int(best_k), None)
                 if size[k_old] < 0.5:
@@ -159,7 +164,9 @@ def associate(inp: AssociationInput, init: np.ndarray, max_sweeps: int) -> Assoc
             sum_c[best_k] += inp.cov[i]
             counts[best_k] += inp.evidence[i]
         total_changed += changed
-        if changed == 0:
+        # only a detection next to a cluster that changed can change its mind in the next sweep
+        todo = np.array([i for i in range(n) if touched[assign[i]] or touched[assign[neighbours[i]]].any()], dtype=np.int64)
+        if changed == 0 or not len(todo):
             break
     final = compact(assign)
     return AssociationResult(final, total_changed, sweeps)

@@ -94,29 +94,44 @@ def run_np_graph(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: P
              n_moved(tr.of, assign))
     # 3+. batch refinement: solve, merge, re-associate, class posterior, prune
     sol: Solution | None = None
+    settled = False
     for it in range(cfg.refine_iters):
         if progress:
             progress("refine", it + 1, cfg.refine_iters)
         t0 = time.perf_counter()
         sol = solve(p, poses, prune_false_positives(assign, keep), cfg)
         poses = sol.poses
-        prev = assign.copy()
+        prev, prev_keep = assign.copy(), keep
         assign, _ = merge_duplicates(p, sol, assign, keep, ev, alpha, cfg, log_p0, tr.of)
         w, c = p.world(poses)
         inp = AssociationInput(w, c, p.label, p.score, ev, alpha, cfg.dp_concentration, log_p0, cfg.gate_chi2,
                                cfg.soft_counts, None, p.frame_index if cfg.one_detection_per_frame else None)
         assign = associate(inp, assign, cfg.max_sweeps).assignment
         keep = keep_flags(assign, ev, alpha, cfg)
-        changed = n_moved(prev, assign)
         hist.add(poses, assign, _locations(p, poses, assign, sol.locations), keep, sol.error,
-                 time.perf_counter() - t0, changed)
+                 time.perf_counter() - t0, n_moved(prev, assign))
         if same_partition(prev, assign):
+            settled = _same_inliers(prev, prev_keep, assign, keep)
             break
-    # the map: the Gaussian MAP given the final association
+    # the map: the Gaussian MAP given the final association (the last solve's, when nothing changed after it)
     t0 = time.perf_counter()
-    sol = solve(p, poses, prune_false_positives(assign, keep), cfg)
+    reuse = sol is not None and settled
+    sol = _relabelled(sol, prev, assign) if sol is not None and reuse else solve(p, poses, prune_false_positives(assign, keep), cfg)
     locs = _locations(p, sol.poses, assign, sol.locations)
     hist.rows.pop()
     hist.tabs.pop()
     hist.add(sol.poses, assign, locs, keep, sol.error, time.perf_counter() - t0, 0)
     return finish(p, sol.poses, assign, locs, keep, alpha, ev, "np-graph", hist.rows, hist.tabs)
+
+
+def _same_inliers(a: np.ndarray, keep_a: dict[int, bool], b: np.ndarray, keep_b: dict[int, bool]) -> bool:
+    """Two associations of one partition leave the same measurements in the graph."""
+    return bool(np.array_equal(prune_false_positives(a, keep_a) >= 0, prune_false_positives(b, keep_b) >= 0))
+
+
+def _relabelled(sol: Solution, before: np.ndarray, after: np.ndarray) -> Solution:
+    """A solution under the ids of an equal partition."""
+    _, first = np.unique(after, return_index=True)
+    old_of = {int(after[i]): int(before[i]) for i in first}
+    locs = {k: sol.locations[o] for k, o in old_of.items() if o in sol.locations}
+    return Solution(sol.poses, locs, sol.error, sol.graph)

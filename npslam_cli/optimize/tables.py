@@ -19,22 +19,34 @@ def tables(p: Problem, poses: np.ndarray, assign: np.ndarray, locations: dict[in
     pose_df.insert(0, "frame", p.frames["frame"].to_numpy())
     w, _ = p.world(poses)
     kept = [k for k in sorted(locations) if keep.get(k, True)]
-    new_id = {k: n for n, k in enumerate(kept)}
-    rows = []
-    for k in kept:
-        members = assign == k
-        post = class_posterior(alpha, evidence[members].sum(axis=0))[0]
-        loc = np.zeros(3)
-        loc[: len(locations[k])] = locations[k][: 3]
-        spread = float(np.var(w[members], axis=0).mean()) if members.sum() > 1 else 0.0
-        row = {"object": new_id[k], "label": p.classes[int(np.argmax(post[1:]))], "x": loc[0], "y": loc[1],
-               "z": loc[2], "n_measurements": int(members.sum()), "p_false": float(post[0]), "var": spread}
-        row.update({f"p_{c}": float(post[n + 1]) for n, c in enumerate(p.classes)})
-        rows.append(row)
+    # per-object sums in one pass (the FbF iteration has one object per detection)
+    row_of = np.full(int(max(assign.max(initial=-1), max(kept, default=-1))) + 2, -1, dtype=np.int64)
+    row_of[kept] = np.arange(len(kept))
+    r = np.where(assign >= 0, row_of[np.maximum(assign, 0)], -1)
+    on = r >= 0
+    K = len(kept)
+    n_meas = np.bincount(r[on], minlength=K)
+    counts = np.zeros((K, evidence.shape[1]))
+    np.add.at(counts, r[on], evidence[on])
+    s1 = np.zeros((K, w.shape[1]))
+    s2 = np.zeros((K, w.shape[1]))
+    np.add.at(s1, r[on], w[on])
+    np.add.at(s2, r[on], w[on] ** 2)
+    mean = s1 / np.maximum(n_meas, 1)[:, None]
+    spread = np.where(n_meas > 1, np.maximum(s2 / np.maximum(n_meas, 1)[:, None] - mean**2, 0.0).mean(axis=1), 0.0)
+    post = class_posterior(alpha, counts) if K else np.zeros((0, evidence.shape[1]))
+    loc = np.zeros((K, 3))
+    for n, k in enumerate(kept):
+        loc[n, : len(locations[k])] = locations[k][:3]
+    data: dict[str, object] = {"object": np.arange(K), "label": [p.classes[int(i)] for i in np.argmax(post[:, 1:], axis=1)] if K else [],
+                               "x": loc[:, 0], "y": loc[:, 1], "z": loc[:, 2], "n_measurements": n_meas,
+                               "p_false": post[:, 0], "var": spread}
+    data.update({f"p_{c}": post[:, n + 1] for n, c in enumerate(p.classes)})
+    rows = data
     cols = ["object", "label", "x", "y", "z", "n_measurements", "p_false", "var"] + [f"p_{c}" for c in p.classes]
     types = {c: "float64" for c in cols} | {"object": "int64", "n_measurements": "int64", "label": "object"}
     obj_df = pd.DataFrame(rows, columns=cols).astype(types)  # typed even when every object was pruned
-    out = np.array([new_id.get(int(k), -1) if k >= 0 else -1 for k in assign], dtype=np.int64)
+    out = np.where(on, r, -1).astype(np.int64)
     assoc = pd.DataFrame({"det": p.det.astype(np.int64), "object": out})
     return pose_df, obj_df, assoc
 

@@ -52,30 +52,34 @@ def build_tracklets(p: Problem, poses: np.ndarray, ev: np.ndarray, alpha: np.nda
     active: list[int] = []
     order = np.argsort(p.frame_index, kind="stable")
     bounds = np.flatnonzero(np.diff(p.frame_index[order])) + 1
-    zero = np.zeros((1, ev.shape[1]))
+    new_score = np.log(beta) + log_p0 + _prior_predictive(alpha, p.label, p.score, soft)
+    eye = np.eye(d)[None]
     for idx in np.split(order, bounds) if n else []:
         f = int(p.frame_index[idx[0]])
         active = [k for k in active if last[k] >= f - gap]
-        new = np.array([log_beta_new(alpha, zero, int(p.label[i]), float(p.score[i]), soft, beta, log_p0) for i in idx])
         sc = np.full((len(idx), len(active)), -_NO)
         if active:
-            mu = np.stack([w[members[k][-RECENT:]].mean(axis=0) for k in active])
-            ck = np.stack([c[members[k][-RECENT:]].mean(axis=0) / len(members[k][-RECENT:]) for k in active])
+            recent = [members[k][-RECENT:] for k in active]
+            mu = np.stack([w[m].mean(axis=0) for m in recent])
+            ck = np.stack([c[m].mean(axis=0) / len(m) for m in recent])
             dv = drift.variance(np.array([last[k] for k in active]), np.full(len(active), f))
-            for a, i in enumerate(idx):
-                S = c[i][None] + ck + dv[:, None, None] * np.eye(d)[None]
-                r = w[i][None] - mu
-                ok = mahalanobis2(r, S) <= thresh
-                if not ok.any():
-                    continue
-                lp = log_predictive(alpha, np.stack([counts[k] for k in active]), int(p.label[i]), float(p.score[i]), soft)
-                nk = np.array([len(members[k]) for k in active], float)
-                sc[a] = np.where(ok, np.log(nk) + log_gauss(r, S) + lp, -_NO)
-        # columns: the active tracklets, then one "new tracklet" column per detection
-        cost = np.full((len(idx), len(active) + len(idx)), _NO)
-        cost[:, : len(active)] = -sc
-        cost[np.arange(len(idx)), len(active) + np.arange(len(idx))] = -new
-        rows, cols = linear_sum_assignment(cost)
+            cnt = np.stack([counts[k] for k in active])
+            lognk = np.log(np.array([len(members[k]) for k in active], float))
+            S = c[idx][:, None] + (ck + dv[:, None, None] * eye)[None]  # (detections, active, d, d)
+            r = w[idx][:, None] - mu[None]
+            ok = mahalanobis2(r, S) <= thresh
+            for a in np.flatnonzero(ok.any(axis=1)):
+                i = int(idx[a])
+                lp = log_predictive(alpha, cnt, int(p.label[i]), float(p.score[i]), soft)
+                sc[a] = np.where(ok[a], lognk + log_gauss(r[a], S[a]) + lp, -_NO)
+        if len(idx) == 1 and not active:
+            rows, cols = np.zeros(1, np.int64), np.zeros(1, np.int64)  # one detection, nothing to match: new
+        else:
+            # columns: the active tracklets, then one "new tracklet" column per detection
+            cost = np.full((len(idx), len(active) + len(idx)), _NO)
+            cost[:, : len(active)] = -sc
+            cost[np.arange(len(idx)), len(active) + np.arange(len(idx))] = -new_score[idx]
+            rows, cols = linear_sum_assignment(cost)
         for a, col in zip(rows, cols, strict=True):
             i = int(idx[a])
             if col < len(active) and sc[a, col] > -_NO / 2:
@@ -93,7 +97,9 @@ def build_tracklets(p: Problem, poses: np.ndarray, ev: np.ndarray, alpha: np.nda
     return Tracklets(of, [np.array(m, dtype=np.int64) for m in members])
 
 
-def log_beta_new(alpha: np.ndarray, zero: np.ndarray, label: int, score: float, soft: bool, beta: float,
-                 log_p0: float) -> float:
-    """The CRP score of opening a new table: log beta + log p0 + the prior predictive of the label."""
-    return float(np.log(beta) + log_p0 + log_predictive(alpha, zero, label, score, soft)[0])
+def _prior_predictive(alpha: np.ndarray, labels: np.ndarray, scores: np.ndarray, soft: bool) -> np.ndarray:
+    """log of each detection's label under the Dirichlet prior alone (class_model.log_predictive with no counts)."""
+    pred_s = alpha[labels] / alpha.sum()
+    if not soft:
+        return np.asarray(np.log(pred_s))
+    return np.asarray(np.log(scores * pred_s + (1.0 - scores) * alpha[0] / alpha.sum()))

@@ -99,7 +99,6 @@ class OptimizeConfig(_Section):
                               "is below this (candidates of another class)")
     local_sigma: float = Field(0.05, ge=0, description="local noise of a tracklet-object pairing beyond their means' (m)")
     isam_extra_steps: int = Field(1, ge=0, description="extra ISAM2 iterations after a chunk with new associations")
-    refine_iters: int = Field(5, ge=0, description="batch refinement iterations after the incremental pass")
     merge_moves: bool = Field(True, description="split and merge moves tested by re-solving the graph "
                               "(optimize.split_objects, optimize.merge_objects)")
     merge_gate: float = Field(0.9999, gt=0, lt=1, description="chi-square gate on two objects' marginals for a merge")
@@ -113,7 +112,8 @@ class OptimizeConfig(_Section):
     tau: float = Field(0.5, gt=0, lt=1, description="drop objects whose p(label 0) exceeds tau")
     min_measurements: int = Field(3, ge=1, description="drop objects with fewer measurements (m_min): a detection or two "
                                   "alone is weak evidence of an object, and they are what a detection swap leaves behind")
-    max_iters: int = Field(10, ge=1)
+    max_iters: int = Field(10, ge=1, description="np-graph iterations: 0 FbF, 1 tracklets, 2 incremental, then "
+                           "batch refinement until no assignment changes")
     max_sweeps: int = Field(20, ge=1, description="association sweeps per iteration")
     robust_kernel: Literal["cauchy", "huber", "dcs", "gemanmcclure"] = "gemanmcclure"
     robust_k: float = Field(3.0, gt=0, description="robust kernel parameter (r-slam)")

@@ -66,41 +66,44 @@ class PoseGraph:
         else:
             self.graph.add(gtsam.PriorFactorPose3(X(i), self._pose(pose), noise))
 
-    def add_odometry(self, i: int, j: int, pose_i: np.ndarray, pose_j: np.ndarray,
-                     sigma_xy: float, sigma_theta: float) -> None:
-        """A between-factor for the relative motion from pose i to pose j."""
-        a, b = self._pose(pose_i), self._pose(pose_j)
-        rel = a.between(b)
-        if self.planar:
-            noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([sigma_xy, sigma_xy, sigma_theta]))
-            self.graph.add(gtsam.BetweenFactorPose2(X(i), X(j), rel, noise))
-        else:
-            noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([sigma_theta] * 3 + [sigma_xy] * 3))
-            self.graph.add(gtsam.BetweenFactorPose3(X(i), X(j), rel, noise))
+    def odometry_step(self, pose_i: np.ndarray, pose_j: np.ndarray, sigma_xy: float, sigma_theta: float) -> tuple[Any, Any]:
+        """The relative motion from pose i to pose j and its noise model (what a between-factor holds)."""
+        rel = self._pose(pose_i).between(self._pose(pose_j))
+        sig = [sigma_xy, sigma_xy, sigma_theta] if self.planar else [sigma_theta] * 3 + [sigma_xy] * 3
+        return rel, gtsam.noiseModel.Diagonal.Sigmas(np.array(sig))
 
-    def add_measurement(self, i: int, k: int, offset: np.ndarray, cov: np.ndarray,
-                        robust: str | None = None, robust_k: float = 1.0) -> None:
-        """Object k seen from pose i at `offset` (sensor frame) with Cartesian covariance `cov`."""
+    def add_odometry(self, i: int, j: int, pose_i: np.ndarray, pose_j: np.ndarray,
+                     sigma_xy: float, sigma_theta: float, step: tuple[Any, Any] | None = None) -> None:
+        """A between-factor for the relative motion from pose i to pose j (`step`: odometry_step's, when cached)."""
+        rel, noise = step or self.odometry_step(pose_i, pose_j, sigma_xy, sigma_theta)
+        self.graph.add((gtsam.BetweenFactorPose2 if self.planar else gtsam.BetweenFactorPose3)(X(i), X(j), rel, noise))
+
+    def bearing_range(self, offset: np.ndarray, cov: np.ndarray) -> tuple[Any, float, Any]:
+        """A position measurement as gtsam's bearing, range and Gaussian noise (the Cartesian covariance
+        carried into bearing/range to first order)."""
         o = np.asarray(offset, dtype=float)
         if self.planar:
             x, y = o[0], o[1]
             r = max(float(np.hypot(x, y)), 1e-6)
             J = np.array([[-y / r**2, x / r**2], [x / r, y / r]])
             S = J @ cov[:2, :2] @ J.T
-            model: gtsam.noiseModel.Base = gtsam.noiseModel.Gaussian.Covariance(S + np.eye(2) * 1e-12)
-            if robust:
-                model = gtsam.noiseModel.Robust.Create(_KERNELS[robust].Create(robust_k), model)
-            self.graph.add(gtsam.BearingRangeFactor2D(X(i), L(k), gtsam.Rot2.fromAngle(np.arctan2(y, x)), r, model))
-        else:
-            r = max(float(np.linalg.norm(o[:3])), 1e-6)
-            u = gtsam.Unit3(gtsam.Point3(*o[:3]))
-            B = u.basis()
-            J = np.vstack([B.T / r, (o[:3] / r)[None, :]])
-            S = J @ cov @ J.T
-            model = gtsam.noiseModel.Gaussian.Covariance(S + np.eye(3) * 1e-12)
-            if robust:
-                model = gtsam.noiseModel.Robust.Create(_KERNELS[robust].Create(robust_k), model)
-            self.graph.add(gtsam.BearingRangeFactor3D(X(i), L(k), u, r, model))
+            return gtsam.Rot2.fromAngle(np.arctan2(y, x)), r, gtsam.noiseModel.Gaussian.Covariance(S + np.eye(2) * 1e-12)
+        r = max(float(np.linalg.norm(o[:3])), 1e-6)
+        u = gtsam.Unit3(gtsam.Point3(*o[:3]))
+        B = u.basis()
+        J = np.vstack([B.T / r, (o[:3] / r)[None, :]])
+        S = J @ cov @ J.T
+        return u, r, gtsam.noiseModel.Gaussian.Covariance(S + np.eye(3) * 1e-12)
+
+    def add_measurement(self, i: int, k: int, offset: np.ndarray, cov: np.ndarray,
+                        robust: str | None = None, robust_k: float = 1.0,
+                        model: tuple[Any, float, Any] | None = None) -> None:
+        """Object k seen from pose i at `offset` (sensor frame) with Cartesian covariance `cov`
+        (`model`: bearing_range's, when cached)."""
+        bearing, r, noise = model or self.bearing_range(offset, cov)
+        if robust:
+            noise = gtsam.noiseModel.Robust.Create(_KERNELS[robust].Create(robust_k), noise)
+        self.graph.add((gtsam.BearingRangeFactor2D if self.planar else gtsam.BearingRangeFactor3D)(X(i), L(k), bearing, r, noise))
 
     # -- solving ---------------------------------------------------------------------------
     def error(self) -> float:

@@ -68,6 +68,51 @@ def same_partition(a: np.ndarray, b: np.ndarray) -> bool:
     return bool(np.array_equal(compact(a), compact(b)))
 
 
+def _unsettled(inp: AssociationInput, assign: np.ndarray, neighbours: list[np.ndarray], new_score: np.ndarray,
+               size: np.ndarray, sum_w: np.ndarray, sum_c: np.ndarray, counts: np.ndarray,
+               seen: dict[tuple[int, int], int], thresh: float) -> np.ndarray:
+    """The detections whose best choice, scored as the first sweep would (without themselves), is not
+    their cluster: all at once, so a sweep from a settled association visits only those."""
+    n, d = inp.world.shape
+    if not n:
+        return np.zeros(0, dtype=np.int64)
+    pi, pk = [], []
+    for i in range(n):
+        ks = np.unique(assign[neighbours[i]])
+        pi.append(np.full(len(ks), i))
+        pk.append(ks)
+    i_, k_ = np.concatenate(pi), np.concatenate(pk)
+    own = k_ == assign[i_]
+    nk = size[k_] - own
+    sw = sum_w[k_] - own[:, None] * inp.world[i_]
+    sc_ = sum_c[k_] - own[:, None, None] * inp.cov[i_]
+    cnt = counts[k_] - own[:, None] * inp.evidence[i_]
+    valid = nk > 0.5
+    if inp.frames is not None:
+        valid &= np.array([seen.get((int(k), int(inp.frames[i])), 0) - int(o) == 0
+                           for i, k, o in zip(i_.tolist(), k_.tolist(), own.tolist(), strict=True)])
+    safe = np.maximum(nk, 1.0)
+    S = inp.cov[i_] + sc_ / safe[:, None, None] ** 2
+    r = inp.world[i_] - sw / safe[:, None]
+    m2 = np.einsum("ki,kij,kj->k", r, np.linalg.inv(S), r)
+    total = inp.alpha.sum() + cnt.sum(axis=1)
+    lab = inp.labels[i_]
+    pred = (inp.alpha[lab] + cnt[np.arange(len(i_)), lab]) / total
+    if inp.soft:
+        q = inp.scores[i_]
+        pred = q * pred + (1.0 - q) * (inp.alpha[0] + cnt[:, 0]) / total
+    score = np.log(safe) - 0.5 * (m2 + np.linalg.slogdet(S)[1] + d * np.log(2.0 * np.pi)) + np.log(pred)
+    score = np.where(valid & (m2 <= thresh), score, -np.inf)
+    best = np.full(n, -np.inf)
+    np.maximum.at(best, i_, score)
+    stay = np.full(n, -np.inf)
+    np.maximum.at(stay, i_[own], score[own])
+    # settled: its own cluster is the best choice, or it is alone and a new object is its best choice
+    alone = size[assign] < 1.5
+    settled = np.where(alone, new_score >= best, (stay >= best) & (stay >= new_score))
+    return np.flatnonzero(~settled).astype(np.int64)
+
+
 def associate(inp: AssociationInput, init: np.ndarray, max_sweeps: int) -> AssociationResult:
     """MAP sweeps of the CRP association from `init` until no assignment changes."""
     n, d = inp.world.shape
@@ -104,7 +149,7 @@ def associate(inp: AssociationInput, init: np.ndarray, max_sweeps: int) -> Assoc
     new_score = np.array([log_beta + inp.log_p0 + float(log_predictive(inp.alpha, zero, int(inp.labels[i]),
                                                                          float(inp.scores[i]), inp.soft)[0]) for i in range(n)])
     total_changed, sweeps = 0, 0
-    todo = np.arange(n)
+    todo = np.arange(n) if fixed_cov else _unsettled(inp, assign, neighbours, new_score, size, sum_w, sum_c, counts, seen, thresh)
     for sweeps in range(1, max_sweeps + 1):  # noqa: B007
         changed = 0
         touched = np.zeros(cap, dtype=bool)  # clusters that gained or lost a member in this sweep

@@ -89,7 +89,8 @@ class _Replay:
             rows.append(T.copy())
         for t, row in zip(range(t0, t1), from_matrices(np.stack(rows)), strict=True):
             self.g.add_pose(t, row)
-            self.g.add_odometry(t - 1, t, self.p.odometry[t - 1], self.p.odometry[t], self.p.sigma_xy, self.p.sigma_theta)
+            self.g.add_odometry(t - 1, t, self.p.odometry[t - 1], self.p.odometry[t], self.p.sigma_xy, self.p.sigma_theta,
+                                self.p.odometry_step(t))
 
     def update(self, extra_steps: int = 0) -> None:
         """Solve the buffered chunk (ISAM2); cached poses and positions are read again when asked."""
@@ -116,7 +117,8 @@ class _Replay:
 
     def _factors(self, k: int, dets: list[int]) -> None:
         for i in dets:
-            self.g.add_measurement(int(self.p.frame_index[i]), k, self.p.offset[i], self.p.cov[i])
+            self.g.add_measurement(int(self.p.frame_index[i]), k, self.p.offset[i], self.p.cov[i],
+                                   model=self.p.measurement_model(i))
 
     def commit(self, t: int, k: int, upto: int) -> int:
         """Give tracklet t's members done..upto to object k (NEW: a new object); returns the object."""

@@ -95,9 +95,9 @@ def run_np_graph(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: P
     # 3+. batch refinement: solve, merge, re-associate, class posterior, prune
     sol: Solution | None = None
     settled = False
-    for it in range(cfg.refine_iters):
+    for it in range(3, cfg.max_iters + 1):  # iterations 0-2 were the levels above
         if progress:
-            progress("refine", it + 1, cfg.refine_iters)
+            progress("refine", it, cfg.max_iters)
         t0 = time.perf_counter()
         sol = solve(p, poses, prune_false_positives(assign, keep), cfg)
         poses = sol.poses
@@ -118,9 +118,9 @@ def run_np_graph(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: P
     reuse = sol is not None and settled
     sol = _relabelled(sol, prev, assign) if sol is not None and reuse else solve(p, poses, prune_false_positives(assign, keep), cfg)
     locs = _locations(p, sol.poses, assign, sol.locations)
-    hist.rows.pop()
+    last = hist.rows.pop()  # the last iteration's row now holds the final map (and keeps its count of changes)
     hist.tabs.pop()
-    hist.add(sol.poses, assign, locs, keep, sol.error, time.perf_counter() - t0, 0)
+    hist.add(sol.poses, assign, locs, keep, sol.error, last["seconds"] + time.perf_counter() - t0, int(last["n_changed"]))
     return finish(p, sol.poses, assign, locs, keep, alpha, ev, "np-graph", hist.rows, hist.tabs)
 
 

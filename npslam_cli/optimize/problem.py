@@ -4,7 +4,8 @@ the factor-graph solve given an association (solve -> Solution)."""
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -39,6 +40,22 @@ class Problem:
     sigma_theta: float
     prior_sigma: float
     gt_object: np.ndarray | None
+    _factors: dict[str, list[Any]] = field(default_factory=dict, repr=False)
+
+    def measurement_model(self, i: int) -> Any:
+        """gtsam's bearing, range and noise of measurement i (built once, shared by every solve)."""
+        cache = self._factors.setdefault("meas", [None] * len(self.det))
+        if cache[i] is None:
+            cache[i] = PoseGraph(self.planar).bearing_range(self.offset[i], self.cov[i])
+        return cache[i]
+
+    def odometry_step(self, t: int) -> Any:
+        """gtsam's relative motion and noise from frame t-1 to frame t (built once)."""
+        cache = self._factors.setdefault("odom", [None] * len(self.odometry))
+        if cache[t] is None:
+            cache[t] = PoseGraph(self.planar).odometry_step(self.odometry[t - 1], self.odometry[t], self.sigma_xy,
+                                                            self.sigma_theta)
+        return cache[t]
 
     @property
     def dim(self) -> int:
@@ -96,7 +113,7 @@ def solve(p: Problem, poses: np.ndarray, assign: np.ndarray, cfg: OptimizeConfig
         g.add_pose(t, row)
     g.add_prior(0, p.odometry[0], p.prior_sigma)
     for t in range(1, len(poses)):
-        g.add_odometry(t - 1, t, p.odometry[t - 1], p.odometry[t], p.sigma_xy, p.sigma_theta)
+        g.add_odometry(t - 1, t, p.odometry[t - 1], p.odometry[t], p.sigma_xy, p.sigma_theta, p.odometry_step(t))
     w, _ = p.world(poses)
     ids = np.unique(assign[assign >= 0])
     for k in ids:
@@ -105,7 +122,7 @@ def solve(p: Problem, poses: np.ndarray, assign: np.ndarray, cfg: OptimizeConfig
         g.add_object(int(k), loc)
     for i in np.flatnonzero(assign >= 0):
         g.add_measurement(int(p.frame_index[i]), int(assign[i]), p.offset[i], p.cov[i], robust,
-                          cfg.robust_k if robust_k is None else robust_k)
+                          cfg.robust_k if robust_k is None else robust_k, p.measurement_model(int(i)))
     err = g.optimize(cfg.lm_max_iterations)
     objs = g.objects()
     return Solution(g.poses(), {int(k): objs[n] for n, k in enumerate(g.object_ids)}, err, g)
@@ -158,7 +175,7 @@ def solve_incremental(p: Problem, poses: np.ndarray, assign: np.ndarray, cfg: Op
         for t in range(t0, t1):
             T = T @ rel[t - 1]
             g.add_pose(t, from_matrices(T[None])[0])
-            g.add_odometry(t - 1, t, p.odometry[t - 1], p.odometry[t], p.sigma_xy, p.sigma_theta)
+            g.add_odometry(t - 1, t, p.odometry[t - 1], p.odometry[t], p.sigma_xy, p.sigma_theta, p.odometry_step(t))
         while pos < len(order) and p.frame_index[order[pos]] < t1:
             i = int(order[pos])
             k = int(assign[i])
@@ -166,7 +183,7 @@ def solve_incremental(p: Problem, poses: np.ndarray, assign: np.ndarray, cfg: Op
                 Ti = g.pose_matrix(int(p.frame_index[i]))
                 g.add_object(k, Ti[:3, :3] @ p.offset[i] + Ti[:3, 3])
                 seen.add(k)
-            g.add_measurement(int(p.frame_index[i]), k, p.offset[i], p.cov[i])
+            g.add_measurement(int(p.frame_index[i]), k, p.offset[i], p.cov[i], model=p.measurement_model(i))
             pos += 1
         g.update()
     g.solve_all()

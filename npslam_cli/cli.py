@@ -112,7 +112,7 @@ def _stage_progress() -> Iterator[Callable[[str, int, int], None]]:
 def simulate_cmd(
     out: Annotated[Path, typer.Argument(help="output folder (a measurement log)")],
     seed: Annotated[Optional[int], typer.Option(help="random seed")] = None,  # noqa: UP045
-    preset: Annotated[Optional[str], typer.Option(help="paper | hard")] = None,  # noqa: UP045
+    preset: Annotated[Optional[str], typer.Option(help="paper | hard | aliasing | tiles (K: --set simulate.tiles=K) | mu2016")] = None,  # noqa: UP045
     config: ConfigOpt = None,
     sets: SetOpt = None,
     force: ForceOpt = False,
@@ -186,7 +186,7 @@ def fbf_init_cmd(
 def optimize_cmd(
     init: Annotated[Path, typer.Argument(help="fbf-init output folder")],
     out: Annotated[Path, typer.Argument(help="output folder")],
-    method: Annotated[Optional[str], typer.Option(help="np-graph | ol | r-slam | nn | oracle")] = None,  # noqa: UP045
+    method: Annotated[Optional[str], typer.Option(help="np-graph | ol | r-slam | nn | mu2016 | oracle")] = None,  # noqa: UP045
     log: Annotated[Optional[Path], typer.Option(help="measurement log (default: the one fbf-init used)")] = None,  # noqa: UP045
     config: ConfigOpt = None,
     sets: SetOpt = None,
@@ -232,7 +232,7 @@ def report_cmd(
 def run_cmd(
     log: Annotated[Optional[Path], typer.Argument(help="measurement log or dataset (default: simulate the paper preset)")] = None,  # noqa: UP045
     out: Annotated[Path, typer.Option("--out", "-o", help="output folder")] = Path("runs/latest"),
-    methods: Annotated[str, typer.Option(help="comma-separated methods")] = "ol,r-slam,nn,np-graph,oracle",
+    methods: Annotated[str, typer.Option(help="comma-separated methods")] = "ol,r-slam,nn,mu2016,np-graph,oracle",
     seed: Annotated[Optional[int], typer.Option(help="simulation seed (no LOG)")] = None,  # noqa: UP045
     preset: Annotated[Optional[str], typer.Option(help="simulation preset (no LOG)")] = None,  # noqa: UP045
     config: ConfigOpt = None,

@@ -11,7 +11,8 @@ test use the *relative* covariance of the pairing, r = l_j - (R_ref o + t_ref):
 
 from one joint marginal over every reference pose and candidate object of the group (ISAM2's
 Bayes tree), so shared drift is counted once. Objects left out of the graph (likely false
-positives) use the odometry drift since they were last seen and no cross terms.
+positives, or seen too little) are not in the map: they are matched with their own noise only
+(no drift, no cross terms), so they never close a loop.
 """
 
 from __future__ import annotations
@@ -84,9 +85,8 @@ def look(rp: _Replay, t: int, upto: int) -> Look:
             r = rp.position(k) - wm
             # Two cheap upper bounds on the relative covariance: Var(a - b) <= 2 Var(a) + 2 Var(b) from the
             # absolute marginals, and the odometry drift since the object was last seen (more data only shrinks it)
-            bound = rp.loose_variance(k, rf)
-            if rp.solved(k):
-                bound = min(bound, 2.0 * (lever * px + ob.bound))
+            solved = rp.solved(k)
+            bound = min(rp.drift_variance(k, rf), 2.0 * (lever * px + ob.bound)) if solved else rp.local_variance(k)
             bound += float(np.trace(Cm))
             if float(r @ r) <= rp.thresh * (bound + cfg.local_sigma**2):
                 cand.append(k)
@@ -119,7 +119,7 @@ def group(rp: _Replay, looks: list[Look], thresh: float | None = None,
             A[blk, col_l[k]:col_l[k] + d] = np.eye(d)
             A[blk, col_x[lk.rf]:col_x[lk.rf] + dp] = -lk.Jx
         else:
-            loose[blk, blk] = rp.loose_variance(k, lk.rf) * np.eye(d)
+            loose[blk, blk] = rp.local_variance(k) * np.eye(d)
     if local_only:
         G = np.zeros((len(pairs) * d, len(pairs) * d))
     else:

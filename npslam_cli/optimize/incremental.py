@@ -179,10 +179,16 @@ class _Replay:
                 self._pos[k] = self.world(np.array(self.objects[k].members))[0].mean(axis=0)
         return self._pos[k]
 
-    def loose_variance(self, k: int, rf: int) -> float:
-        """Isotropic variance of an object relative to pose rf from the drift since it was seen (an upper bound)."""
+    def drift_variance(self, k: int, rf: int) -> float:
+        """Isotropic variance of object k relative to pose rf from the odometry drift since it was seen (an upper bound)."""
         o = self.objects[k]
-        return float(self.drift.variance(o.last, rf)) + self.p.cov[o.members[0]][0, 0] / len(o.members)
+        return float(self.drift.variance(o.last, rf)) + self.local_variance(k)
+
+    def local_variance(self, k: int) -> float:
+        """The noise of object k's mean position alone: what an object outside the graph is matched with. It is not
+        in the map, so it may not close a loop: a tracklet joins it only where it fits the estimate as it is."""
+        o = self.objects[k]
+        return float(self.p.cov[o.members[0]][0, 0]) / len(o.members)
 
     def refresh(self, touched: set[int]) -> None:
         for k in touched:

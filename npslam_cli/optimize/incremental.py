@@ -270,8 +270,8 @@ def associate_incremental(p: Problem, poses0: np.ndarray, tr: Tracklets, ev: np.
             touched |= new
         rp.update(cfg.isam_extra_steps if closures else 0)
         rp.refresh(touched)
-        # duplicates: objects given a new pass, and after a loop closure (the map moved) every object seen now
-        suspects = touched if closures else new
+        # duplicates: the objects given a new pass (the refinement tests every pair again on the whole map)
+        suspects = new
         if suspects:
             merged = merge_online(rp, suspects)
             if merged:

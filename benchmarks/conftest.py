@@ -14,7 +14,7 @@ RESULTS: dict[str, dict[str, float]] = {}
 
 # (label, numerator, denominator, target: the ratio should stay at or below it, or None)
 RATIOS: list[tuple[str, str, str, float | None]] = [
-    ("np-graph / mu2016, `npslam optimize` process, paper seed 0", "process np-graph", "process mu2016", None),
+    ("np-graph / mu2016, `npslam optimize` process, paper seed 0", "process np-graph", "process mu2016", 1.0),
     ("np-graph / oracle, in-process optimize, tiles K=10 seed 0", "tiles np-graph", "tiles oracle", 5.0),
 ]
 

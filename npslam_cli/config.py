@@ -84,9 +84,6 @@ class OptimizeConfig(_Section):
     alpha_class: float = Field(0.1, gt=0, description="Dirichlet prior on each real label")
     soft_counts: bool = Field(True, description="score q adds q to its label and 1-q to label 0")
     gate_chi2: float = Field(0.999, gt=0, lt=1, description="chi-square gate probability")
-    covariance: Literal["marginal", "fixed"] = Field(
-        "marginal", description="S_ik from gtsam marginals, or measurement noise only"
-    )
     one_detection_per_frame: bool = Field(
         True, description="an object makes at most one detection per frame (mutual exclusion)"
     )
@@ -99,14 +96,7 @@ class OptimizeConfig(_Section):
                               "is below this (candidates of another class)")
     local_sigma: float = Field(0.05, ge=0, description="local noise of a tracklet-object pairing beyond their means' (m)")
     isam_extra_steps: int = Field(1, ge=0, description="extra ISAM2 iterations after a chunk with new associations")
-    merge_moves: bool = Field(True, description="split and merge moves tested by re-solving the graph "
-                              "(optimize.split_objects, optimize.merge_objects)")
     merge_gate: float = Field(0.9999, gt=0, lt=1, description="chi-square gate on two objects' marginals for a merge")
-    merge_radius: float = Field(1.5, ge=0, description="also try same-class objects this close (m): drift hides "
-                                "from the marginals how far apart two passes over one object can be solved")
-    split_gate: float = Field(0.999, gt=0, lt=1, description="an object whose measurements fail this chi-square "
-                              "test after the solve is tried as two (split move)")
-    max_merge_trials: int = Field(40, ge=0, description="re-solves per iteration for merge moves")
     base_measure: Literal["uniform"] = "uniform"
     base_margin: float = Field(1.0, ge=0, description="margin around the mapped area for p0 (m)")
     tau: float = Field(0.5, gt=0, lt=1, description="drop objects whose p(label 0) exceeds tau")
@@ -117,11 +107,6 @@ class OptimizeConfig(_Section):
     max_sweeps: int = Field(20, ge=1, description="association sweeps per iteration")
     robust_kernel: Literal["cauchy", "huber", "dcs", "gemanmcclure"] = "gemanmcclure"
     robust_k: float = Field(3.0, gt=0, description="robust kernel parameter (r-slam)")
-    measurement_kernel: Literal["none", "cauchy", "huber", "dcs", "gemanmcclure"] = Field(
-        "cauchy", description="robust kernel on np-graph's pose-to-object factors (a wrong association then "
-                              "bends the trajectory less while split and merge moves repair it)"
-    )
-    measurement_kernel_k: float = Field(3.0, gt=0, description="its parameter (whitened units)")
     lm_max_iterations: int = Field(100, ge=1)
     mu2016_rounds: int = Field(5, ge=1, description="mu2016: association rounds, each a backward sweep and one batch solve")
     mu2016_dp_alpha: float = Field(0.9, gt=0, description="mu2016: a detection joins the best object when "

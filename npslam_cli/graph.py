@@ -52,6 +52,8 @@ class PoseGraph:
 
     def _pose(self, row: np.ndarray) -> Any:
         x, y, z, qx, qy, qz, qw = (float(v) for v in row[:7])
+        norm = math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw) or 1.0
+        qx, qy, qz, qw = qx / norm, qy / norm, qz / norm, qw / norm
         if self.planar:  # the heading of the quaternion, as geometry.yaw_of, in scalar math (called per factor)
             return gtsam.Pose2(x, y, math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz)))
         return gtsam.Pose3(gtsam.Rot3.Quaternion(qw, qx, qy, qz), gtsam.Point3(x, y, z))

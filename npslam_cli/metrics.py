@@ -43,9 +43,14 @@ def alignment(est: pd.DataFrame, ref: pd.DataFrame, align: str = "auto",
     kind = {"always": group, "auto": group if frames_differ(est, ref) else "none"}.get(align, align)
     if kind == "none":
         return kind, None
+    from evo.core.geometry import GeometryException
+
     r, e = sync.associate_trajectories(_evo_traj(ref), _evo_traj(est), max_diff=0.02)
     d = 2 if kind == "se2" else 3
-    R, t, _ = umeyama_alignment(e.positions_xyz[:, :d].T, r.positions_xyz[:, :d].T, False)
+    try:
+        R, t, _ = umeyama_alignment(e.positions_xyz[:, :d].T, r.positions_xyz[:, :d].T, False)
+    except GeometryException:  # degenerate (one pose, a standstill, a straight line in 3D): nothing to align
+        return "none", None
     T = np.eye(4)
     T[:d, :d], T[:d, 3] = R, t
     return kind, T

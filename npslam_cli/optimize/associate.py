@@ -53,14 +53,21 @@ def compact(assign: np.ndarray) -> np.ndarray:
 
 
 def n_moved(before: np.ndarray, after: np.ndarray) -> int:
-    """Measurements that changed object: those not in the majority of their new object's former ids."""
+    """Measurements that changed object: all but those kept by a one-to-one matching of old to new
+    objects (greedy on the overlap counts), so splits and merges count as moves."""
     if not len(before):
         return 0
     pairs, counts = np.unique(np.column_stack([after, before]), axis=0, return_counts=True)
-    best: dict[int, int] = {}
-    for (a, _), c in zip(pairs.tolist(), counts.tolist(), strict=True):
-        best[a] = max(best.get(a, 0), c)
-    return int(len(before) - sum(best.values()))
+    used_new: set[int] = set()
+    used_old: set[int] = set()
+    kept = 0
+    for q in np.argsort(-counts, kind="stable"):
+        a, b = int(pairs[q, 0]), int(pairs[q, 1])
+        if a not in used_new and b not in used_old:
+            used_new.add(a)
+            used_old.add(b)
+            kept += int(counts[q])
+    return int(len(before) - kept)
 
 
 def same_partition(a: np.ndarray, b: np.ndarray) -> bool:
@@ -72,7 +79,9 @@ def _unsettled(inp: AssociationInput, assign: np.ndarray, neighbours: list[np.nd
                size: np.ndarray, sum_w: np.ndarray, sum_c: np.ndarray, counts: np.ndarray,
                seen: dict[tuple[int, int], int], thresh: float) -> np.ndarray:
     """The detections whose best choice, scored as the first sweep would (without themselves), is not
-    their cluster: all at once, so a sweep from a settled association visits only those."""
+    their cluster: all at once, so the first sweep visits only those (and the next ones the detections
+    next to what changed). The fixed point is the same kind of MAP, not always the same one a full
+    first sweep in detection order would reach."""
     n, d = inp.world.shape
     if not n:
         return np.zeros(0, dtype=np.int64)

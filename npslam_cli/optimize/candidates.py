@@ -121,7 +121,11 @@ def group(rp: _Replay, looks: list[Look], thresh: float | None = None,
         else:
             loose[blk, blk] = rp.local_variance(k) * np.eye(d)
     if local_only:
-        G = np.zeros((len(pairs) * d, len(pairs) * d))
+        G = loose.copy()
+        for b, (n, c) in enumerate(pairs):  # the objects' own noise only: no drift, no cross terms
+            k = looks[n].cand[c]
+            if rp.solved(k):
+                G[b * d:(b + 1) * d, b * d:(b + 1) * d] = rp.local_variance(k) * np.eye(d)
     else:
         P = rp.g.joint_covariance(refs, in_graph) if D else np.zeros((0, 0))
         G = A @ P @ A.T + loose

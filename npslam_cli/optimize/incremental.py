@@ -77,6 +77,7 @@ class _Replay:
         self.closures = self.deferred_new = self.merged = 0
         self._T: dict[int, np.ndarray] = {}
         self._pos: dict[int, np.ndarray] = {}
+        self.ready_since: dict[int, int] = {}  # tracklet -> the frame its decision was first asked for
         self.g.add_pose(0, p.odometry[0])
         self.g.add_prior(0, p.odometry[0], p.prior_sigma)
 
@@ -127,6 +128,7 @@ class _Replay:
             k = len(self.objects)
             self.objects.append(MapObject(counts=np.zeros(self.ev.shape[1])))
         o = self.objects[k]
+        self._pos.pop(k, None)
         o.n_tracklets += int(self.done[t] == 0)
         self.tr_obj[t] = k
         self.done[t] = upto
@@ -152,6 +154,8 @@ class _Replay:
         """Object b is object a: its detections, labels and passes move to a, and the graph ties them."""
         oa, ob = self.objects[a], self.objects[b]
         assert oa.counts is not None and ob.counts is not None
+        self._pos.pop(a, None)
+        self._pos.pop(b, None)
         oa.members += ob.members
         oa.counts = oa.counts + ob.counts
         oa.frames |= ob.frames
@@ -209,6 +213,8 @@ class _Replay:
                 if lk.cand:
                     pend, G = group(self, [lk], self.gate, local_only=True)
                     k = decide(pend, G, 0.0).choice[0] if pend[0].cand else NEW
+                if k != NEW and self.objects[k].frames & lk.frames:
+                    k = NEW  # an earlier commit of this call gave the object a detection in one of its frames
                 touched.add(self.commit(lk.t, k, lk.upto))
         joint = [lk for lk in looks if lk.cand and not lk.false_alone]
         if not joint:
@@ -217,10 +223,13 @@ class _Replay:
         conflicts = {(a, b) for a in range(len(pend)) for b in range(a + 1, len(pend)) if pend[a].frames & pend[b].frames}
         dec = decide(pend, G, self.cfg.closure_log_odds, conflicts)
         for n, lk in enumerate(joint):
-            if dec.certain[n] or not pend[n].cand:
-                k = dec.choice[n]
+            waited = now - self.ready_since.setdefault(lk.t, now)
+            k = dec.choice[n]
+            # an object that an earlier commit of this call gave a detection in one of the frames is not a choice
+            clash = k != NEW and bool(self.objects[k].frames & lk.frames)
+            if (dec.certain[n] or not pend[n].cand) and not clash:
                 closures += k != NEW
-            elif final or now - lk.rf > self.cfg.max_defer:
+            elif final or waited > self.cfg.max_defer:
                 self.deferred_new += 1
                 k = NEW
             else:

@@ -21,7 +21,7 @@ from scipy.stats import chi2
 from npslam_cli.class_model import class_posterior
 from npslam_cli.config import OptimizeConfig
 from npslam_cli.optimize.problem import Problem, Solution
-from npslam_cli.optimize.scores import crp_merge, log_gauss, log_mvbeta
+from npslam_cli.optimize.scores import merge_log_odds
 
 
 def keep_flags(assign: np.ndarray, ev: np.ndarray, alpha: np.ndarray, cfg: OptimizeConfig) -> dict[int, bool]:
@@ -59,11 +59,8 @@ def merge_duplicates(p: Problem, sol: Solution, assign: np.ndarray, keep: dict[i
             r = pos[n] - pos[m]
             if label[a] != label[b] or float(r @ r) > thresh * 2.0 * (big[a] + big[b]) or frames[a] & frames[b]:
                 continue
-            S = sol.graph.relative_object_covariance(a, b)[:d, :d]
-            crp = crp_merge(n_pass[a], n_pass[b], cfg.dp_concentration)
-            cls = (log_mvbeta(alpha + counts[a] + counts[b]) - log_mvbeta(alpha + counts[a]) - log_mvbeta(alpha + counts[b])
-                   + log_mvbeta(alpha))[0]
-            bf = float(log_gauss(r, S)) - log_p0 + crp + cls
+            S = sol.graph.relative_object_covariance(a, b)[:d, :d] + cfg.local_sigma**2 * np.eye(d)
+            bf = merge_log_odds(r, S, n_pass[a], n_pass[b], counts[a], counts[b], alpha, cfg.dp_concentration, log_p0)
             if bf > cfg.closure_log_odds:
                 pairs.append((-bf, a, b))
     used: set[int] = set()

@@ -29,11 +29,11 @@ def tables(p: Problem, poses: np.ndarray, assign: np.ndarray, locations: dict[in
     counts = np.zeros((K, evidence.shape[1]))
     np.add.at(counts, r[on], evidence[on])
     s1 = np.zeros((K, w.shape[1]))
-    s2 = np.zeros((K, w.shape[1]))
     np.add.at(s1, r[on], w[on])
-    np.add.at(s2, r[on], w[on] ** 2)
     mean = s1 / np.maximum(n_meas, 1)[:, None]
-    spread = np.where(n_meas > 1, np.maximum(s2 / np.maximum(n_meas, 1)[:, None] - mean**2, 0.0).mean(axis=1), 0.0)
+    s2 = np.zeros((K, w.shape[1]))
+    np.add.at(s2, r[on], (w[on] - mean[r[on]]) ** 2)  # centred: no cancellation on large coordinates
+    spread = np.where(n_meas > 1, (s2 / np.maximum(n_meas, 1)[:, None]).mean(axis=1), 0.0)
     post = class_posterior(alpha, counts) if K else np.zeros((0, evidence.shape[1]))
     loc = np.zeros((K, 3))
     for n, k in enumerate(kept):

@@ -205,36 +205,33 @@ class _Replay:
         looks = [look(self, t, upto) for t, upto in ready]
         touched: set[int] = set()
         closures = 0
-        # Likely false positives and tracklets with nowhere to go are decided on their own, at once. A likely
-        # false positive never closes a loop: it joins an object only where it fits the map as it is.
+        joint = [lk for lk in looks if lk.cand and not lk.false_alone]
+        if joint:
+            pend, G = group(self, joint)
+            conflicts = {(a, b) for a in range(len(pend)) for b in range(a + 1, len(pend)) if pend[a].frames & pend[b].frames}
+            dec = decide(pend, G, self.cfg.closure_log_odds, conflicts)
+            for n, lk in enumerate(joint):
+                k = dec.choice[n]
+                if dec.certain[n] or not pend[n].cand:
+                    closures += k != NEW
+                elif final or now - self.ready_since.setdefault(lk.t, now) > self.cfg.max_defer:
+                    self.deferred_new += 1
+                    k = NEW
+                else:
+                    continue
+                touched.add(self.commit(lk.t, k, lk.upto))
+        # Then likely false positives and tracklets with nowhere to go, each on its own, at once. A likely false
+        # positive never closes a loop: it joins an object only where it fits the map as it is, and never one
+        # that this round already gave a detection in one of its frames.
         for lk in looks:
             if not lk.cand or lk.false_alone:
                 k = NEW
                 if lk.cand:
-                    pend, G = group(self, [lk], self.gate, local_only=True)
-                    k = decide(pend, G, 0.0).choice[0] if pend[0].cand else NEW
+                    pend1, G1 = group(self, [lk], self.gate, local_only=True)
+                    k = decide(pend1, G1, 0.0).choice[0] if pend1[0].cand else NEW
                 if k != NEW and self.objects[k].frames & lk.frames:
-                    k = NEW  # an earlier commit of this call gave the object a detection in one of its frames
+                    k = NEW
                 touched.add(self.commit(lk.t, k, lk.upto))
-        joint = [lk for lk in looks if lk.cand and not lk.false_alone]
-        if not joint:
-            return touched, closures
-        pend, G = group(self, joint)
-        conflicts = {(a, b) for a in range(len(pend)) for b in range(a + 1, len(pend)) if pend[a].frames & pend[b].frames}
-        dec = decide(pend, G, self.cfg.closure_log_odds, conflicts)
-        for n, lk in enumerate(joint):
-            waited = now - self.ready_since.setdefault(lk.t, now)
-            k = dec.choice[n]
-            # an object that an earlier commit of this call gave a detection in one of the frames is not a choice
-            clash = k != NEW and bool(self.objects[k].frames & lk.frames)
-            if (dec.certain[n] or not pend[n].cand) and not clash:
-                closures += k != NEW
-            elif final or waited > self.cfg.max_defer:
-                self.deferred_new += 1
-                k = NEW
-            else:
-                continue
-            touched.add(self.commit(lk.t, k, lk.upto))
         self.closures += closures
         return touched, closures
 

@@ -96,8 +96,9 @@ def test_bench_optimize_process(benchmark, bench_record, paper_fbf, method):
     """A whole `npslam optimize` process (start-up, reading the log, the method, writing the map), paper seed 0."""
     out = paper_fbf / f"optimize-{method}"
     cmd = [*_npslam(), "optimize", str(paper_fbf / "fbf"), str(out), "--method", method, "--force"]
+    # one warm-up run each (the first process after the log was written pays the page cache), then 5 timed
     proc = benchmark.pedantic(subprocess.run, args=(cmd,), kwargs={"capture_output": True, "text": True},
-                              rounds=3, iterations=1)
+                              rounds=5, iterations=1, warmup_rounds=1)
     assert proc.returncode == 0, proc.stderr[-2000:]
     bench_record(f"process {method}")
     assert (out / "objects.parquet").exists()

@@ -119,3 +119,14 @@ def test_mu2016_default_source_not_found(tmp_path: Path, monkeypatch: pytest.Mon
     monkeypatch.setattr(sim_module, "__file__", str(tmp_path / "pkg" / "simulate.py"))
     with pytest.raises(InputError, match="simulate.source"):
         simulate(SimulateConfig(preset="mu2016"))
+
+
+@pytest.mark.parametrize("content", [b"", b"not a MATLAB file at all"])
+@pytest.mark.parametrize("fmt", ["mu2016-sim", "mu2016-stata", None])
+def test_unreadable_mat_is_one_input_error(tmp_path: Path, content: bytes, fmt: str | None):
+    """An empty or truncated .mat gives an InputError naming the file, from either loader or detection."""
+    f = tmp_path / "simulation.mat"
+    f.write_bytes(content)
+    with pytest.raises(InputError, match="not a readable MATLAB file") as err:
+        load_dataset(f, fmt)
+    assert str(f) in str(err.value)

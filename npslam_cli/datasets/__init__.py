@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Protocol
+from typing import Any, Protocol
 
 from npslam_cli.artifacts import MeasurementLog
 from npslam_cli.errors import InputError
@@ -22,33 +22,33 @@ class Dataloader(Protocol):
         ...
 
 
-class _Recorded(Protocol):
-    name: str
+def read_mat(f: Path) -> dict[str, Any]:
+    """A MATLAB file's variables (structs as objects), or one InputError naming the file."""
+    import scipy.io as sio
+    from scipy.io.matlab import MatReadError
 
-    def detect(self, path: Path) -> bool: ...
+    try:
+        return dict(sio.loadmat(f, squeeze_me=True, struct_as_record=False))
+    except (OSError, ValueError, NotImplementedError, MatReadError) as exc:
+        raise InputError(f, f"not a readable MATLAB file ({exc})") from exc
 
-    def load(self, path: Path) -> MeasurementLog: ...
 
+def mat_variables(f: Path) -> set[str]:
+    """The names of a MATLAB file's variables (empty when it is not a readable one)."""
+    import scipy.io as sio
+    from scipy.io.matlab import MatReadError
 
-class _IgnoresSeed:
-    """A loader of recorded data behind the Dataloader Protocol: takes `seed` and ignores it."""
-
-    def __init__(self, loader: _Recorded) -> None:
-        self._loader = loader
-        self.name = loader.name
-
-    def detect(self, path: Path) -> bool:
-        return self._loader.detect(path)
-
-    def load(self, path: Path, seed: int = 0) -> MeasurementLog:
-        return self._loader.load(path)
+    try:
+        return {v[0] for v in sio.whosmat(f)}
+    except (OSError, ValueError, NotImplementedError, MatReadError):
+        return set()
 
 
 def _registry() -> dict[str, Dataloader]:
     from npslam_cli.datasets.mu2016_sim import Mu2016Simulation
     from npslam_cli.datasets.stata import StataObjects
 
-    return {"mu2016-sim": Mu2016Simulation(), "mu2016-stata": _IgnoresSeed(StataObjects())}
+    return {"mu2016-sim": Mu2016Simulation(), "mu2016-stata": StataObjects()}
 
 
 def load_dataset(path: Path, fmt: str | None = None, seed: int = 0) -> MeasurementLog:

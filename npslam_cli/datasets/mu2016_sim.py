@@ -59,15 +59,12 @@ def _rot(yaw: np.ndarray, v: np.ndarray) -> np.ndarray:
 def read_simulation(path: Path) -> dict[str, np.ndarray]:
     """The file's arrays, checked: steps (N, 2), dtheta (N,), det_frame/det_object (0-based), det_xy,
     det_label (1-5), truth (N, 3) x y theta, objects (M, 3) x y class."""
-    import scipy.io as sio
+    from npslam_cli.datasets import read_mat
 
     f = _file(path)
     if not f.is_file():
         raise InputError(f, "file not found")
-    try:
-        mat = sio.loadmat(f, squeeze_me=True, struct_as_record=False)
-    except (OSError, ValueError, NotImplementedError) as exc:
-        raise InputError(f, f"not a readable MATLAB file ({exc})") from exc
+    mat = read_mat(f)
     missing = [v for v in VARIABLES if v not in mat]
     if missing:
         raise InputError(f, f"no variable(s) {', '.join(missing)} (not the authors' simulation)")
@@ -169,13 +166,9 @@ class Mu2016Simulation:
         f = _file(Path(path))
         if not (f.is_file() and f.suffix == ".mat"):
             return False
-        import scipy.io as sio
+        from npslam_cli.datasets import mat_variables
 
-        try:
-            names = {v[0] for v in sio.whosmat(f)}
-        except (OSError, ValueError, NotImplementedError):
-            return False
-        return set(VARIABLES) <= names
+        return set(VARIABLES) <= mat_variables(f)
 
     def load(self, path: Path, seed: int = 0, noise: bool = True) -> MeasurementLog:
         return load_mu2016(Path(path), seed=seed, noise=noise)

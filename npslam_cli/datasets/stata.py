@@ -43,14 +43,12 @@ class StataObjects:
         f = self._file(Path(path))
         return f.is_file() and f.suffix == ".mat"
 
-    def load(self, path: Path) -> MeasurementLog:
-        import scipy.io as sio
+    def load(self, path: Path, seed: int = 0) -> MeasurementLog:
+        """The log (`seed` is unused: the recording has no noise to draw)."""
+        from npslam_cli.datasets import read_mat
 
         f = self._file(Path(path))
-        try:
-            mat = sio.loadmat(f, squeeze_me=True, struct_as_record=False)
-        except (OSError, ValueError, NotImplementedError) as exc:
-            raise InputError(f, f"not a readable MATLAB file ({exc})") from exc
+        mat = read_mat(f)
         if "stata_frames" not in mat:
             raise InputError(f, "no variable 'stata_frames'")
         frames = np.atleast_1d(mat["stata_frames"])

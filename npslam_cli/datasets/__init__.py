@@ -25,22 +25,20 @@ class Dataloader(Protocol):
 def read_mat(f: Path) -> dict[str, Any]:
     """A MATLAB file's variables (structs as objects), or one InputError naming the file."""
     import scipy.io as sio
-    from scipy.io.matlab import MatReadError
 
     try:
         return dict(sio.loadmat(f, squeeze_me=True, struct_as_record=False))
-    except (OSError, ValueError, NotImplementedError, MatReadError) as exc:
-        raise InputError(f, f"not a readable MATLAB file ({exc})") from exc
+    except Exception as exc:  # scipy's reader fails on foreign bytes with any of MatReadError, IndexError, ...
+        raise InputError(f, f"not a readable MATLAB file ({type(exc).__name__}: {exc})") from exc
 
 
 def mat_variables(f: Path) -> set[str]:
     """The names of a MATLAB file's variables (empty when it is not a readable one)."""
     import scipy.io as sio
-    from scipy.io.matlab import MatReadError
 
     try:
         return {v[0] for v in sio.whosmat(f)}
-    except (OSError, ValueError, NotImplementedError, MatReadError):
+    except Exception:  # as read_mat: not a MATLAB file this reader understands
         return set()
 
 

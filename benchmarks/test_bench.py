@@ -32,7 +32,7 @@ def test_bench_associate_from_fbf(benchmark, bench_record, log):
     w, c = p.world(p.odometry)
     alpha = dirichlet_prior(len(p.classes), cfg.alpha_false, cfg.alpha_class)
     ev = label_evidence(p.label, p.score, len(p.classes), True)
-    inp = AssociationInput(w, c, p.label, p.score, ev, alpha, 1.0, -np.log(150.0), cfg.gate_chi2, True, None, p.frame_index)
+    inp = AssociationInput(w, c, p.label, p.score, ev, alpha, 1.0, -np.log(150.0), cfg.gate_chi2, True, p.frame_index)
     res = benchmark(associate, inp, np.arange(len(w)), cfg.max_sweeps)
     bench_record("associate step from FbF, paper seed 0")
     assert res.assignment.max() + 1 < len(w)

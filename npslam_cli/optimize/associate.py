@@ -1,9 +1,8 @@
 """Step 1 of the method: Dirichlet-process (Chinese restaurant) data association, in numpy.
 
 Poses are fixed; each measurement i is a world point w_i = x_t * o_i with a world covariance
-C_i (measurement noise, plus the pose marginal when associating by marginalization). An
-object is the cluster of its measurements: location = their mean, covariance P_k (gtsam's
-marginal when the cluster is unchanged since the solve, else the mean's covariance C/n).
+C_i (the measurement noise in the world frame). An object is the cluster of its measurements:
+location = their mean, covariance P_k = the mean's covariance (sum of C) / n^2.
 Candidates come from a k-d tree over the measurements' world points and a chi-square gate,
 so a sweep costs O(N log N), never O(N K).
 """
@@ -33,7 +32,6 @@ class AssociationInput:
     log_p0: float  # log base measure density
     gate_chi2: float  # gate probability
     soft: bool = True
-    object_cov: dict[int, np.ndarray] | None = None  # gtsam marginals of unchanged clusters
     frames: np.ndarray | None = None  # (N,) frame of each measurement: one detection per object per frame
 
 
@@ -135,16 +133,13 @@ def associate(inp: AssociationInput, init: np.ndarray, max_sweeps: int) -> Assoc
     np.add.at(sum_w, assign, inp.world)
     np.add.at(sum_c, assign, inp.cov)
     np.add.at(counts, assign, inp.evidence)
-    # gtsam's marginal stays valid for a cluster until its membership changes
-    fixed_cov = dict(inp.object_cov or {})
     free = list(range(cap - 1, assign.max(), -1))  # unused cluster ids, popped from the end
     thresh = chi2.ppf(inp.gate_chi2, d)
     tree = cKDTree(inp.world) if n else None
     eig_c = np.linalg.eigvalsh(inp.cov)[:, -1] if n else np.zeros(0)
-    big_p = max([np.linalg.eigvalsh(c)[-1] for c in fixed_cov.values()], default=0.0)
     # A member of any gated cluster lies within this radius of w_i (cluster means are inside
     # their members' hull, and a cluster within the gate has a member within 2x the gate).
-    radius = 2.0 * np.sqrt(thresh * (eig_c + max(float(eig_c.max(initial=0.0)), big_p)))
+    radius = 2.0 * np.sqrt(thresh * (eig_c + float(eig_c.max(initial=0.0))))
     log_beta = np.log(inp.beta)
     # An object makes at most one detection per frame: count members per (cluster, frame).
     seen: dict[tuple[int, int], int] = {}
@@ -158,7 +153,7 @@ def associate(inp: AssociationInput, init: np.ndarray, max_sweeps: int) -> Assoc
     new_score = np.array([log_beta + inp.log_p0 + float(log_predictive(inp.alpha, zero, int(inp.labels[i]),
                                                                          float(inp.scores[i]), inp.soft)[0]) for i in range(n)])
     total_changed, sweeps = 0, 0
-    todo = np.arange(n) if fixed_cov else _unsettled(inp, assign, neighbours, new_score, size, sum_w, sum_c, counts, seen, thresh)
+    todo = _unsettled(inp, assign, neighbours, new_score, size, sum_w, sum_c, counts, seen, thresh)
     for sweeps in range(1, max_sweeps + 1):  # noqa: B007
         changed = 0
         touched = np.zeros(cap, dtype=bool)  # clusters that gained or lost a member in this sweep
@@ -185,8 +180,7 @@ def associate(inp: AssociationInput, init: np.ndarray, max_sweeps: int) -> Assoc
             if len(cands):
                 nk = size[cands]
                 mu = sum_w[cands] / nk[:, None]
-                pk = np.stack([fixed_cov[int(k)] if (int(k) in fixed_cov) else sum_c[k] / nk[j] ** 2
-                               for j, k in enumerate(cands)])
+                pk = sum_c[cands] / nk[:, None, None] ** 2
                 S = inp.cov[i][None] + pk
                 r = inp.world[i][None] - mu
                 Sinv = np.linalg.inv(S)
@@ -205,8 +199,6 @@ def associate(inp: AssociationInput, init: np.ndarray, max_sweeps: int) -> Assoc
             if best_k != k_old:
                 changed += 1
                 touched[k_old] = touched[best_k] = True
-                fixed_cov.pop(int(k_old), None)
-                fixed_cov.pop(int(best_k), None)
                 if size[k_old] < 0.5:
                     free.append(int(k_old))
             assign[i] = best_k

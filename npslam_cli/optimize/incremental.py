@@ -51,7 +51,6 @@ class MapObject:
 @dataclass
 class IncrementalResult:
     assign: np.ndarray  # object of each detection
-    keep: dict[int, bool]
     poses: np.ndarray
     locations: dict[int, np.ndarray]
     n_closures: int
@@ -285,12 +284,10 @@ def associate_incremental(p: Problem, poses0: np.ndarray, tr: Tracklets, ev: np.
                 rp.refresh(merged)
         live = [t for t in live if rp.done[t] < len(tr.members[t])]
     assign = np.full(len(p.det), -1, dtype=np.int64)
-    keep: dict[int, bool] = {}
     for k, o in enumerate(rp.objects):
         if o.members:
             assign[o.members] = k
-            keep[k] = o.in_graph and rp.kept(o)
     rp.g.solve_all()
     poses = from_matrices(rp.g.pose_matrices())
     locs = rp.g.object_positions([k for k, o in enumerate(rp.objects) if o.in_graph and o.members])
-    return IncrementalResult(assign, keep, poses, locs, rp.closures, rp.deferred_new, rp.merged)
+    return IncrementalResult(assign, poses, locs, rp.closures, rp.deferred_new, rp.merged)

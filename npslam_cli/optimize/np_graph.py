@@ -105,7 +105,7 @@ def run_np_graph(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: P
         assign, _ = merge_duplicates(p, sol, assign, keep, ev, alpha, cfg, log_p0, tr.of)
         w, c = p.world(poses)
         inp = AssociationInput(w, c, p.label, p.score, ev, alpha, cfg.dp_concentration, log_p0, cfg.gate_chi2,
-                               cfg.soft_counts, None, p.frame_index if cfg.one_detection_per_frame else None)
+                               cfg.soft_counts, p.frame_index if cfg.one_detection_per_frame else None)
         assign = associate(inp, assign, cfg.max_sweeps).assignment
         keep = keep_flags(assign, ev, alpha, cfg)
         hist.add(poses, assign, _locations(p, poses, assign, sol.locations), keep, sol.error,

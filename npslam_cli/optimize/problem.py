@@ -128,22 +128,6 @@ def solve(p: Problem, poses: np.ndarray, assign: np.ndarray, cfg: OptimizeConfig
     return Solution(g.poses(), {int(k): objs[n] for n, k in enumerate(g.object_ids)}, err, g)
 
 
-def pose_jacobians(p: Problem, poses: np.ndarray) -> np.ndarray:
-    """d(world point)/d(pose tangent) for every measurement, in gtsam's tangent order."""
-    T = to_matrices(poses)[p.frame_index]
-    R = T[:, :3, :3]
-    o = p.offset
-    if p.planar:
-        J = np.zeros((len(o), 2, 3))
-        J[:, :, :2] = R[:, :2, :2]
-        J[:, :, 2] = np.einsum("nij,nj->ni", R[:, :2, :2], np.column_stack([-o[:, 1], o[:, 0]]))
-        return J
-    skew = np.zeros((len(o), 3, 3))
-    skew[:, 0, 1], skew[:, 0, 2], skew[:, 1, 2] = -o[:, 2], o[:, 1], -o[:, 0]
-    skew -= np.transpose(skew, (0, 2, 1))
-    return np.concatenate([-R @ skew, R], axis=2)
-
-
 def base_log_density(w: np.ndarray, margin: float) -> float:
     """log p0: uniform over the mapped area (or volume), with a margin."""
     ext = w.max(axis=0) - w.min(axis=0) + 2.0 * margin

@@ -15,9 +15,12 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
-from mcap_ros2.writer import Writer
+from mcap.writer import CompressionType
+from mcap.writer import Writer as McapWriter
 
+from npslam_cli import cdr
 from npslam_cli.artifacts import MapResult, MeasurementLog
+from npslam_cli.geometry import POSE_COLUMNS
 from npslam_cli.palette import class_color
 
 _SEP = "=" * 80
@@ -62,50 +65,74 @@ def msgdef(name: str) -> str:
     return text
 
 
+class Writer:
+    """An MCAP file of ROS 2 (CDR) messages: channels by topic, schemas by message name.
+
+    `raw` takes a payload from `npslam_cli.cdr` (the bulk messages); `write` encodes a dict with
+    mcap-ros2-support's encoder (the rare ones: images, clouds, image markers)."""
+
+    def __init__(self, f: Any) -> None:
+        self._w = McapWriter(f, compression=CompressionType.ZSTD)
+        self._w.start(profile="ros2", library="npslam")
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, int] = {}
+        self._encoders: dict[str, Any] = {}
+
+    def _channel(self, topic: str, name: str) -> int:
+        if topic not in self._channels:
+            if name not in self._schemas:
+                self._schemas[name] = self._w.register_schema(name, "ros2msg", msgdef(name).encode())
+            self._channels[topic] = self._w.register_channel(topic, "cdr", self._schemas[name])
+        return self._channels[topic]
+
+    def raw(self, topic: str, name: str, data: bytes, t: int) -> None:
+        self._w.add_message(self._channel(topic, name), log_time=t, data=data, publish_time=t)
+
+    def write(self, topic: str, name: str, message: dict[str, Any], t: int) -> None:
+        if name not in self._encoders:
+            from mcap_ros2._dynamic import serialize_dynamic
+
+            self._encoders[name] = serialize_dynamic(name, msgdef(name))[name]
+        self.raw(topic, name, self._encoders[name](message), t)
+
+    def finish(self) -> None:
+        self._w.finish()
+
+
+MARKERS, PATH = "visualization_msgs/msg/MarkerArray", "nav_msgs/msg/Path"
+
+
 def _stamp(t: float) -> dict[str, int]:
-    ns = int(round(t * 1e9))
-    return {"sec": ns // 1_000_000_000, "nanosec": ns % 1_000_000_000}
-
-
-def _pose(row: np.ndarray) -> dict[str, Any]:
-    return {"position": {"x": float(row[0]), "y": float(row[1]), "z": float(row[2])},
-            "orientation": {"x": float(row[3]), "y": float(row[4]), "z": float(row[5]), "w": float(row[6])}}
-
-
-def _marker(frame_id: str, stamp: dict[str, int], ns: str, mid: int, mtype: int, xyz: np.ndarray,
-            scale: float, rgb: tuple[float, float, float], text: str = "", alpha: float = 0.9) -> dict[str, Any]:
-    return {
-        "header": {"stamp": stamp, "frame_id": frame_id}, "ns": ns, "id": mid, "type": mtype, "action": 0,
-        "pose": {"position": {"x": float(xyz[0]), "y": float(xyz[1]), "z": float(xyz[2])},
-                 "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}},
-        "scale": {"x": scale, "y": scale, "z": scale},
-        "color": {"r": rgb[0], "g": rgb[1], "b": rgb[2], "a": alpha},
-        "lifetime": {"sec": 0, "nanosec": 0}, "frame_locked": False, "text": text,
-    }
+    sec, nanosec = cdr.stamp(t)
+    return {"sec": sec, "nanosec": nanosec}
 
 
 SPHERE, TEXT, DELETEALL = 2, 9, 3
+_IDENTITY = (0.0, 0.0, 0.0, 1.0)
 
 
-def object_markers(objects: pd.DataFrame, classes: list[str], stamp: dict[str, int],
-                   frame_id: str = "map") -> dict[str, Any]:
-    """A SPHERE and a TEXT_VIEW_FACING label per object (after a DELETEALL, so old ones vanish)."""
-    markers: list[dict[str, Any]] = [{**_marker(frame_id, stamp, "objects", 0, SPHERE, np.zeros(3), 0.1, (0, 0, 0)),
-                                      "action": DELETEALL}]
-    for row in objects.itertuples(index=False):
-        xyz = np.array([row.x, row.y, row.z])
-        rgb = class_color(classes, str(row.label))
-        markers.append(_marker(frame_id, stamp, "objects", int(row.object), SPHERE, xyz, 0.3, rgb))
-        markers.append(_marker(frame_id, stamp, "labels", int(row.object), TEXT, xyz + [0, 0, 0.35], 0.25,
-                               (1.0, 1.0, 1.0), f"{row.label} #{int(row.object)}"))
-    return {"markers": markers}
+def object_markers(objects: pd.DataFrame, classes: list[str], t: float, frame_id: str = "map") -> bytes:
+    """MarkerArray: a SPHERE and a TEXT_VIEW_FACING label per object (after a DELETEALL, so old ones vanish)."""
+    sec, nsec = cdr.stamp(t)
+    fid = frame_id.encode()
+    xyz = objects[["x", "y", "z"]].to_numpy(dtype=float).tolist()
+    ids = objects["object"].to_numpy(dtype=np.int64).tolist()
+    labels = objects["label"].astype(str).tolist()
+    colour = {c: class_color(classes, c) for c in set(labels)}
+    c = cdr.marker_array(1 + 2 * len(ids))
+    cdr.marker(c, fid, sec, nsec, b"objects", 0, SPHERE, DELETEALL, (0.0, 0.0, 0.0, *_IDENTITY), (0.1, 0.1, 0.1),
+               (0.0, 0.0, 0.0, 0.9))
+    for (x, y, z), k, lab in zip(xyz, ids, labels, strict=True):
+        r, g, b = colour[lab]
+        cdr.marker(c, fid, sec, nsec, b"objects", k, SPHERE, 0, (x, y, z, *_IDENTITY), (0.3, 0.3, 0.3), (r, g, b, 0.9))
+        cdr.marker(c, fid, sec, nsec, b"labels", k, TEXT, 0, (x, y, z + 0.35, *_IDENTITY), (0.25, 0.25, 0.25),
+                   (1.0, 1.0, 1.0, 0.9), f"{lab} #{k}".encode())
+    return c.bytes()
 
 
-def _path(poses: pd.DataFrame, frame_id: str) -> dict[str, Any]:
-    cols = ["x", "y", "z", "qx", "qy", "qz", "qw"]
-    return {"header": {"stamp": _stamp(float(poses["stamp"].iloc[-1])), "frame_id": frame_id},
-            "poses": [{"header": {"stamp": _stamp(float(s)), "frame_id": frame_id}, "pose": _pose(r)}
-                      for s, r in zip(poses["stamp"].to_numpy(), poses[cols].to_numpy(), strict=True)]}
+def path_message(poses: pd.DataFrame, frame_id: str) -> bytes:
+    """nav_msgs/Path of a pose table (stamp, x y z qx qy qz qw)."""
+    return cdr.path(frame_id.encode(), poses["stamp"].to_numpy(dtype=float), poses[POSE_COLUMNS].to_numpy(dtype=float))
 
 
 def _image_markers(frame_id: str, st: dict[str, int], boxes: list[tuple[int, float, float, float, float, str]],
@@ -141,67 +168,63 @@ class FrameMedia:
     point_ids: np.ndarray  # (P,) detection of each point
 
 
+def _detection_markers(dets: pd.DataFrame | None, sensor: bytes, sec: int, nsec: int, classes: list[str]) -> bytes:
+    """MarkerArray of one frame's detections in the sensor frame: a sphere (alpha = score) and a label each."""
+    if dets is None:
+        return cdr.marker_array(0).bytes()
+    c = cdr.marker_array(2 * len(dets))
+    xyz = dets[["x", "y", "z"]].to_numpy(dtype=float).tolist()
+    for (x, y, z), d, lab, sc in zip(xyz, dets["det"].tolist(), dets["label"].astype(str).tolist(),
+                                     dets["score"].to_numpy(dtype=float).tolist(), strict=True):
+        r, g, b = class_color(classes, lab)
+        cdr.marker(c, sensor, sec, nsec, b"detections", int(d), SPHERE, 0, (x, y, z, *_IDENTITY), (0.15, 0.15, 0.15),
+                   (r, g, b, max(sc, 0.2)))
+        cdr.marker(c, sensor, sec, nsec, b"detection_labels", int(d), TEXT, 0, (x, y, z + 0.2, *_IDENTITY),
+                   (0.12, 0.12, 0.12), (1.0, 1.0, 1.0, 0.9), f"{lab} {sc:.2f}".encode())
+    return c.bytes()
+
+
 def write_measurement_mcap(log: MeasurementLog, path: Path, media: dict[int, FrameMedia] | None = None) -> None:
     """The measurement log as ROS 2 messages: /odom, /tf, /detections (markers in the sensor frame);
     with `media` (detect-ingest) also /camera/color/image/compressed, /camera/color/detections
     (ImageMarker boxes) and /detections/points (PointCloud2)."""
-    sensor = str(log.dataset.get("frame_id", "base_link"))
+    sensor = str(log.dataset.get("frame_id", "base_link")).encode()
     classes = list(log.dataset["classes"])
-    cols = ["x", "y", "z", "qx", "qy", "qz", "qw"]
+    m = log.measurements
+    order = np.argsort(m["frame"].to_numpy(), kind="stable")
+    sorted_m = m.iloc[order]
+    frames_of = sorted_m["frame"].to_numpy()
     with open(path, "wb") as f:
         w = Writer(f)
-        s_odom = w.register_msgdef("nav_msgs/msg/Odometry", msgdef("nav_msgs/msg/Odometry"))
-        s_tf = w.register_msgdef("tf2_msgs/msg/TFMessage", msgdef("tf2_msgs/msg/TFMessage"))
-        s_mk = w.register_msgdef("visualization_msgs/msg/MarkerArray", msgdef("visualization_msgs/msg/MarkerArray"))
-        s_path = w.register_msgdef("nav_msgs/msg/Path", msgdef("nav_msgs/msg/Path"))
-        if media is not None:
-            s_img = w.register_msgdef("sensor_msgs/msg/CompressedImage", msgdef("sensor_msgs/msg/CompressedImage"))
-            s_box = w.register_msgdef("visualization_msgs/msg/ImageMarker", msgdef("visualization_msgs/msg/ImageMarker"))
-            s_pc = w.register_msgdef("sensor_msgs/msg/PointCloud2", msgdef("sensor_msgs/msg/PointCloud2"))
-        by_frame = dict(tuple(log.measurements.groupby("frame")))
-        zero6 = [0.0] * 36
-        for frame, stamp, *pose in log.odometry[["frame", "stamp", *cols]].itertuples(index=False):
+        odo = log.odometry
+        for frame, stamp, pose in zip(odo["frame"].tolist(), odo["stamp"].to_numpy(dtype=float).tolist(),
+                                      odo[POSE_COLUMNS].to_numpy(dtype=float).tolist(), strict=True):
             t = int(round(stamp * 1e9))
-            st = _stamp(stamp)
-            p = _pose(np.array(pose))
-            w.write_message("/odom", s_odom, {
-                "header": {"stamp": st, "frame_id": "odom"}, "child_frame_id": sensor,
-                "pose": {"pose": p, "covariance": zero6},
-                "twist": {"twist": {"linear": {"x": 0.0, "y": 0.0, "z": 0.0}, "angular": {"x": 0.0, "y": 0.0, "z": 0.0}},
-                          "covariance": zero6}}, log_time=t, publish_time=t)
-            w.write_message("/tf", s_tf, {"transforms": [{
-                "header": {"stamp": st, "frame_id": "odom"}, "child_frame_id": sensor,
-                "transform": {"translation": p["position"], "rotation": p["orientation"]}}]}, log_time=t, publish_time=t)
-            dets = by_frame.get(frame)
-            markers = []
-            if dets is not None:
-                for d in dets.itertuples(index=False):
-                    xyz = np.array([d.x, d.y, d.z])
-                    markers.append(_marker(sensor, st, "detections", int(d.det), SPHERE, xyz, 0.15,
-                                           class_color(classes, str(d.label)), alpha=float(max(d.score, 0.2))))
-                    markers.append(_marker(sensor, st, "detection_labels", int(d.det), TEXT, xyz + [0, 0, 0.2], 0.12,
-                                           (1.0, 1.0, 1.0), f"{d.label} {d.score:.2f}"))
-            w.write_message("/detections", s_mk, {"markers": markers}, log_time=t, publish_time=t)
+            sec, nsec = cdr.stamp(stamp)
+            w.raw("/odom", "nav_msgs/msg/Odometry", cdr.odometry(sec, nsec, b"odom", sensor, tuple(pose)), t)
+            w.raw("/tf", "tf2_msgs/msg/TFMessage", cdr.tf_message(sec, nsec, b"odom", sensor, tuple(pose)), t)
+            lo, hi = np.searchsorted(frames_of, frame, "left"), np.searchsorted(frames_of, frame, "right")
+            w.raw("/detections", MARKERS, _detection_markers(sorted_m.iloc[lo:hi] if hi > lo else None, sensor, sec, nsec,
+                                                             classes), t)
             fm = media.get(int(frame)) if media is not None else None
             if fm is not None:
+                st = {"sec": sec, "nanosec": nsec}
+                fid = sensor.decode()
                 if fm.jpeg is not None:
-                    w.write_message("/camera/color/image/compressed", s_img, {
-                        "header": {"stamp": st, "frame_id": sensor}, "format": "jpeg", "data": fm.jpeg},
-                        log_time=t, publish_time=t)
-                for mk in _image_markers(sensor, st, fm.boxes, classes):
-                    w.write_message("/camera/color/detections", s_box, mk, log_time=t, publish_time=t)
-                w.write_message("/detections/points", s_pc, _cloud(sensor, st, fm.points, fm.point_ids),
-                                log_time=t, publish_time=t)
+                    w.write("/camera/color/image/compressed", "sensor_msgs/msg/CompressedImage",
+                            {"header": {"stamp": st, "frame_id": fid}, "format": "jpeg", "data": fm.jpeg}, t)
+                for mk in _image_markers(fid, st, fm.boxes, classes):
+                    w.write("/camera/color/detections", "visualization_msgs/msg/ImageMarker", mk, t)
+                w.write("/detections/points", "sensor_msgs/msg/PointCloud2", _cloud(fid, st, fm.points, fm.point_ids), t)
         if log.gt_poses is not None:
             t_end = int(round(float(log.odometry["stamp"].iloc[-1]) * 1e9))
-            w.write_message("/ground_truth/path", s_path, _path(log.gt_poses, "map"), log_time=t_end, publish_time=t_end)
+            w.raw("/ground_truth/path", PATH, path_message(log.gt_poses, "map"), t_end)
             if log.gt_objects is not None:
-                w.write_message("/ground_truth/objects", s_mk, object_markers(log.gt_objects, classes, _stamp(0.0)),
-                                log_time=t_end, publish_time=t_end)
+                w.raw("/ground_truth/objects", MARKERS, object_markers(log.gt_objects, classes, 0.0), t_end)
         w.finish()
 
 
-def _map_messages(w: Writer, s_mk: Any, s_path: Any, result: MapResult, classes: list[str], prefix: str = "") -> None:
+def _map_messages(w: Writer, result: MapResult, classes: list[str], prefix: str = "") -> None:
     """`{prefix}/objects` once per iteration (log time = iteration seconds) and after the last,
     then `{prefix}/trajectory` (the final path)."""
     its = result.iteration_objects
@@ -209,26 +232,18 @@ def _map_messages(w: Writer, s_mk: Any, s_path: Any, result: MapResult, classes:
     if its is not None:
         for it, objs in its.groupby("iteration"):
             t = int(it) * 1_000_000_000
-            w.write_message(f"{prefix}/objects", s_mk, object_markers(objs, classes, _stamp(float(it))),
-                            log_time=t, publish_time=t)
+            w.raw(f"{prefix}/objects", MARKERS, object_markers(objs, classes, float(it)), t)
             last = t
     final = last + 1_000_000_000
-    w.write_message(f"{prefix}/objects", s_mk, object_markers(result.objects, classes, _stamp(final / 1e9)),
-                    log_time=final, publish_time=final)
-    w.write_message(f"{prefix}/trajectory", s_path, _path(result.poses, "map"), log_time=final, publish_time=final)
-
-
-def _map_schemas(w: Writer) -> tuple[Any, Any]:
-    return (w.register_msgdef("visualization_msgs/msg/MarkerArray", msgdef("visualization_msgs/msg/MarkerArray")),
-            w.register_msgdef("nav_msgs/msg/Path", msgdef("nav_msgs/msg/Path")))
+    w.raw(f"{prefix}/objects", MARKERS, object_markers(result.objects, classes, final / 1e9), final)
+    w.raw(f"{prefix}/trajectory", PATH, path_message(result.poses, "map"), final)
 
 
 def write_map_mcap(result: MapResult, classes: list[str], path: Path) -> None:
     """Objects and trajectory of a run: /objects at log time = iteration seconds, final /trajectory."""
     with open(path, "wb") as f:
         w = Writer(f)
-        s_mk, s_path = _map_schemas(w)
-        _map_messages(w, s_mk, s_path, result, classes)
+        _map_messages(w, result, classes)
         w.finish()
 
 
@@ -238,12 +253,10 @@ def write_report_mcap(results: dict[str, MapResult], log: MeasurementLog, path: 
     classes = list(log.dataset["classes"])
     with open(path, "wb") as f:
         w = Writer(f)
-        s_mk, s_path = _map_schemas(w)
         for name, result in results.items():
-            _map_messages(w, s_mk, s_path, result, classes, f"/{name}")
+            _map_messages(w, result, classes, f"/{name}")
         if log.gt_poses is not None:
-            w.write_message("/ground_truth/path", s_path, _path(log.gt_poses, "map"), log_time=0, publish_time=0)
+            w.raw("/ground_truth/path", PATH, path_message(log.gt_poses, "map"), 0)
         if log.gt_objects is not None:
-            w.write_message("/ground_truth/objects", s_mk, object_markers(log.gt_objects, classes, _stamp(0.0)),
-                            log_time=0, publish_time=0)
+            w.raw("/ground_truth/objects", MARKERS, object_markers(log.gt_objects, classes, 0.0), 0)
         w.finish()

@@ -72,15 +72,44 @@ def sample_curve(curve: np.ndarray, n: int, step: float, closed: bool = False) -
     return np.column_stack([x, y, yaw])
 
 
-def tile_rows(area: float, offset: float, top_down: bool) -> np.ndarray:
+def tile_columns(n_tiles: int) -> int:
+    """Tiles per row of the grid: ceil(sqrt(n)) rounded up to an odd number, so that every row of
+    tiles ends at its top edge and the next row starts right above it."""
+    c = int(np.ceil(np.sqrt(n_tiles) - 1e-9))
+    return c if c % 2 == 1 else c + 1
+
+
+def tile_origins(n_tiles: int, area: float) -> np.ndarray:
+    """(n, 2) lower-left corners of the tiles in visiting order: a grid `tile_columns` wide, rows of
+    tiles visited left to right, then right to left (a serpentine), each tile `area` + TILE_GAP apart."""
+    cols = tile_columns(n_tiles)
+    out = []
+    for k in range(n_tiles):
+        row, j = divmod(k, cols)
+        col = j if row % 2 == 0 else cols - 1 - j
+        out.append((col * (area + TILE_GAP), row * (area + TILE_GAP)))
+    return np.array(out, dtype=float).reshape(-1, 2)
+
+
+def _half_turn(x: float, y: float, dy: float, side: float) -> np.ndarray:
+    """Half circle from (x, y) to (x, y + dy), bulging to +x (side 1) or -x (side -1), ends excluded."""
+    r = dy / 2.0
+    phi = np.linspace(-np.pi / 2, np.pi / 2, 60)[1:-1]
+    return np.column_stack([x + side * abs(r) * np.cos(phi), y + r + r * np.sin(phi)])
+
+
+def tile_rows(area: float, origin: tuple[float, float], top_down: bool, leftward: bool = False) -> np.ndarray:
     """One tile's lawnmower (dense points): seven rows along x, `area`/8 apart, joined by half circles.
 
     Rows run from 15% to 85% of the side at y = 12.5%, 25%, ..., 87.5% of it (from the top when
-    `top_down`), alternately forwards and backwards, so neighbouring rows see the same objects
-    from both directions; the last row ends on the right, heading +x like the first starts.
+    `top_down`), alternately forwards and backwards (forwards is -x when `leftward`), so
+    neighbouring rows see the same objects from both directions; the last row ends on the far
+    side, heading the way the first started.
     """
-    x0, x1 = offset + 0.15 * area, offset + 0.85 * area
-    ys = [(k + 1) * area / 8.0 for k in range(7)]
+    ox, oy = origin
+    a, b = ox + 0.15 * area, ox + 0.85 * area
+    x0, x1 = (b, a) if leftward else (a, b)
+    ys = [oy + (k + 1) * area / 8.0 for k in range(7)]
     if top_down:
         ys = ys[::-1]
     pts: list[np.ndarray] = []
@@ -88,17 +117,25 @@ def tile_rows(area: float, offset: float, top_down: bool) -> np.ndarray:
         xs = np.linspace(x0, x1, 200) if k % 2 == 0 else np.linspace(x1, x0, 200)
         pts.append(np.column_stack([xs, np.full(200, y)]))
         if k + 1 < len(ys):
-            r = (ys[k + 1] - y) / 2.0
-            side = 1.0 if k % 2 == 0 else -1.0
-            phi = np.linspace(-np.pi / 2, np.pi / 2, 60)[1:-1]
-            pts.append(np.column_stack([xs[-1] + side * abs(r) * np.cos(phi), y + r + r * np.sin(phi)]))
+            side = 1.0 if (xs[-1] > xs[0]) else -1.0
+            pts.append(_half_turn(xs[-1], y, ys[k + 1] - y, side))
     return np.vstack(pts)
 
 
 def tiles_path(area: float, n_tiles: int, step: float) -> np.ndarray:
-    """True poses over `n_tiles` tiles offset by `area` + TILE_GAP along x: a lawnmower over each,
-    bottom-up and top-down in turn, joined by a straight transit from one tile's last row into the
-    next tile's first row (at the same height, so the path stays smooth)."""
-    curve = np.vstack([tile_rows(area, k * (area + TILE_GAP), top_down=k % 2 == 1) for k in range(n_tiles)])
+    """True poses over `n_tiles` tiles on the grid of `tile_origins`: a lawnmower over each, bottom-up
+    and top-down in turn, joined within a row of tiles by a straight transit at the same height and
+    from one row of tiles to the next by a half circle up into the first row of the tile above, so
+    later rows of tiles see the objects of earlier ones (loops close across the whole grid)."""
+    cols = tile_columns(n_tiles)
+    parts: list[np.ndarray] = []
+    for k, origin in enumerate(tile_origins(n_tiles, area)):
+        row, j = divmod(k, cols)
+        tile = tile_rows(area, (float(origin[0]), float(origin[1])), top_down=j % 2 == 1, leftward=row % 2 == 1)
+        if parts and j == 0:  # up into the next row of tiles
+            end = parts[-1][-1]
+            parts.append(_half_turn(float(end[0]), float(end[1]), float(tile[0, 1] - end[1]), 1.0 if row % 2 == 1 else -1.0))
+        parts.append(tile)
+    curve = np.vstack(parts)
     length = float(np.linalg.norm(np.diff(curve, axis=0), axis=1).sum())
     return sample_curve(curve, int(np.floor(length / step + 1e-9)) + 1, step)

@@ -217,18 +217,19 @@ def simulate_aliasing(cfg: SimulateConfig) -> MeasurementLog:
 
 
 def simulate_tiles(cfg: SimulateConfig) -> MeasurementLog:
-    """Preset `tiles`: `tiles` independent paper scenes side by side (tile k's square offset by
-    k * (area + 2 m) along x, its objects from `place_objects`, ids k * n ... k * n + n - 1), one
-    lawnmower over each (`scenes.tiles_path`, 608 poses per 10 m tile) joined by straight transits,
+    """Preset `tiles`: `tiles` independent paper scenes side by side on a grid (`scenes.tile_origins`,
+    visited row by row as a serpentine; tile k's objects from `place_objects`, ids k * n ... k * n + n - 1),
+    one lawnmower over each (`scenes.tiles_path`, about 608 poses per 10 m tile) joined by transits,
     one odometry chain, the paper's detection model. Used: seed, tiles, n_classes,
     objects_per_class, area, min_object_separation, step, odom_sigma_*, max_range, fov_deg,
     meas_sigma, p_detect; not n_poses (the path's length follows from the tiles)."""
     rng = np.random.default_rng(cfg.seed)
     per_tile = [place_objects(cfg, rng) for _ in range(cfg.tiles)]
     n = len(per_tile[0])
-    for k, df in enumerate(per_tile):
+    for k, (df, origin) in enumerate(zip(per_tile, scenes.tile_origins(cfg.tiles, cfg.area), strict=True)):
         df["object"] += k * n
-        df["x"] += k * (cfg.area + scenes.TILE_GAP)
+        df["x"] += origin[0]
+        df["y"] += origin[1]
     objects = pd.concat(per_tile, ignore_index=True)
     truth = scenes.tiles_path(cfg.area, cfg.tiles, cfg.step)
     odom = noisy_odometry(truth, cfg, rng)

@@ -43,3 +43,57 @@ def test_map_mcap_marker_count(paper_log, tmp_path):
     assert len(objs) == res.iteration_objects["iteration"].nunique() + 1
     paths = [m for topic, _, m in _messages(path) if topic == "/trajectory"]
     assert len(paths[0].poses) == len(res.poses)
+
+
+def test_fast_cdr_equals_mcap_ros2():
+    """npslam_cli.cdr's bulk encoders give the bytes mcap-ros2-support's dynamic encoder gives."""
+    import numpy as np
+    import pandas as pd
+    from mcap_ros2._dynamic import serialize_dynamic
+
+    from npslam_cli import cdr
+    from npslam_cli.mcap_io import msgdef
+
+    def enc(name):
+        return serialize_dynamic(name, msgdef(name))[name]
+
+    rng = np.random.default_rng(0)
+    dicts, c = [], cdr.marker_array(3)
+    for i, (text, pts) in enumerate([("", None), ("chair #12", None), ("ab", rng.random((3, 3)))]):
+        xyz = rng.random(3)
+        d = {"header": {"stamp": {"sec": 5, "nanosec": 7}, "frame_id": "map"}, "ns": "objects", "id": i, "type": 2,
+             "action": 0, "pose": {"position": dict(zip("xyz", xyz, strict=True)),
+                                   "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}},
+             "scale": {"x": 0.3, "y": 0.3, "z": 0.3}, "color": {"r": 0.1, "g": 0.2, "b": 0.3, "a": 0.9},
+             "lifetime": {"sec": 0, "nanosec": 0}, "frame_locked": False, "text": text}
+        colors = None
+        if pts is not None:
+            d["points"] = [dict(zip("xyz", p, strict=True)) for p in pts]
+            d["colors"] = [{"r": 0.5, "g": 0.25, "b": 0.125, "a": 1.0}] * 3
+            colors = np.tile([0.5, 0.25, 0.125, 1.0], (3, 1))
+        dicts.append(d)
+        cdr.marker(c, b"map", 5, 7, b"objects", i, 2, 0, (*xyz, 0.0, 0.0, 0.0, 1.0), (0.3, 0.3, 0.3), (0.1, 0.2, 0.3, 0.9),
+                   text.encode(), pts, colors)
+    assert c.bytes() == enc("visualization_msgs/msg/MarkerArray")({"markers": dicts})
+
+    cols = ["x", "y", "z", "qx", "qy", "qz", "qw"]
+    poses = pd.DataFrame(rng.random((5, 7)), columns=cols)
+    stamps = np.arange(5) * 0.1 + 3.0
+    msg = {"header": {"stamp": {"sec": 3, "nanosec": 400_000_000}, "frame_id": "map"},
+           "poses": [{"header": {"stamp": dict(zip(("sec", "nanosec"), cdr.stamp(t), strict=True)), "frame_id": "map"},
+                      "pose": {"position": dict(zip("xyz", r[:3], strict=True)),
+                               "orientation": dict(zip("xyzw", r[3:], strict=True))}}
+                     for t, r in zip(stamps, poses.to_numpy(), strict=True)]}
+    assert cdr.path(b"map", stamps, poses.to_numpy()) == enc("nav_msgs/msg/Path")(msg)
+
+    p = tuple(rng.random(7))
+    pose = {"position": dict(zip("xyz", p[:3], strict=True)), "orientation": dict(zip("xyzw", p[3:], strict=True))}
+    zero = [0.0] * 36
+    odom = {"header": {"stamp": {"sec": 1, "nanosec": 2}, "frame_id": "odom"}, "child_frame_id": "base_link",
+            "pose": {"pose": pose, "covariance": zero},
+            "twist": {"twist": {"linear": {"x": 0.0, "y": 0.0, "z": 0.0}, "angular": {"x": 0.0, "y": 0.0, "z": 0.0}},
+                      "covariance": zero}}
+    assert cdr.odometry(1, 2, b"odom", b"base_link", p) == enc("nav_msgs/msg/Odometry")(odom)
+    tf = {"transforms": [{"header": {"stamp": {"sec": 1, "nanosec": 2}, "frame_id": "odom"}, "child_frame_id": "cam",
+                          "transform": {"translation": pose["position"], "rotation": pose["orientation"]}}]}
+    assert cdr.tf_message(1, 2, b"odom", b"cam", p) == enc("tf2_msgs/msg/TFMessage")(tf)

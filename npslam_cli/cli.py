@@ -29,6 +29,8 @@ ConfigOpt = Annotated[Optional[Path], typer.Option("--config", "-c", help="YAML 
 SetOpt = Annotated[Optional[list[str]], typer.Option("--set", help="override one setting: section.key=value "  # noqa: UP045
                                                     "(repeatable), e.g. --set optimize.tau=0.6", rich_help_panel="Config")]
 ForceOpt = Annotated[bool, typer.Option("--force", help="replace an existing output folder", rich_help_panel="Output")]
+StaleOpt = Annotated[bool, typer.Option("--allow-stale", help="use inputs made from files that changed since (warn, "
+                                        "do not stop)", rich_help_panel="Input")]
 
 
 def _version(value: bool) -> None:
@@ -44,16 +46,63 @@ def main(
     """npslam: DP data association + factor graph SLAM with objects."""
 
 
-@contextmanager
-def error_boundary() -> Iterator[None]:
-    """The project's own errors become one line on stderr and exit code 1; others keep their traceback."""
-    from npslam_cli.errors import NpslamError
+def _say(kind: str, text: str) -> None:
+    err_console.print(f"npslam: {kind}: {' '.join(str(text).split())}", markup=False, highlight=False, soft_wrap=True)
 
+
+@contextmanager
+def _signals_as_interrupts() -> Iterator[None]:
+    """SIGTERM and SIGHUP raise Interrupted (a KeyboardInterrupt) in the main thread, as Ctrl-C does, so
+    every stage's temporary output is removed on the way out."""
+    import signal
+    import threading
+
+    from npslam_cli.errors import Interrupted
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def interrupt(signum: int, frame: object) -> None:
+        raise Interrupted(signum)
+
+    old = {s: signal.signal(s, interrupt) for s in (signal.SIGTERM, signal.SIGHUP)}
     try:
         yield
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
+@contextmanager
+def error_boundary() -> Iterator[None]:
+    """The project's own errors become one line on stderr and exit code 1; an interrupt (Ctrl-C, SIGTERM,
+    SIGHUP) one line and 128 + the signal; the project's warnings one line each; others keep their traceback."""
+    import signal
+    import warnings
+
+    from npslam_cli.errors import Interrupted, NpslamError, StaleInputWarning
+
+    shown = warnings.showwarning
+
+    def show(message: Warning | str, category: type[Warning], *args: Any, **kwargs: Any) -> None:
+        if issubclass(category, StaleInputWarning):
+            _say("warning", str(message))
+        else:
+            shown(message, category, *args, **kwargs)
+
+    try:
+        with warnings.catch_warnings(), _signals_as_interrupts():
+            warnings.showwarning = show
+            warnings.simplefilter("always", StaleInputWarning)
+            yield
     except NpslamError as exc:
-        err_console.print(f"npslam: error: {exc}", markup=False, highlight=False, soft_wrap=True)
+        _say("error", str(exc))
         raise typer.Exit(1) from None
+    except KeyboardInterrupt as exc:
+        signum = exc.signum if isinstance(exc, Interrupted) else signal.SIGINT
+        _say("interrupted", f"{signal.Signals(signum).name}: stopped (no partial output is left)")
+        raise typer.Exit(128 + signum) from None
 
 
 def _config(path: Path | None, sets: list[str] | None = None, **sections: dict[str, Any]) -> Any:
@@ -66,13 +115,19 @@ def _config(path: Path | None, sets: list[str] | None = None, **sections: dict[s
     merged: dict[str, dict[str, Any]] = {k: dict(v) for k, v in sections.items()}
     for item in sets or []:
         key, eq, value = item.partition("=")
-        section, dot, name = key.strip().partition(".")
-        if not eq or not dot or not name:
+        parts = [p.strip() for p in key.split(".")]
+        if not eq or len(parts) < 2 or not all(parts):
             raise ConfigError(f"--set {item}: expected section.key=value (e.g. optimize.tau=0.6)")
         try:
-            merged.setdefault(section, {})[name] = yaml.safe_load(value)
+            parsed = yaml.safe_load(value)
         except yaml.YAMLError as exc:
-            raise ConfigError(f"--set {item}: the value is not valid YAML ({exc})") from exc
+            raise ConfigError(f"--set {item}: the value is not valid YAML ({' '.join(str(exc).split())})") from exc
+        node: dict[str, Any] = merged.setdefault(parts[0], {})
+        for part in parts[1:-1]:  # section.sub.key (e.g. optimize.noise.meas_sigma)
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"--set {item}: {part} is a setting, not a section")
+        node[parts[-1]] = parsed
     return load_config(path, merged)
 
 
@@ -191,6 +246,7 @@ def optimize_cmd(
     config: ConfigOpt = None,
     sets: SetOpt = None,
     force: ForceOpt = False,
+    allow_stale: StaleOpt = False,
 ) -> None:
     """The nonparametric pose graph (DP association + gtsam) or one of its baselines.
 
@@ -202,7 +258,8 @@ def optimize_cmd(
     with error_boundary():
         cfg = _config(config, sets, optimize={"method": method})
         with _progress() as progress:
-            result = pipeline.optimize_run(cfg, init, out, log_dir=log, force=force, progress=progress)
+            result = pipeline.optimize_run(cfg, init, out, log_dir=log, force=force, progress=progress,
+                                           allow_stale=allow_stale)
         print_map_summary(out_console, {cfg.optimize.method: result}, out)
 
 
@@ -214,6 +271,7 @@ def report_cmd(
     config: ConfigOpt = None,
     sets: SetOpt = None,
     force: ForceOpt = False,
+    allow_stale: StaleOpt = False,
 ) -> None:
     """Metrics table, the paper's figures, report.html / report.md and map.mcap from one or more runs.
 
@@ -223,7 +281,7 @@ def report_cmd(
     from npslam_cli.report_table import print_metrics
 
     with error_boundary():
-        rep = pipeline.report(_config(config, sets), runs, out, log_dir=log, force=force)
+        rep = pipeline.report(_config(config, sets), runs, out, log_dir=log, force=force, allow_stale=allow_stale)
         print_metrics(out_console, rep.metrics, out, rep.skipped)
         out_console.print(f"report: {out / 'report.html'}  ({len(rep.figures)} figures, map.mcap for Foxglove)")
 

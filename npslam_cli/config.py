@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import difflib
+import re
 from pathlib import Path
 from typing import Any, ClassVar, Literal
 
@@ -31,18 +33,19 @@ class SimulateConfig(_Section):
     }
 
     preset: Literal["paper", "hard", "aliasing", "tiles", "mu2016"] = "paper"
-    seed: int = 0
+    seed: int = Field(0, ge=0, description="random seed (numpy's generators take non-negative seeds)")
     n_classes: int = Field(5, ge=1)
     objects_per_class: int = Field(3, ge=1)
     area: float = Field(10.0, gt=0, description="side of the square area (m)")
     min_object_separation: float = Field(1.0, ge=0, description="objects are at least this far apart (m)")
     n_poses: int = Field(850, ge=2)
     step: float = Field(0.1, gt=0, description="distance between poses (m)")
-    odom_sigma_xy: float = Field(0.02, ge=0, description="odometry noise per step (m)")
-    odom_sigma_theta: float = Field(0.01, ge=0, description="odometry noise per step (rad)")
+    # these three go into dataset.json, whose schema needs them positive (a zero sigma is a singular noise model)
+    odom_sigma_xy: float = Field(0.02, gt=0, description="odometry noise per step (m)")
+    odom_sigma_theta: float = Field(0.01, gt=0, description="odometry noise per step (rad)")
     max_range: float = Field(4.5, gt=0)
     fov_deg: float = Field(70.0, gt=0, le=360)
-    meas_sigma: float = Field(0.1, ge=0, description="position measurement noise (m)")
+    meas_sigma: float = Field(0.1, gt=0, description="position measurement noise (m)")
     p_detect: float = Field(0.95, ge=0, le=1, description="chance a visible object is detected")
     # hard and aliasing presets only
     p_confuse: float = Field(0.15, ge=0, le=1, description="chance a label is replaced (hard, aliasing)")
@@ -89,13 +92,15 @@ class OptimizeConfig(_Section):
     )
     pass_gap: int = Field(10, ge=1, description="frames without a detection that end a pass over an object (a tracklet)")
     chunk_frames: int = Field(20, ge=1, description="frames added to the incremental graph (ISAM2) per update")
+    decide_every: int = Field(1, ge=1, description="decide the ready tracklets every this many updates (each decision "
+                              "round reads joint marginals from ISAM2; on long logs that is the main cost)")
     closure_log_odds: float = Field(4.6, gt=0, description="a tracklet-to-object choice is taken only when every "
                                     "hypothesis within this log posterior ratio of the best agrees with it (4.6 = 100:1)")
     max_defer: int = Field(150, ge=0, description="frames a tracklet may wait for a clear decision; then it is a new object")
     class_gate: float = Field(1e-3, gt=0, lt=1, description="skip objects whose class evidence ratio for a tracklet "
                               "is below this (candidates of another class)")
     local_sigma: float = Field(0.05, ge=0, description="local noise of a tracklet-object pairing beyond their means' (m)")
-    isam_extra_steps: int = Field(1, ge=0, description="extra ISAM2 iterations after a chunk with new associations")
+    isam_extra_steps: int = Field(0, ge=0, description="extra ISAM2 iterations after a chunk with loop closures")
     merge_gate: float = Field(0.9999, gt=0, lt=1, description="chi-square gate on two objects' marginals for a merge")
     base_measure: Literal["uniform"] = "uniform"
     base_margin: float = Field(1.0, ge=0, description="margin around the mapped area for p0 (m)")
@@ -169,27 +174,74 @@ class NpslamConfig(_Section):
     ingest: IngestConfig = Field(default_factory=IngestConfig)
 
 
+def _merge(base: dict[str, Any], over: dict[str, Any], where: str) -> None:
+    """Overrides into the loaded config, section by section (nested settings such as optimize.noise too)."""
+    for key, value in over.items():
+        if value is None:
+            continue
+        if isinstance(value, dict):
+            sub = base.setdefault(key, {})
+            if not isinstance(sub, dict):
+                raise ConfigError(f"{where}: {key}: expected a mapping of settings, found {sub!r}")
+            _merge(sub, value, f"{where}")
+        else:
+            base[key] = value
+
+
+def _hint(loc: tuple[Any, ...]) -> str:
+    """' (did you mean ...?)' for an unknown section or setting: a close spelling, or a setting whose
+    description names it (optimize.beta -> optimize.dp_concentration)."""
+    model: type[BaseModel] = NpslamConfig
+    for part in loc[:-1]:
+        field = model.model_fields.get(str(part))
+        ann = field.annotation if field is not None else None
+        if not (isinstance(ann, type) and issubclass(ann, BaseModel)):
+            return ""
+        model = ann
+    key = str(loc[-1])
+    names = list(model.model_fields)
+    close = difflib.get_close_matches(key, names, n=3, cutoff=0.6)
+    word = re.compile(rf"\b{re.escape(key)}\b", re.IGNORECASE)
+    close += [n for n, f in model.model_fields.items() if f.description and word.search(f.description) and n not in close]
+    if not close:
+        return ""
+    prefix = ".".join(str(p) for p in loc[:-1])
+    return " (did you mean " + " or ".join(f"{prefix + '.' if prefix else ''}{c}" for c in close[:3]) + "?)"
+
+
 def load_config(path: Path | None, overrides: dict[str, dict[str, Any]] | None = None) -> NpslamConfig:
     """Read a YAML config (or the defaults) and apply per-section overrides from the CLI."""
     data: dict[str, Any] = {}
     if path is not None:
+        path = Path(path)
+        if path.is_dir():
+            raise ConfigError(f"{path}: a folder, not a config file (pass a config.yaml)")
         try:
-            loaded = yaml.safe_load(Path(path).read_text())
+            loaded = yaml.safe_load(path.read_bytes().decode("utf-8"))
         except FileNotFoundError as exc:
             raise ConfigError(f"{path}: config file not found") from exc
+        except UnicodeDecodeError as exc:
+            raise ConfigError(f"{path}: not a text file (a YAML config is UTF-8 text)") from exc
+        except OSError as exc:
+            raise ConfigError(f"{path}: cannot read the config file ({exc.strerror})") from exc
         except yaml.YAMLError as exc:
-            raise ConfigError(f"{path}: not valid YAML ({exc})") from exc
+            raise ConfigError(f"{path}: not valid YAML ({' '.join(str(exc).split())})") from exc
         if loaded is not None and not isinstance(loaded, dict):
             raise ConfigError(f"{path}: the config must be a mapping of sections")
         data = loaded or {}
-    for section, values in (overrides or {}).items():
-        data.setdefault(section, {})
-        data[section].update({k: v for k, v in values.items() if v is not None})
+        for section, values in data.items():
+            if values is not None and not isinstance(values, dict):
+                raise ConfigError(f"{path}: {section}: expected a mapping of settings (e.g. {section}: {{key: value}}), "
+                                  f"found {values!r}")
+        data = {k: (v if v is not None else {}) for k, v in data.items()}
+    _merge(data, overrides or {}, str(path or "config"))
     try:
         return NpslamConfig.model_validate(data)
     except ValidationError as exc:
         err = exc.errors()[0]
         where = ".".join(str(p) for p in err["loc"])
+        if err["type"] == "extra_forbidden":
+            raise ConfigError(f"{path or 'config'}: {where}: unknown setting{_hint(tuple(err['loc']))}") from exc
         raise ConfigError(f"{path or 'config'}: {where}: {err['msg']}") from exc
 
 

@@ -32,3 +32,43 @@ class ConfigError(NpslamError):
 
 class MethodError(NpslamError):
     """A method that cannot run on the given input (e.g. the oracle without ground truth)."""
+
+
+class OutputError(NpslamError):
+    """An output folder that cannot be written where it was asked for (inside an input, under a file, ...)."""
+
+    def __init__(self, path: Path | str, problem: str) -> None:
+        self.path = Path(path)
+        self.problem = problem
+        super().__init__(f"{self.path}: {problem}")
+
+
+class OutputBusyError(NpslamError):
+    """An output folder that another npslam process is writing at this moment."""
+
+    def __init__(self, path: Path | str) -> None:
+        self.path = Path(path)
+        super().__init__(f"{self.path}: another npslam process is writing this output right now "
+                         "(wait for it to finish, or choose another output)")
+
+
+class StaleInputError(InputError):
+    """An artifact made from inputs that have changed since (pass --allow-stale to use it anyway)."""
+
+
+class SolverError(MethodError):
+    """The factor graph cannot be solved (a pose or object that its factors do not determine)."""
+
+
+class StaleInputWarning(UserWarning):
+    """What StaleInputError says, when the user allowed stale inputs (--allow-stale); the CLI prints it."""
+
+
+class Interrupted(KeyboardInterrupt):
+    """SIGTERM or SIGHUP, raised in the main thread like Ctrl-C so every temporary output is removed."""
+
+    def __init__(self, signum: int) -> None:
+        import signal
+
+        self.signum = signum
+        super().__init__(signal.Signals(signum).name)

@@ -15,6 +15,7 @@ import gtsam
 import numpy as np
 
 from npslam_cli.geometry import from_matrices, planar
+from npslam_cli.timing import part
 
 X = gtsam.symbol_shorthand.X
 L = gtsam.symbol_shorthand.L
@@ -117,7 +118,8 @@ class PoseGraph:
         params.setMaxIterations(max_iterations)
         params.setRelativeErrorTol(1e-7)
         params.setAbsoluteErrorTol(1e-9)
-        self.values = gtsam.LevenbergMarquardtOptimizer(self.graph, self.values, params).optimize()
+        with part("solve"):
+            self.values = gtsam.LevenbergMarquardtOptimizer(self.graph, self.values, params).optimize()
         self._marginals = None
         return self.error()
 
@@ -139,16 +141,18 @@ class PoseGraph:
 
     def marginal_covariances(self, poses: Iterable[int], objects: Iterable[int]) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray]]:
         """Marginal covariances of the asked poses (tangent space) and objects (position)."""
-        if self._marginals is None:
-            self._marginals = gtsam.Marginals(self.graph, self.values)
-        m = self._marginals
-        return ({i: m.marginalCovariance(X(i)) for i in poses}, {k: m.marginalCovariance(L(k)) for k in objects})
+        with part("marginals"):
+            if self._marginals is None:
+                self._marginals = gtsam.Marginals(self.graph, self.values)
+            m = self._marginals
+            return ({i: m.marginalCovariance(X(i)) for i in poses}, {k: m.marginalCovariance(L(k)) for k in objects})
 
     def relative_object_covariance(self, a: int, b: int) -> np.ndarray:
         """Covariance of the difference of objects a and b (from their joint marginal)."""
-        if self._marginals is None:
-            self._marginals = gtsam.Marginals(self.graph, self.values)
-        jm = self._marginals.jointMarginalCovariance(gtsam.KeyVector([L(a), L(b)]))
+        with part("marginals"):
+            if self._marginals is None:
+                self._marginals = gtsam.Marginals(self.graph, self.values)
+            jm = self._marginals.jointMarginalCovariance(gtsam.KeyVector([L(a), L(b)]))
         return np.asarray(jm.at(L(a), L(a)) + jm.at(L(b), L(b)) - jm.at(L(a), L(b)) - jm.at(L(b), L(a)))
 
 
@@ -169,15 +173,17 @@ class IncrementalGraph(PoseGraph):
 
     def update(self, extra_steps: int = 0) -> None:
         """Push the buffered factors and values into ISAM2 (the estimate is read lazily, by key)."""
-        self.isam.update(self.graph, self.values)
-        for _ in range(extra_steps):
-            self.isam.update()
+        with part("solve"):
+            self.isam.update(self.graph, self.values)
+            for _ in range(extra_steps):
+                self.isam.update()
         self.graph = gtsam.NonlinearFactorGraph()
         self.values = gtsam.Values()
 
     def solve_all(self) -> None:
         """Read the whole estimate (for the final poses and objects)."""
-        self.estimate = self.isam.calculateEstimate()
+        with part("solve"):
+            self.estimate = self.isam.calculateEstimate()
 
     def object_positions(self, ids: Iterable[int]) -> dict[int, np.ndarray]:
         """Solved positions (length 3) of the asked objects."""
@@ -210,7 +216,8 @@ class IncrementalGraph(PoseGraph):
         if not keys:
             return np.zeros((0, 0))
         # ISAM2's joint marginal lays its blocks out in the order the keys were asked in
-        return np.asarray(self.isam.jointMarginalCovariance(gtsam.KeyVector(keys)).fullMatrix())
+        with part("marginals"):
+            return np.asarray(self.isam.jointMarginalCovariance(gtsam.KeyVector(keys)).fullMatrix())
 
     def add_tie(self, a: int, b: int, sigma: float = 0.01) -> None:
         """Objects a and b are one: a zero-offset factor between them (ISAM2 cannot merge variables)."""

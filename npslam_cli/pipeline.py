@@ -5,6 +5,8 @@ No CLI here: tests and notebooks call these directly; `cli.py` is a thin layer o
 
 from __future__ import annotations
 
+import re
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -14,6 +16,7 @@ from npslam_cli.artifacts import (
     LOG_FILES,
     MapResult,
     MeasurementLog,
+    check_log,
     read_json,
     read_log,
     read_map,
@@ -21,26 +24,49 @@ from npslam_cli.artifacts import (
     write_log,
     write_map,
 )
-from npslam_cli.config import NpslamConfig
-from npslam_cli.errors import InputError
+from npslam_cli.config import NpslamConfig, OptimizeConfig
+from npslam_cli.errors import ConfigError, InputError, SolverError
 from npslam_cli.mcap_io import write_map_mcap, write_measurement_mcap
 from npslam_cli.optimize import METHOD_ORDER, Progress, optimize, prepare, run_ol
 from npslam_cli.report import Report
 
 if TYPE_CHECKING:
     from npslam_cli.ingest.build import IngestResult
-from npslam_cli.stage import output_folder, resolve_recorded, write_manifest
+from npslam_cli.stage import (
+    check_provenance,
+    check_same_log,
+    output_folder,
+    read_manifest,
+    resolve_recorded,
+    write_manifest,
+)
+
+# Every stage enters `output_folder` before its work: a bad or existing output, or one another process is
+# writing, is refused before anything is computed, and nothing is left behind on an error.
+
+
+def _sources(cfg: NpslamConfig) -> list[Path]:
+    """The files a simulation reads (the authors' simulation.mat for the mu2016 preset)."""
+    if cfg.simulate.preset != "mu2016":
+        return []
+    from npslam_cli.simulate import mu2016_source
+
+    return [mu2016_source(cfg.simulate)]
 
 
 def simulate(cfg: NpslamConfig, out: Path, force: bool = False) -> MeasurementLog:
     """`npslam simulate`: the paper's simulation as a measurement log with ground truth."""
     from npslam_cli.simulate import simulate as run_simulation
 
-    log = run_simulation(cfg.simulate)
-    with output_folder(out, force) as tmp:
+    inputs = _sources(cfg)
+    with output_folder(out, force, inputs) as tmp:
+        log = run_simulation(cfg.simulate)
+        if log.measurements.empty:
+            raise ConfigError("simulate: the scene gives no measurements (raise simulate.max_range, fov_deg or p_detect)")
+        log = check_log(log, inputs[0] if inputs else Path(out))
         write_log(log, tmp)
         write_measurement_mcap(log, tmp / "measurements.mcap")
-        write_manifest(tmp, "simulate", [], cfg)
+        write_manifest(tmp, "simulate", inputs, cfg)
     return log
 
 
@@ -48,13 +74,27 @@ def detect_ingest(cfg: NpslamConfig, dataset: Path, out: Path, detections: Path 
                   intrinsics: str | None = None, groundtruth: Path | None = None, force: bool = False,
                   progress: Callable[[str, int, int], None] | None = None) -> IngestResult:
     """`npslam detect-ingest`: an RGB-D recording and its 2D detections to a measurement log."""
+    from npslam_cli.ingest.build import ingest
+
+    files = [cfg.ingest.odometry if cfg.ingest.odometry not in ODOMETRY_SOURCES else None, intrinsics, cfg.ingest.classes]
+    inputs = [Path(dataset)] + [Path(p) for p in (detections, groundtruth) if p is not None]
+    inputs += [Path(f) for f in files if f is not None and Path(f).is_file()]
+    with output_folder(out, force, inputs) as tmp:
+        res = ingest(dataset, cfg.ingest, detections, intrinsics, groundtruth, progress)
+        res.log = check_log(res.log, Path(dataset))
+        _write_ingest(cfg, res, tmp, inputs)
+    return res
+
+
+ODOMETRY_SOURCES = ("rgbd", "groundtruth", "recording")
+
+
+def _write_ingest(cfg: NpslamConfig, res: IngestResult, tmp: Path, inputs: list[Path]) -> None:
     import cv2
     import numpy as np
 
-    from npslam_cli.ingest.build import ingest
     from npslam_cli.mcap_io import FrameMedia
 
-    res = ingest(dataset, cfg.ingest, detections, intrinsics, groundtruth, progress)
     rec = res.recording
     assert rec is not None
     by_frame: dict[int, list[int]] = {}
@@ -72,13 +112,10 @@ def detect_ingest(cfg: NpslamConfig, dataset: Path, out: Path, detections: Path 
         pts = np.concatenate([c.points for c in cs]) if cs else np.zeros((0, 3), np.float32)
         ids = np.concatenate([np.full(len(c.points), n) for n, c in zip(dets, cs, strict=True)]) if cs else np.zeros(0)
         media[f.index] = FrameMedia(jpeg, [(n, *c.box, c.label) for n, c in zip(dets, cs, strict=True)], pts, ids)
-    inputs = [Path(dataset)] + [Path(p) for p in (detections, groundtruth) if p is not None]
-    with output_folder(out, force) as tmp:
-        write_log(res.log, tmp)
-        write_measurement_mcap(res.log, tmp / "measurements.mcap", media)
-        write_json(res.summary, tmp / "ingest_summary.json")
-        write_manifest(tmp, "detect-ingest", inputs, cfg)
-    return res
+    write_log(res.log, tmp)
+    write_measurement_mcap(res.log, tmp / "measurements.mcap", media)
+    write_json(res.summary, tmp / "ingest_summary.json")
+    write_manifest(tmp, "detect-ingest", inputs, cfg)
 
 
 def load_log(folder: Path) -> MeasurementLog:
@@ -88,15 +125,15 @@ def load_log(folder: Path) -> MeasurementLog:
         return read_log(folder)
     from npslam_cli.datasets import load_dataset
 
-    return load_dataset(folder)
+    return check_log(load_dataset(folder), folder)
 
 
 def fbf_init(cfg: NpslamConfig, log_dir: Path, out: Path, force: bool = False) -> MapResult:
     """`npslam fbf-init`: dead-reckoned poses and one object per detection."""
-    log = load_log(log_dir)
-    p = prepare(log, cfg.optimize)
-    result = run_ol(p, p.odometry, cfg.optimize)
-    with output_folder(out, force) as tmp:
+    with output_folder(out, force, [Path(log_dir)]) as tmp:
+        log = load_log(log_dir)
+        p = prepare(log, cfg.optimize)
+        result = run_ol(p, p.odometry, cfg.optimize)
         write_map(result, tmp)
         write_map_mcap(result, list(log.dataset["classes"]), tmp / "map.mcap")
         write_manifest(tmp, "fbf-init", [Path(log_dir)], cfg, log=Path(log_dir))
@@ -104,6 +141,8 @@ def fbf_init(cfg: NpslamConfig, log_dir: Path, out: Path, force: bool = False) -
 
 
 def _log_of(init_dir: Path) -> Path:
+    if not Path(init_dir).is_dir():
+        raise InputError(Path(init_dir), "not a folder (expected an fbf-init or optimize output)")
     manifest = read_json(Path(init_dir) / "manifest.json", "manifest")
     if "log" not in manifest:
         raise InputError(Path(init_dir) / "manifest.json", "no 'log' entry: pass --log")
@@ -111,32 +150,69 @@ def _log_of(init_dir: Path) -> Path:
 
 
 def optimize_run(cfg: NpslamConfig, init_dir: Path, out: Path, log_dir: Path | None = None,
-                 force: bool = False, progress: Progress | None = None) -> MapResult:
-    """`npslam optimize`: one method (np-graph or a baseline) from an initialization."""
+                 force: bool = False, progress: Progress | None = None, allow_stale: bool = False) -> MapResult:
+    """`npslam optimize`: one method (np-graph or a baseline) from an initialization (stops when the
+    initialization's inputs changed since it was made, or `log_dir` is not its log; `allow_stale`: warn)."""
     log_dir = Path(log_dir) if log_dir is not None else _log_of(init_dir)
-    log = load_log(log_dir)
-    init = read_map(Path(init_dir))
-    result = optimize(log, init.poses, cfg.optimize, progress)
-    with output_folder(out, force) as tmp:
+    with output_folder(out, force, [log_dir, Path(init_dir)]) as tmp:
+        check_provenance(Path(init_dir), allow_stale)
+        check_same_log(log_dir, Path(init_dir))
+        t0 = time.perf_counter()
+        log = load_log(log_dir)
+        init = read_map(Path(init_dir))
+        t_read = time.perf_counter() - t0
+        result = solve_or_explain(log, init.poses, cfg.optimize, progress)
+        t0 = time.perf_counter()
         write_map(result, tmp)
         write_map_mcap(result, list(log.dataset["classes"]), tmp / "map.mcap")
+        timing = dict(result.timing or {})
+        timing["parts"] = {"read": round(t_read, 6), **timing.get("parts", {}), "write": round(time.perf_counter() - t0, 6)}
+        write_json(timing, tmp / "timing.json")  # wall times: beside the result, never hashed
         write_manifest(tmp, "optimize", [log_dir, Path(init_dir)], cfg, log=log_dir)
+    result.timing = timing
     return result
 
 
+def _map_folders(runs: list[Path]) -> list[Path]:
+    """The map folders `report` reads: each run, a `run` folder standing for its optimize-* results."""
+    out: list[Path] = []
+    for p in runs:
+        meta = read_manifest(p) if Path(p).is_dir() else None
+        out += sorted(Path(p).glob("optimize-*")) if meta is not None and meta["stage"] == "run" else [Path(p)]
+    return out
+
+
+def _recorded_logs(folders: list[Path]) -> list[Path]:
+    logs = []
+    for f in folders:
+        meta = read_manifest(f) if f.is_dir() else None
+        if meta is not None and "log" in meta:
+            logs.append(resolve_recorded(str(meta["log"]), f))
+    return logs
+
+
 def report(cfg: NpslamConfig, runs: list[Path], out: Path, log_dir: Path | None = None,
-           force: bool = False) -> Report:
-    """`npslam report`: metrics, figures, report.html/md and map.mcap from one or more runs of one log."""
+           force: bool = False, allow_stale: bool = False) -> Report:
+    """`npslam report`: metrics, figures, report.html/md and map.mcap from one or more runs of one log
+    (stops when a run's inputs changed since it was made, or `log_dir` is not the runs' log)."""
     from npslam_cli.report import build_report, collect_runs
 
-    results, shared_log = collect_runs(runs)
-    src = Path(log_dir) if log_dir is not None else shared_log
-    if src is None:
-        raise InputError(Path(runs[0]), "the runs do not name their measurement log: pass --log")
-    if not Path(src).exists():
-        raise InputError(Path(src), "the runs' measurement log is not there any more: pass --log")
-    log = load_log(src)
-    with output_folder(out, force) as tmp:
+    runs = [Path(r) for r in runs]
+    folders = _map_folders(runs)
+    inputs = runs + _recorded_logs(folders) + ([Path(log_dir)] if log_dir is not None else [])
+    with output_folder(out, force, inputs) as tmp:
+        results, shared_log = collect_runs(runs)
+        for f in folders:
+            check_provenance(f, allow_stale)
+        src = Path(log_dir) if log_dir is not None else shared_log
+        if src is None:
+            raise InputError(Path(runs[0]), "the runs do not name their measurement log: pass --log")
+        if not Path(src).exists():
+            raise InputError(Path(src), "the runs' measurement log is not there any more: pass --log")
+        if log_dir is not None:
+            for f in folders:
+                check_same_log(Path(log_dir), f)
+        log = load_log(src)
         rep = build_report(cfg, log, results, tmp)
         write_manifest(tmp, "report", [Path(r) for r in runs], cfg, log=Path(src))
     return rep
@@ -158,7 +234,7 @@ def run(cfg: NpslamConfig, out: Path, log_dir: Path | None = None, methods: tupl
     """`npslam run`: [simulate] -> fbf-init -> optimize (each method) -> report, under one folder."""
     from npslam_cli.report import build_report
 
-    with output_folder(out, force) as tmp:
+    with output_folder(out, force, [Path(log_dir)] if log_dir is not None else _sources(cfg)) as tmp:
         if log_dir is None:
             log = simulate(cfg, tmp / "log")
             src = tmp / "log"
@@ -178,3 +254,95 @@ def run(cfg: NpslamConfig, out: Path, log_dir: Path | None = None, methods: tupl
         write_json({"methods": rep.metrics, "skipped": rep.skipped}, tmp / "metrics.json")
         write_manifest(tmp, "run", [] if log_dir is None else [Path(log_dir)], cfg)
     return RunSummary(log, results, rep.metrics, rep)
+
+
+# --- the solver's failures, in the log's terms ----------------------------------------------------------
+
+_INDETERMINATE = re.compile(r"Indeterminate linear system.*?\(Symbol: ([A-Za-z])(\d+)\)", re.DOTALL)
+_SINGULAR_COND = 1e8  # a covariance this badly conditioned (or with a variance below 1e-8 m²) is near-singular
+
+
+def solve_or_explain(log: MeasurementLog, init_poses: Any, cfg: OptimizeConfig, progress: Progress | None = None) -> MapResult:
+    """`optimize`, with gtsam's "indeterminate linear system" turned into a SolverError that names the pose
+    (as the log's frame) or object its factors do not determine, and why."""
+    try:
+        return optimize(log, init_poses, cfg, progress)
+    except RuntimeError as exc:
+        err = explain_solver_error(exc, log, cfg)
+        if err is None:
+            raise
+        raise err from None
+
+
+def _worst_cov(cov: Any, rows: Any) -> tuple[int, Any] | None:
+    """The measurement among `rows` with the worst-conditioned covariance, when it is near-singular."""
+    import numpy as np
+
+    if not len(rows):
+        return None
+    eig = np.linalg.eigvalsh(cov[rows])
+    cond = eig[:, -1] / np.maximum(eig[:, 0], 1e-300)
+    k = int(np.argmax(cond))
+    if eig[k, 0] < 1e-8 or cond[k] > _SINGULAR_COND:
+        return int(rows[k]), eig[k]
+    return None
+
+
+def explain_solver_error(exc: BaseException, log: MeasurementLog, cfg: OptimizeConfig) -> SolverError | None:
+    """The SolverError for gtsam's IndeterminateLinearSystem message (Symbol: x<pose row> or l<object>), or
+    None for any other error. Pose rows are the log's odometry rows (frame order); objects are the method's
+    ids (the oracle's are ground-truth ids, r-slam's one landmark per class)."""
+    import numpy as np
+
+    m = _INDETERMINATE.search(str(exc))
+    if m is None:
+        return None
+    kind, idx = m.group(1).lower(), int(m.group(2))
+    p = prepare(log, cfg)
+    d = p.dim
+    cov = p.cov[:, :d, :d]
+    frames = p.frames["frame"].to_numpy()
+    det = p.det
+    sig = f"odometry sigmas {p.sigma_xy:g} m, {p.sigma_theta:g} rad"
+
+    def singular(hit: tuple[int, Any]) -> str:
+        i, eig = hit
+        return (f"measurement det {int(det[i])} (frame {int(frames[p.frame_index[i]])}) has a near-singular covariance "
+                f"(eigenvalues {', '.join(f'{v:.3g}' for v in eig)} m²): fix its cov")
+
+    if kind == "x" and idx < len(frames):
+        what = f"pose x{idx} (log frame {int(frames[idx])})"
+        rows = np.flatnonzero(p.frame_index == idx)
+        links = [f"frame {int(frames[j])}" for j in (idx - 1, idx + 1) if 0 <= j < len(frames)]
+        hit = _worst_cov(cov, rows)
+        if hit is not None:
+            why = singular(hit)
+        elif max(p.sigma_xy, p.sigma_theta) > 1e3:
+            why = f"its odometry links are too weak to hold it ({sig}): fix optimize.noise or dataset.json noise"
+        elif not links and not len(rows):
+            why = "nothing constrains it (no odometry link, no measurement)"
+        else:
+            why = (f"its factors are too poorly conditioned to solve ({len(rows)} measurement(s) in that frame, odometry "
+                   f"link(s) to {' and '.join(links) or 'no frame'}, {sig})")
+    elif kind == "l":
+        if cfg.method == "oracle" and p.gt_object is not None:
+            what, rows = f"ground-truth object {idx}", np.flatnonzero(p.gt_object == idx)
+        elif cfg.method == "r-slam" and idx < len(p.classes):
+            what, rows = f"the {p.classes[idx]} landmark (r-slam: one per class)", np.flatnonzero(p.label == idx + 1)
+        else:
+            what, rows = f"object l{idx} of {cfg.method}'s association", None
+        hit = _worst_cov(cov, np.arange(len(det)) if rows is None else rows)
+        if hit is not None:
+            why = singular(hit)
+        elif rows is not None and not len(rows):
+            why = "no measurement is associated with it"
+        elif rows is not None:
+            seen = sorted({int(frames[p.frame_index[i]]) for i in rows})
+            why = (f"its {len(rows)} measurement(s), from frame(s) {seen[0]}" + (f" to {seen[-1]}" if len(seen) > 1 else "")
+                   + ", are too poorly conditioned to locate it")
+        else:
+            why = "its measurements are too poorly conditioned to locate it"
+    else:
+        return None
+    return SolverError(f"{cfg.method}: the factor graph does not determine {what}: {why} "
+                       "(gtsam: indeterminate linear system)")

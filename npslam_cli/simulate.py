@@ -14,22 +14,33 @@ import pandas as pd
 from npslam_cli import scenes
 from npslam_cli.artifacts import MeasurementLog
 from npslam_cli.config import SimulateConfig
-from npslam_cli.errors import InputError
+from npslam_cli.errors import ConfigError, InputError
 from npslam_cli.geometry import planar
 
 Row = tuple[int, str, float, float, float, int]  # frame, label, score, x, y, gt_object
+MAX_DRAWS_PER_OBJECT = 1000  # place_objects gives up after this many draws per object
 CLASS_NAMES = ["chair", "screen", "keyboard", "cup", "toy_car", "lamp", "plant", "book", "bottle", "bag"]
 
 
 def place_objects(cfg: SimulateConfig, rng: np.random.Generator) -> pd.DataFrame:
     """Objects uniformly in the square, at least `min_object_separation` apart, round-robin classes."""
     n = cfg.n_classes * cfg.objects_per_class
-    pts: list[np.ndarray] = []
-    while len(pts) < n:
+    pts = np.zeros((n, 2))
+    placed = 0
+    # rejection sampling, bounded: a scene too crowded for the separation would otherwise draw for ever
+    for _ in range(MAX_DRAWS_PER_OBJECT * n):
+        if placed == n:
+            break
         p = rng.uniform(0.0, cfg.area, size=2)
-        if all(np.linalg.norm(p - q) >= cfg.min_object_separation for q in pts):
-            pts.append(p)
-    xy = np.array(pts)
+        if (np.linalg.norm(pts[:placed] - p, axis=1) >= cfg.min_object_separation).all():
+            pts[placed] = p
+            placed += 1
+    if placed < n:
+        raise ConfigError(f"simulate: could not place {n} objects ({cfg.n_classes} classes x {cfg.objects_per_class}) "
+                          f"at least {cfg.min_object_separation:g} m apart in a {cfg.area:g} m square (placed {placed} "
+                          f"in {MAX_DRAWS_PER_OBJECT * n} draws): enlarge simulate.area, or lower "
+                          "simulate.min_object_separation or simulate.objects_per_class")
+    xy = pts
     labels = [class_names(cfg)[k % cfg.n_classes] for k in range(n)]
     return pd.DataFrame({"object": np.arange(n, dtype=np.int64), "label": labels,
                          "x": xy[:, 0], "y": xy[:, 1], "z": np.zeros(n)})

@@ -1,20 +1,27 @@
-"""What every stage does around its work: a temporary output folder renamed at the end,
-`manifest.json` and `config.yaml` beside the artifacts, and no overwrite without force."""
+"""What every stage does around its work: a temporary output folder renamed at the end (under a lock,
+never over an input, cleaned up after an interrupt or a killed writer), `manifest.json` and `config.yaml`
+beside the artifacts, no overwrite without force, and the provenance check of what a stage reads (the
+inputs its manifest hashed are unchanged, and a --log is the log it was made from)."""
 
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import os
+import re
 import shutil
+import signal
 import uuid
-from collections.abc import Iterator
-from contextlib import contextmanager
+import warnings
+from collections.abc import Iterable, Iterator
+from contextlib import contextmanager, suppress
 from pathlib import Path
+from typing import Any
 
 from npslam_cli import __version__
-from npslam_cli.artifacts import write_json
+from npslam_cli.artifacts import LOG_FILES, read_json, write_json
 from npslam_cli.config import NpslamConfig, dump_config
-from npslam_cli.errors import OutputExistsError
+from npslam_cli.errors import InputError, OutputBusyError, OutputError, OutputExistsError, StaleInputError, StaleInputWarning
 
 
 def sha256(path: Path) -> str:
@@ -48,33 +55,156 @@ def input_hashes(paths: list[Path], folder: Path) -> dict[str, str]:
         p = Path(p)
         files = sorted(f for f in p.rglob("*") if f.is_file()) if p.is_dir() else [p]
         for f in files:
-            if f.name in ("manifest.json", "config.yaml") and f.parent == p:
-                continue
+            if f.name in ("manifest.json", "config.yaml", "timing.json") and f.parent == p:
+                continue  # timing.json: wall times, which differ between reruns of the same input
             out[recorded_path(f, folder)] = sha256(f)
     return out
 
 
-@contextmanager
-def output_folder(out: Path, force: bool = False) -> Iterator[Path]:
-    """Yield a temporary folder beside `out`; rename it to `out` only when the block succeeds."""
+# the temporary names beside an output: `.NAME.partial-PID-HEX` (being written), `.NAME.old-PID-HEX` (the
+# output --force replaces, removed right after), `.NAME.lock` (held while a process writes NAME)
+_TEMP = re.compile(r"\.(?P<name>.+)\.(?:partial|old)-(?P<pid>\d+)-[0-9a-f]{8}")
+
+
+def check_output(out: Path, inputs: Iterable[Path] = (), force: bool = False) -> None:
+    """Refuse an output that is, contains or lies inside an input, one under a file, or (without force) one
+    that exists; called before any work so a mistake costs nothing."""
     out = Path(out)
-    if out.exists() and not force:
+    real = Path(os.path.realpath(out))
+    for p in inputs:
+        inp = Path(os.path.realpath(p))
+        if real == inp:
+            named = "" if str(p) == str(out) else f" ({p})"
+            raise OutputError(out, f"is also an input{named}: choose another output folder")
+        if inp.is_relative_to(real):
+            raise OutputError(out, f"contains the input {p}: choose an output folder outside it")
+        if real.is_relative_to(inp):
+            raise OutputError(out, f"lies inside the input {p}: choose an output folder outside it")
+    for parent in real.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise OutputError(out, f"{parent} is a file, not a folder: the output cannot go under it")
+            break
+    if (out.exists() or out.is_symlink()) and not force:
         raise OutputExistsError(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.parent / f".{out.name}.partial-{uuid.uuid4().hex[:8]}"
-    tmp.mkdir()
+
+
+def _lock(out: Path) -> int | None:
+    """An exclusive lock on `.NAME.lock` beside the output (released by the kernel if the process dies);
+    OutputBusyError when another process holds it; None where the file system has no locks."""
+    path = out.parent / f".{out.name}.lock"
+    while True:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            raise OutputBusyError(out) from None
+        except OSError:  # no locking here (some network file systems): the final rename still refuses a clash
+            os.close(fd)
+            return None
+        try:  # the holder before us removes the file when it is done: then lock the file that is there now
+            if os.fstat(fd).st_ino == os.stat(path).st_ino:
+                os.ftruncate(fd, 0)
+                os.write(fd, f"{os.getpid()}\n".encode())
+                return fd
+        except FileNotFoundError:
+            pass
+        os.close(fd)
+
+
+def _unlock(out: Path, fd: int | None) -> None:
+    if fd is None:
+        return
+    with _signals_blocked(), suppress(FileNotFoundError):
+        os.unlink(out.parent / f".{out.name}.lock")  # while still holding it, so no one locks a removed file
+    os.close(fd)
+
+
+def _alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return True
     try:
-        yield tmp
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    if out.exists():
-        old = out.parent / f".{out.name}.old-{uuid.uuid4().hex[:8]}"
-        os.replace(out, old)
-        os.replace(tmp, out)
-        shutil.rmtree(old, ignore_errors=True)
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
+
+
+def _remove(path: Path) -> None:
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path, ignore_errors=True)
     else:
-        os.replace(tmp, out)
+        with suppress(FileNotFoundError):
+            path.unlink()
+
+
+def stale_temporaries(out: Path) -> list[Path]:
+    """The `.NAME.partial-*` / `.NAME.old-*` of this output whose process is gone (killed, or lost power)."""
+    out = Path(out)
+    if not out.parent.is_dir():
+        return []
+    found = []
+    for p in out.parent.iterdir():
+        m = _TEMP.fullmatch(p.name)
+        if m and m["name"] == out.name and not _alive(int(m["pid"])):
+            found.append(p)
+    return sorted(found)
+
+
+@contextmanager
+def _signals_blocked() -> Iterator[None]:
+    """Hold SIGINT/SIGTERM/SIGHUP back while a temporary folder is removed, so the cleanup runs to its end."""
+    sigs = {signal.SIGINT, signal.SIGTERM, signal.SIGHUP}
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, sigs)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
+@contextmanager
+def output_folder(out: Path, force: bool = False, inputs: Iterable[Path] = ()) -> Iterator[Path]:
+    """Yield a temporary folder beside `out`; rename it to `out` only when the block succeeds.
+
+    Enter it before the work: it refuses a bad output first (see `check_output`), takes the output's lock
+    (a second process writing the same output gets OutputBusyError), and removes what killed writers of
+    the same output left behind. The temporary folder goes on any exception, Ctrl-C included (the CLI
+    turns SIGTERM and SIGHUP into the same)."""
+    out = Path(out)
+    inputs = list(inputs)
+    check_output(out, inputs, force)
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise OutputError(out, f"cannot create its folder ({exc.strerror})") from exc
+    fd = _lock(out)
+    try:
+        for p in stale_temporaries(out):
+            _remove(p)
+        check_output(out, inputs, force)  # again, under the lock: another writer may have finished meanwhile
+        tmp = out.parent / f".{out.name}.partial-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+        tmp.mkdir()
+        try:
+            yield tmp
+            if (out.exists() or out.is_symlink()) and not force:
+                raise OutputExistsError(out)  # appeared while we worked (a writer that took no lock): keep it, say so
+            with _signals_blocked():  # no interrupt between moving the old output away and the new one in
+                if out.exists() or out.is_symlink():
+                    old = out.parent / f".{out.name}.old-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+                    os.replace(out, old)
+                    os.replace(tmp, out)
+                    _remove(old)
+                else:
+                    os.rename(tmp, out)
+        except BaseException:
+            with _signals_blocked():
+                _remove(tmp)
+            raise
+    finally:
+        _unlock(out, fd)
 
 
 def write_manifest(folder: Path, stage: str, inputs: list[Path], config: NpslamConfig,
@@ -92,3 +222,72 @@ def write_manifest(folder: Path, stage: str, inputs: list[Path], config: NpslamC
         manifest["log"] = recorded_path(log, folder)
     write_json(manifest, folder / "manifest.json", "manifest")
     (folder / "config.yaml").write_text(dump_config(config))
+
+
+# what the stages read from a measurement log: the files whose content ties an output to its log
+LOG_READ = (*LOG_FILES, "ground_truth/poses.parquet", "ground_truth/objects.parquet")
+
+
+def read_manifest(folder: Path) -> dict[str, Any] | None:
+    """A folder's manifest.json (validated: a known stage), or None when it has none."""
+    path = Path(folder) / "manifest.json"
+    return read_json(path, "manifest") if path.is_file() else None
+
+
+def changed_inputs(folder: Path) -> list[Path]:
+    """The inputs recorded in `folder`'s manifest that changed since: another sha256, or removed from a
+    folder that is still there (inputs whose folder went too, e.g. a tree moved without them, are not
+    counted: the stage reading them says so)."""
+    meta = read_manifest(folder)
+    if meta is None:
+        return []
+    changed = []
+    for key, digest in meta["inputs"].items():
+        p = resolve_recorded(str(key), Path(folder))
+        if p.is_file():
+            if sha256(p) != digest:
+                changed.append(p)
+        elif p.parent.is_dir():
+            changed.append(p)
+    return changed
+
+
+def check_provenance(folder: Path, allow_stale: bool = False) -> None:
+    """Stop (StaleInputError) when an input of the artifact in `folder` changed since it was made; with
+    `allow_stale`, a StaleInputWarning instead."""
+    changed = changed_inputs(folder)
+    if not changed:
+        return
+    meta = read_manifest(folder) or {}
+    stage = meta.get("stage", "the stage")
+    what = "was removed" if not changed[0].exists() else "changed"
+    more = f" (and {len(changed) - 1} more input(s))" if len(changed) > 1 else ""
+    msg = f"its input {changed[0]}{more} {what} since {stage} made it"
+    if allow_stale:
+        warnings.warn(f"{folder}: {msg}; using it anyway (--allow-stale)", StaleInputWarning, stacklevel=2)
+        return
+    raise StaleInputError(folder, f"{msg}: rerun {stage} (or pass --allow-stale to use it anyway)")
+
+
+def check_same_log(log_dir: Path, folder: Path) -> None:
+    """Stop when `log_dir` is not the measurement log `folder` was made from (by the sha256 of the files
+    the stages read; a copy of the log is the same log)."""
+    meta = read_manifest(folder)
+    if meta is None or "log" not in meta:
+        return
+    rec = resolve_recorded(str(meta["log"]), Path(folder))
+    if os.path.realpath(rec) == os.path.realpath(log_dir):
+        return
+    expected: dict[str, str] = {}
+    for key, digest in meta["inputs"].items():
+        p = resolve_recorded(str(key), Path(folder))
+        if p == rec:
+            expected[rec.name] = digest
+        elif p.is_relative_to(rec) and p.relative_to(rec).as_posix() in LOG_READ:
+            expected[p.relative_to(rec).as_posix()] = digest
+    log_dir = Path(log_dir)
+    for rel, digest in sorted(expected.items()):
+        f = log_dir if log_dir.is_file() and rel == rec.name else log_dir / rel
+        if not f.is_file() or sha256(f) != digest:
+            raise InputError(log_dir, f"not the measurement log {folder} was made from ({rel} differs from {rec}'s): "
+                             "pass that log, or no --log to use the one recorded")

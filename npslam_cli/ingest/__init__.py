@@ -8,6 +8,7 @@ detection into a centroid with open3d; `odometry` adds RGB-D visual odometry.
 
 from __future__ import annotations
 
+import math
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -93,11 +94,27 @@ def read_recording(path: Path, cfg: IngestConfig, intrinsics: Intrinsics | None 
     if cfg.format is not None:
         if cfg.format not in reg:
             raise InputError(path, f"unknown recording format {cfg.format!r} (known: {', '.join(reg)})")
-        return reg[cfg.format].read(path, cfg, intrinsics, detections)
-    for reader in reg.values():
-        if reader.detect(path):
-            return reader.read(path, cfg, intrinsics, detections)
-    raise InputError(path, "not a recording npslam reads (a TUM RGB-D folder or a ROS 2 .mcap)")
+        rec = reg[cfg.format].read(path, cfg, intrinsics, detections)
+    else:
+        found = next((r for r in reg.values() if r.detect(path)), None)
+        if found is None:
+            raise InputError(path, "not a recording npslam reads (a TUM RGB-D folder or a ROS 2 .mcap)")
+        rec = found.read(path, cfg, intrinsics, detections)
+    check_intrinsics(rec.intrinsics, path)  # also the recording's own (a CameraInfo may hold anything)
+    return rec
+
+
+def check_intrinsics(intr: Intrinsics, where: Path | str) -> Intrinsics:
+    """Intrinsics a pinhole back-projection can use: finite, positive focal lengths and image size, a
+    finite principal point."""
+    vals = {"fx": intr.fx, "fy": intr.fy, "cx": intr.cx, "cy": intr.cy}
+    bad = [k for k, v in vals.items() if not math.isfinite(v)]
+    bad += [k for k in ("fx", "fy") if k not in bad and vals[k] <= 0]
+    if bad or intr.width <= 0 or intr.height <= 0:
+        shown = ", ".join(f"{k}={v:g}" for k, v in vals.items())
+        raise InputError(Path(where), f"camera intrinsics {shown} ({intr.width}x{intr.height}): need finite numbers, "
+                         "positive focal lengths and image size")
+    return intr
 
 
 def parse_intrinsics(text: str | None, folder: Path | None = None) -> Intrinsics | None:
@@ -117,18 +134,19 @@ def parse_intrinsics(text: str | None, folder: Path | None = None) -> Intrinsics
     p = Path(text)
     if p.is_file():
         try:
-            d = yaml.safe_load(p.read_text())  # JSON is YAML
-            return Intrinsics(float(d["fx"]), float(d["fy"]), float(d["cx"]), float(d["cy"]),
+            d = yaml.safe_load(p.read_bytes().decode("utf-8"))  # JSON is YAML
+            intr = Intrinsics(float(d["fx"]), float(d["fy"]), float(d["cx"]), float(d["cy"]),
                               int(d.get("width", 640)), int(d.get("height", 480)))
-        except (yaml.YAMLError, KeyError, TypeError, ValueError) as exc:
-            raise InputError(p, f"intrinsics need numbers fx, fy, cx, cy ({exc})") from exc
+        except (yaml.YAMLError, UnicodeDecodeError, KeyError, TypeError, ValueError, OverflowError) as exc:
+            raise InputError(p, f"intrinsics need numbers fx, fy, cx, cy ({' '.join(str(exc).split())})") from exc
+        return check_intrinsics(intr, p)
     parts = text.split(",")
     try:
         vals = [float(v) for v in parts]
     except ValueError:
         vals = []
-    if len(vals) != 4 or min(vals) <= 0:
-        raise InputError(Path(text), "intrinsics: expected fx,fy,cx,cy (positive numbers), a preset "
+    if len(vals) != 4 or not all(math.isfinite(v) and v > 0 for v in vals):
+        raise InputError(Path(text), "intrinsics: expected fx,fy,cx,cy (finite positive numbers), a preset "
                          f"({', '.join(TUM_INTRINSICS)}) or a YAML/JSON file")
     return Intrinsics(vals[0], vals[1], vals[2], vals[3])
 

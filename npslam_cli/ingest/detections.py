@@ -15,6 +15,7 @@ frame index. Boxes of frames that do not exist and unknown class ids are dropped
 from __future__ import annotations
 
 import json
+import math
 import re
 from collections import Counter
 from pathlib import Path
@@ -44,11 +45,23 @@ NO_FRAME = "detection for a frame that does not exist"
 UNKNOWN_CLASS = "unknown class id"
 
 
+def read_text(path: Path) -> str:
+    """A text file's contents, or one InputError naming it when it holds binary bytes."""
+    data = path.read_bytes()
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise InputError(path, f"not a text file (byte {exc.start} is not UTF-8 text)") from exc
+    if "\x00" in text:
+        raise InputError(path, f"not a text file (a NUL byte at byte {text.index(chr(0))})")
+    return text
+
+
 def class_names(spec: str, fmt: str) -> dict[int, str]:
     """Class id -> name: `coco80` (darknet, 0-based), `coco91` (COCO ids) or a file of one name per line
     (line n is id n, 0-based). COCO JSON uses coco91 unless a file is given."""
     if Path(spec).is_file():
-        names = [ln.strip() for ln in Path(spec).read_text().splitlines() if ln.strip()]
+        names = [ln.strip() for ln in read_text(Path(spec)).splitlines() if ln.strip()]
         return dict(enumerate(names))
     if spec == "coco91" or (fmt == "coco-json" and spec == "coco80"):
         return dict(COCO91)
@@ -66,7 +79,7 @@ def detect_format(path: Path) -> str:
             return "table"
         raise InputError(path, "unknown detection file type (expected .json, .csv, .parquet or a folder of .txt)")
     for f in sorted(path.glob("*.txt")):
-        for line in f.read_text().splitlines():
+        for line in read_text(f).splitlines():
             if line.strip():
                 n = len(line.split())
                 if n == 6:
@@ -104,16 +117,19 @@ def _frame_of_stamp(t: np.ndarray, frames: list[Frame], tol: float) -> np.ndarra
 def _txt_rows(path: Path, n_cols: int) -> list[tuple[str, int, list[float]]]:
     rows = []
     for f in sorted(path.glob("*.txt")):
-        for lineno, line in enumerate(f.read_text().splitlines(), start=1):
+        for lineno, line in enumerate(read_text(f).splitlines(), start=1):
             parts = line.replace(",", " ").split()
             if not parts:
                 continue
             if len(parts) != n_cols:
                 raise InputError(f, f"line {lineno}: {len(parts)} columns, expected {n_cols}")
             try:
-                rows.append((f.stem, lineno, [float(v) for v in parts]))
+                vals = [float(v) for v in parts]
             except ValueError as exc:
                 raise InputError(f, f"line {lineno}: not a number ({exc})") from exc
+            if not all(math.isfinite(v) for v in vals):
+                raise InputError(f, f"line {lineno}: {line.strip()!r} is not all finite numbers (a box needs real pixels)")
+            rows.append((f.stem, lineno, vals))
     return rows
 
 
@@ -134,6 +150,11 @@ def read_detections(path: Path, frames: list[Frame], fmt: str | None, classes: s
         keys = [r[0] for r in rows]
         v = np.array([r[2] for r in rows])
         if fmt == "yolo-txt":
+            bad = (v[:, 0] % 1 != 0) | (v[:, 0] < 0) | (v[:, 0] > 2**31)
+            if bad.any():
+                k = int(np.flatnonzero(bad)[0])
+                raise InputError(path / f"{rows[k][0]}.txt", f"line {rows[k][1]}: class id {v[k, 0]:g} is not a class "
+                                 "index (a whole number from 0)")
             cls, (x, y, w, h), score = v[:, 0].astype(np.int64), v[:, 1:5].T, v[:, 5]
             if np.all(v[:, 1:5] <= 1.0):  # normalised centre coordinates (darknet training format)
                 x, y, w, h = (x - w / 2) * width, (y - h / 2) * height, w * width, h * height
@@ -146,7 +167,7 @@ def read_detections(path: Path, frames: list[Frame], fmt: str | None, classes: s
         df = pd.DataFrame({"key": keys, "label": labels, "score": score, "x1": x, "y1": y, "x2": x + w, "y2": y + h})
     elif fmt == "coco-json":
         try:
-            data = json.loads(path.read_text())
+            data = json.loads(read_text(path))
         except json.JSONDecodeError as exc:
             raise InputError(path, f"not valid JSON ({exc})") from exc
         if isinstance(data, dict):
@@ -156,6 +177,8 @@ def read_detections(path: Path, frames: list[Frame], fmt: str | None, classes: s
         for n, d in enumerate(data):
             try:
                 bx, by, bw, bh = (float(c) for c in d["bbox"])
+                if not all(math.isfinite(v) for v in (bx, by, bw, bh, float(d.get("score", 1.0)))):
+                    raise ValueError("bbox and score must be finite numbers")
                 recs.append({"key": str(d["image_id"]), "label": names.get(int(d["category_id"])),
                              "score": float(d.get("score", 1.0)), "x1": bx, "y1": by, "x2": bx + bw, "y2": by + bh})
             except (KeyError, TypeError, ValueError) as exc:
@@ -191,9 +214,14 @@ def _read_table(path: Path, classes: str) -> pd.DataFrame:
     if not need <= set(df.columns) or not ({"stamp", "frame"} & set(df.columns)):
         raise InputError(path, f"columns {', '.join(sorted(need - set(df.columns)) or ['stamp or frame'])} are missing "
                          "(expected stamp,label,score,x1,y1,x2,y2)")
-    for c in ("score", "x1", "y1", "x2", "y2"):
-        if not pd.api.types.is_numeric_dtype(df[c]):
+    for c in ("score", "x1", "y1", "x2", "y2", *({"stamp", "frame"} & set(df.columns))):
+        if not pd.api.types.is_numeric_dtype(df[c]) or pd.api.types.is_bool_dtype(df[c]):
             raise InputError(path, f"column {c}: expected numbers")
+        bad = ~np.isfinite(df[c].to_numpy(dtype=float))
+        if bad.any():
+            raise InputError(path, f"row {int(np.flatnonzero(bad)[0])}, column {c}: not a finite number")
+    if "frame" in df.columns and ((df["frame"] % 1 != 0) | (df["frame"] < 0)).any():
+        raise InputError(path, "column frame: expected frame indices (whole numbers from 0)")
     if pd.api.types.is_integer_dtype(df["label"]):
         names = class_names(classes, "table")
         df["label"] = df["label"].map(names)

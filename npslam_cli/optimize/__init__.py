@@ -10,6 +10,7 @@
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 
 import numpy as np
@@ -23,6 +24,7 @@ from npslam_cli.optimize.baselines import run_nn, run_ol, run_oracle, run_r_slam
 from npslam_cli.optimize.mu2016 import run_mu2016
 from npslam_cli.optimize.np_graph import run_np_graph
 from npslam_cli.optimize.problem import Problem, Progress, Solution, prepare, solve
+from npslam_cli.timing import collect, part
 
 __all__ = ["METHODS", "METHOD_ORDER", "Problem", "Progress", "Solution", "optimize", "prepare", "run_ol", "solve"]
 
@@ -41,9 +43,16 @@ METHODS: dict[str, Callable[[Problem, np.ndarray, OptimizeConfig, Progress | Non
 
 def optimize(log: MeasurementLog, init_poses: pd.DataFrame, cfg: OptimizeConfig,
              progress: Progress | None = None) -> MapResult:
-    """Run one method on a log, starting from the initialization's poses."""
-    p = prepare(log, cfg)
-    poses = init_poses.sort_values("frame")[POSE_COLUMNS].to_numpy(dtype=float)
-    if len(poses) != len(p.odometry):
-        raise MethodError("the initialization's poses do not match the log's frames")
-    return METHODS[cfg.method](p, poses, cfg, progress)
+    """Run one method on a log, starting from the initialization's poses (`result.timing`: wall
+    seconds per part, see npslam_cli.timing)."""
+    t0 = time.perf_counter()
+    with collect():
+        with part("prepare"):
+            p = prepare(log, cfg)
+        poses = init_poses.sort_values("frame")[POSE_COLUMNS].to_numpy(dtype=float)
+        if len(poses) != len(p.odometry):
+            raise MethodError("the initialization's poses do not match the log's frames")
+        result = METHODS[cfg.method](p, poses, cfg, progress)
+    if result.timing is not None:
+        result.timing["seconds"] = round(time.perf_counter() - t0, 6)
+    return result

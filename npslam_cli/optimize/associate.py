@@ -16,6 +16,7 @@ from scipy.spatial import cKDTree
 from scipy.stats import chi2
 
 from npslam_cli.class_model import log_predictive
+from npslam_cli.timing import timed
 
 
 @dataclass
@@ -120,6 +121,7 @@ def _unsettled(inp: AssociationInput, assign: np.ndarray, neighbours: list[np.nd
     return np.flatnonzero(~settled).astype(np.int64)
 
 
+@timed("association")
 def associate(inp: AssociationInput, init: np.ndarray, max_sweeps: int) -> AssociationResult:
     """MAP sweeps of the CRP association from `init` until no assignment changes."""
     n, d = inp.world.shape

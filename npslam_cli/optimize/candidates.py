@@ -21,6 +21,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
+from scipy.sparse import csr_matrix
 
 from npslam_cli.class_model import class_posterior
 from npslam_cli.graph import X
@@ -29,6 +30,10 @@ from npslam_cli.optimize.scores import class_join, class_new, crp_join, crp_new
 
 if TYPE_CHECKING:
     from npslam_cli.optimize.incremental import _Replay
+
+# Objects are prefiltered on where they were when last read (`_Replay.positions`): this much (m) is
+# allowed for the map's corrections since then; the test itself uses their position now.
+MARGIN = 1.0
 
 
 @dataclass
@@ -71,24 +76,33 @@ def look(rp: _Replay, t: int, upto: int) -> Look:
     o = Tr[:3, :3].T @ (np.append(wm, 0.0) if d == 2 else wm) - Tr[:3, :3].T @ Tr[:3, 3]
     Jx = jacobian(rp.p.planar, Tr[:3, :3], o)
     cn = class_new(rp.alpha, e)
-    objs = [k for k, ob in enumerate(rp.objects) if ob.members and rp.alive(k) and not (ob.frames & frames)]
     cand: list[int] = []
     prior: list[float] = []
-    if objs:
-        cj = class_join(rp.alpha, np.stack([rp.objects[k].counts for k in objs]), e)  # type: ignore[misc]
+    ix, K = rp.ix, len(rp.objects)
+    ids = np.flatnonzero(ix.alive[:K])
+    if len(ids):
+        # class gate and search gate for every object at once (numpy), then the exact test on the few left
+        cj_all = class_join(rp.alpha, ix.counts[ids], e)
+        ok = cj_all - cn > np.log(cfg.class_gate)
+        ids, cj_all = ids[ok], cj_all[ok]
+    if len(ids):
         px = float(np.linalg.eigvalsh(rp.g.isam.marginalCovariance(X(rf)))[-1])
         lever = 1.0 + float(o @ o)
-        for k, cjk in zip(objs, cj, strict=True):
-            if cjk - cn <= np.log(cfg.class_gate):
-                continue
+        # Two cheap upper bounds on the relative covariance: Var(a - b) <= 2 Var(a) + 2 Var(b) from the
+        # absolute marginals, and the odometry drift since the object was last seen (more data only shrinks it)
+        solved = ix.solved[ids]
+        drift = np.asarray(rp.drift.variance(ix.last[ids], rf)) + ix.local_var[ids]
+        bound = np.where(solved, np.minimum(drift, 2.0 * (lever * px + ix.bound[ids])), ix.local_var[ids])
+        bound = bound + float(np.trace(Cm)) + cfg.local_sigma**2
+        r2 = ((rp.positions()[ids] - wm) ** 2).sum(axis=1)
+        reach = np.sqrt(rp.thresh * bound) + MARGIN
+        near = r2 <= reach**2
+        for k, cjk, bk in zip(ids[near].tolist(), cj_all[near].tolist(), bound[near].tolist(), strict=True):
             ob = rp.objects[k]
+            if ob.frames & frames:
+                continue
             r = rp.position(k) - wm
-            # Two cheap upper bounds on the relative covariance: Var(a - b) <= 2 Var(a) + 2 Var(b) from the
-            # absolute marginals, and the odometry drift since the object was last seen (more data only shrinks it)
-            solved = rp.solved(k)
-            bound = min(rp.drift_variance(k, rf), 2.0 * (lever * px + ob.bound)) if solved else rp.local_variance(k)
-            bound += float(np.trace(Cm))
-            if float(r @ r) <= rp.thresh * (bound + cfg.local_sigma**2):
+            if float(r @ r) <= rp.thresh * bk:
                 cand.append(k)
                 prior.append(float(crp_join(np.array([ob.n_tracklets]))[0] + cjk))
     post0 = class_posterior(rp.alpha, e)[0][0]
@@ -128,7 +142,8 @@ def group(rp: _Replay, looks: list[Look], thresh: float | None = None,
                 G[b * d:(b + 1) * d, b * d:(b + 1) * d] = rp.local_variance(k) * np.eye(d)
     else:
         P = rp.g.joint_covariance(refs, in_graph) if D else np.zeros((0, 0))
-        G = A @ P @ A.T + loose
+        As = csr_matrix(A)  # each row touches one object and one pose: A P A^T in O(nnz(A) D), not O(rows D^2)
+        G = np.asarray(As @ (As @ P).T) + loose
         G = 0.5 * (G + G.T)
     local = rp.cfg.local_sigma**2 * np.eye(d)
     pend = []

@@ -15,45 +15,58 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from npslam_cli.class_model import class_posterior
+from npslam_cli.optimize.candidates import MARGIN
 from npslam_cli.optimize.scores import merge_log_odds
 
 if TYPE_CHECKING:
     from npslam_cli.optimize.incremental import _Replay
 
 
-def _label(rp: _Replay, k: int) -> int:
-    return int(np.argmax(class_posterior(rp.alpha, rp.objects[k].counts)[0][1:]))  # type: ignore[arg-type]
-
-
 def merge_online(rp: _Replay, touched: set[int]) -> set[int]:
     """Tie each touched object to a same-class object it is one with; returns the survivors that changed."""
     cfg = rp.cfg
-    mapped = [k for k, o in enumerate(rp.objects) if rp.alive(k) and rp.solved(k) and rp.kept(o)]
-    labels = {k: _label(rp, k) for k in mapped}
+    ix, K = rp.ix, len(rp.objects)
+    mapped = ix.alive[:K] & ix.solved[:K] & ix.kept[:K]
     out: set[int] = set()
     used: set[int] = set()
+    asks: list[tuple[int, list[int]]] = []
+    P = rp.positions() if touched else np.zeros((0, rp.d))
     for a in sorted(touched):
-        if a not in labels or a in used:
+        if not mapped[a]:
             continue
         oa = rp.objects[a]
+        # every same-class mapped object within the gate at once (numpy), then the frame test on those left
+        ids = np.flatnonzero(mapped & (ix.label[:K] == ix.label[a]))
+        ids = ids[ids != a]
+        r2 = ((P[ids] - rp.position(a)) ** 2).sum(axis=1)
+        bound = np.minimum(2.0 * (ix.bound[a] + ix.bound[ids]),
+                           np.asarray(rp.drift.variance(np.full(len(ids), oa.last), ix.last[ids]))) + cfg.local_sigma**2
+        gate = r2 <= (np.sqrt(rp.thresh * bound) + MARGIN) ** 2  # on the positions as last read, then exact
         near: list[tuple[float, int]] = []
-        for b in mapped:
-            ob = rp.objects[b]
-            if b == a or b in used or labels[b] != labels[a] or oa.frames & ob.frames:
+        for b, bk in zip(ids[gate].tolist(), bound[gate].tolist(), strict=True):
+            r = rp.position(a) - rp.position(b)
+            q = float(r @ r)
+            if q > rp.thresh * bk or oa.frames & rp.objects[b].frames:
                 continue
-            r = rp.position(a) - rp.position(b)
-            bound = min(2.0 * (oa.bound + ob.bound), float(rp.drift.variance(oa.last, ob.last))) + cfg.local_sigma**2
-            if float(r @ r) <= rp.thresh * bound:
-                near.append((float(r @ r) / bound, b))
+            near.append((q / bk, b))
         # the two nearest (in their bound's units) are the partner and its rival: enough to see if one is clearly it
+        asks.append((a, [b for _, b in sorted(near)[:2]]))
+    # one joint marginal for every pair asked (ISAM2's Bayes tree walked once, not once per pair)
+    keys = sorted({k for a, bs in asks if bs for k in (a, *bs)})
+    J = rp.g.joint_covariance([], keys) if keys else np.zeros((0, 0))
+    col = {k: n * rp.d for n, k in enumerate(keys)}
+    d = rp.d
+    for a, bs in asks:
+        if a in used or any(b in used for b in bs):  # a partner or rival merged this round: a's turn comes again
+            continue
+        oa = rp.objects[a]
         scored: list[tuple[float, int]] = []
-        for _, b in sorted(near)[:2]:
+        for b in bs:
             ob = rp.objects[b]
             r = rp.position(a) - rp.position(b)
-            J = rp.g.joint_covariance([], [a, b])
-            d = rp.d
-            S = J[:d, :d] + J[d:, d:] - J[:d, d:] - J[d:, :d] + cfg.local_sigma**2 * np.eye(d)
+            ia, ib = col[a], col[b]
+            S = (J[ia:ia + d, ia:ia + d] + J[ib:ib + d, ib:ib + d] - J[ia:ia + d, ib:ib + d] - J[ib:ib + d, ia:ia + d]
+                 + cfg.local_sigma**2 * np.eye(d))
             lo = merge_log_odds(r, S, oa.n_tracklets, ob.n_tracklets, oa.counts, ob.counts, rp.alpha,  # type: ignore[arg-type]
                                 cfg.dp_concentration, rp.log_p0)
             scored.append((lo, b))

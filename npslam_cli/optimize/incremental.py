@@ -31,7 +31,10 @@ from npslam_cli.optimize.duplicates import merge_online
 from npslam_cli.optimize.problem import Problem, Progress
 from npslam_cli.optimize.scores import Drift
 from npslam_cli.optimize.tracklets import Tracklets
+from npslam_cli.timing import timed
 
+RECENT = 500  # frames: solved objects seen this recently are read again after every update (positions)
+FULL_REFRESH = 25  # updates: every object's position is read again this often
 READY = 8  # a tracklet this long is decided before it ends (its later detections follow it)
 SEARCH_GATE = 1.0 - 1e-9  # candidates: the gate bounds the search; the joint posterior decides
 
@@ -46,6 +49,40 @@ class MapObject:
     last: int = 0
     bound: float = 0.0  # largest eigenvalue of its absolute marginal when last refreshed (an upper bound)
     merged_into: int = -1
+
+
+class ObjectIndex:
+    """The map's objects as arrays (one row per object id), so the candidate and duplicate searches
+    filter every object at once in numpy instead of visiting each in Python (O(K) per query, but no
+    Python loop over K). `_Replay._index` keeps it in step with `MapObject`."""
+
+    def __init__(self, d: int, n_labels: int) -> None:
+        self.d, self.n_labels, self.cap = d, n_labels, 0
+        self.fresh = False  # pos of the solved objects read since the last update
+        self.updates_since_full = 0
+        self.pos = np.zeros((0, d))
+        self.counts = np.zeros((0, n_labels))
+        self.n_members = np.zeros(0, dtype=np.int64)
+        self.n_tracklets = np.zeros(0, dtype=np.int64)
+        self.last = np.zeros(0, dtype=np.int64)
+        self.label = np.zeros(0, dtype=np.int64)
+        self.alive = np.zeros(0, dtype=bool)
+        self.kept = np.zeros(0, dtype=bool)
+        self.solved = np.zeros(0, dtype=bool)
+        self.local_var = np.zeros(0)
+        self.bound = np.zeros(0)
+
+    def grow(self, n: int) -> None:
+        if n <= self.cap:
+            return
+        cap = max(n, 2 * self.cap, 64)
+        for name in ("pos", "counts", "n_members", "n_tracklets", "last", "label", "alive", "kept", "solved",
+                     "local_var", "bound"):
+            old = getattr(self, name)
+            new = np.zeros((cap, *old.shape[1:]), dtype=old.dtype)
+            new[: len(old)] = old
+            setattr(self, name, new)
+        self.cap = cap
 
 
 @dataclass
@@ -77,6 +114,9 @@ class _Replay:
         self._T: dict[int, np.ndarray] = {}
         self._pos: dict[int, np.ndarray] = {}
         self.ready_since: dict[int, int] = {}  # tracklet -> the frame its decision was first asked for
+        self.ix = ObjectIndex(self.d, ev.shape[1])
+        self.now = 0  # the first frame not yet solved
+        self._unsolved_in_graph: set[int] = set()  # objects added to the graph since the last update
         self.g.add_pose(0, p.odometry[0])
         self.g.add_prior(0, p.odometry[0], p.prior_sigma)
 
@@ -96,6 +136,11 @@ class _Replay:
         """Solve the buffered chunk (ISAM2); cached poses and positions are read again when asked."""
         self.g.update(extra_steps)
         self._T, self._pos = {}, {}
+        for k in self._unsolved_in_graph:
+            self.ix.solved[k] = True
+        self._unsolved_in_graph = set()
+        self.ix.fresh = False
+        self.ix.updates_since_full += 1
 
     def pose_matrices(self, frames: np.ndarray) -> np.ndarray:
         for f in set(frames.tolist()) - self._T.keys():
@@ -115,6 +160,23 @@ class _Replay:
         post = class_posterior(self.alpha, o.counts)[0]
         return bool(post[0] <= self.cfg.tau and len(o.members) >= self.cfg.min_measurements)
 
+    def _index(self, k: int) -> None:
+        """Mirror object k into the index arrays (after its members, labels or graph state changed)."""
+        o, ix = self.objects[k], self.ix
+        assert o.counts is not None
+        ix.grow(k + 1)
+        ix.counts[k] = o.counts
+        ix.n_members[k] = len(o.members)
+        ix.n_tracklets[k] = o.n_tracklets
+        ix.last[k] = o.last
+        ix.alive[k] = o.merged_into < 0 and bool(o.members)
+        ix.kept[k] = bool(o.members) and self.kept(o)
+        ix.label[k] = int(np.argmax(class_posterior(self.alpha, o.counts)[0][1:]))
+        ix.local_var[k] = self.local_variance(k) if o.members else 0.0
+        ix.bound[k] = o.bound
+        if o.members and not ix.solved[k]:
+            ix.pos[k] = self.position(k)  # the anchor of an object outside the solved graph
+
     def _factors(self, k: int, dets: list[int]) -> None:
         for i in dets:
             self.g.add_measurement(int(self.p.frame_index[i]), k, self.p.offset[i], self.p.cov[i],
@@ -132,6 +194,7 @@ class _Replay:
         self.tr_obj[t] = k
         self.done[t] = upto
         if not dets:
+            self._index(k)
             return k
         o.members += dets
         assert o.counts is not None
@@ -147,6 +210,8 @@ class _Replay:
             self.g.add_object(k, loc)
             self._factors(k, o.members)
             o.in_graph = True
+            self._unsolved_in_graph.add(k)
+        self._index(k)
         return k
 
     def absorb(self, a: int, b: int) -> None:
@@ -164,6 +229,8 @@ class _Replay:
         ob.members, ob.frames, ob.merged_into = [], set(), a
         self.g.add_tie(a, b)
         self.merged += 1
+        self._index(a)
+        self._index(b)
 
     # -- what the candidates need -------------------------------------------------------------
     def solved(self, k: int) -> bool:
@@ -180,7 +247,25 @@ class _Replay:
                 self._pos[k] = self.g.object_position(k)
             else:
                 self._pos[k] = self.world(np.array(self.objects[k].members))[0].mean(axis=0)
+                if k < len(self.ix.pos):
+                    self.ix.pos[k] = self._pos[k]
         return self._pos[k]
+
+    def positions(self) -> np.ndarray:
+        """(K, d) positions of every object for the prefilters (candidates.MARGIN allows for their staleness):
+        after an update the solved objects seen in the last RECENT frames are read again (new data moves
+        them most), all of them every FULL_REFRESH updates; the others keep where they were last looked at.
+        Reading every object after every update would cost O(K) gtsam reads per chunk."""
+        ix, K = self.ix, len(self.objects)
+        if not ix.fresh:
+            full = ix.updates_since_full >= FULL_REFRESH
+            pick = ix.solved[:K] & ix.alive[:K] & (full | (ix.last[:K] >= self.now - RECENT))
+            for k in np.flatnonzero(pick).tolist():
+                ix.pos[k] = self.position(k)
+            ix.fresh = True
+            if full:
+                ix.updates_since_full = 0
+        return ix.pos[:K]
 
     def drift_variance(self, k: int, rf: int) -> float:
         """Isotropic variance of object k relative to pose rf from the odometry drift since it was seen (an upper bound)."""
@@ -197,6 +282,7 @@ class _Replay:
         for k in touched:
             if self.solved(k) and self.alive(k):
                 self.objects[k].bound = float(np.linalg.eigvalsh(self.g.isam.marginalCovariance(L(k)))[-1])
+                self.ix.bound[k] = self.objects[k].bound
 
     # -- decisions ------------------------------------------------------------------------------
     def decide_ready(self, ready: list[tuple[int, int]], now: int, final: bool) -> tuple[set[int], int]:
@@ -235,6 +321,7 @@ class _Replay:
         return touched, closures
 
 
+@timed("association")
 def associate_incremental(p: Problem, poses0: np.ndarray, tr: Tracklets, ev: np.ndarray, alpha: np.ndarray,
                           cfg: OptimizeConfig, log_p0: float, progress: Progress | None = None) -> IncrementalResult:
     """Tracklets to objects in time order on an ISAM2 graph (see the module docstring)."""
@@ -252,6 +339,7 @@ def associate_incremental(p: Problem, poses0: np.ndarray, tr: Tracklets, ev: np.
         t1 = n_frames if final else min(t0 + cfg.chunk_frames, n_frames)
         if progress and c % 20 == 0:
             progress("associate", c, len(starts))
+        rp.now = t0
         if not final:
             rp.add_poses(t0, t1)
         while nxt < len(by_start) and first[by_start[nxt]] < t1:
@@ -264,7 +352,7 @@ def associate_incremental(p: Problem, poses0: np.ndarray, tr: Tracklets, ev: np.
                 touched.add(rp.commit(t, int(rp.tr_obj[t]), upto))
         # decisions need solved poses: members before t0 (all of them on the final step)
         ready = []
-        for t in live:
+        for t in live if final or c % cfg.decide_every == 0 else ():
             upto = int(np.searchsorted(frames_of[t], t0))
             if rp.tr_obj[t] < 0 and upto > 0 and (upto == len(tr.members[t]) or upto >= READY):
                 ready.append((t, upto))

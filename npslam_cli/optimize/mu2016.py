@@ -35,6 +35,7 @@ from npslam_cli.config import OptimizeConfig
 from npslam_cli.graph import PoseGraph
 from npslam_cli.optimize.problem import Problem, Progress
 from npslam_cli.optimize.tables import finish, iteration_frames, record, tables
+from npslam_cli.timing import timed
 
 ODOM_SIGMA = 1.0 / np.sqrt(10.0)  # information diag(10, 10, 10)
 MEAS_SIGMA = 1.0 / np.sqrt(2.0)  # information diag(2, 2)
@@ -114,6 +115,7 @@ class ObjectSet:
         return self._pick(ids, x, label, alpha)
 
 
+@timed("association")
 def sweep(objs: ObjectSet, assign: np.ndarray, world: np.ndarray, labels: np.ndarray, alpha: float,
           brute: bool = False) -> int:
     """One DPsample pass, last detection to first (assign changes in place); returns how many
@@ -135,6 +137,7 @@ def sweep(objs: ObjectSet, assign: np.ndarray, world: np.ndarray, labels: np.nda
     return changed
 
 
+@timed("solve")
 def batch_solve(p: Problem, poses: np.ndarray, assign: np.ndarray, objs: ObjectSet, in_graph: np.ndarray,
                 max_iterations: int) -> tuple[np.ndarray, float]:
     """The published solve; poses are returned and the graph's objects' positions written back."""

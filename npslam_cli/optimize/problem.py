@@ -14,6 +14,7 @@ from npslam_cli.artifacts import MeasurementLog, cov_matrices
 from npslam_cli.config import OptimizeConfig
 from npslam_cli.geometry import POSE_COLUMNS, rotate_covariances, sensor_to_world, to_matrices
 from npslam_cli.graph import PoseGraph
+from npslam_cli.timing import timed
 
 Progress = Callable[[str, int, int], None]
 
@@ -105,6 +106,7 @@ class Solution:
     graph: PoseGraph
 
 
+@timed("solve")
 def solve(p: Problem, poses: np.ndarray, assign: np.ndarray, cfg: OptimizeConfig,
           robust: str | None = None, robust_k: float | None = None) -> Solution:
     """Poses and object locations given the association (assign = -1 leaves a measurement out)."""
@@ -136,6 +138,7 @@ def base_log_density(w: np.ndarray, margin: float) -> float:
 
 
 
+@timed("solve")
 def solve_incremental(p: Problem, poses: np.ndarray, assign: np.ndarray, cfg: OptimizeConfig, chunk: int = 50) -> Solution:
     """The same MAP as `solve`, built a chunk of frames at a time with ISAM2 (each chunk initialised
     from the solved pose before it), then refined by one batch LM: on a long log batch LM from dead

@@ -9,8 +9,10 @@ from npslam_cli.artifacts import MapResult
 from npslam_cli.class_model import class_posterior
 from npslam_cli.geometry import POSE_COLUMNS
 from npslam_cli.optimize.problem import Problem
+from npslam_cli.timing import current_parts, timed
 
 
+@timed("tables")
 def tables(p: Problem, poses: np.ndarray, assign: np.ndarray, locations: dict[int, np.ndarray],
             keep: dict[int, bool], alpha: np.ndarray, evidence: np.ndarray) -> tuple[pd.DataFrame, pd.DataFrame, pd.DataFrame]:
     """poses / objects / associations tables; kept clusters renumbered 0..K-1."""
@@ -66,10 +68,13 @@ def finish(p: Problem, poses: np.ndarray, assign: np.ndarray, locations: dict[in
             keep: dict[int, bool], alpha: np.ndarray, evidence: np.ndarray, method: str,
             history: list[dict[str, float]], it_tables: list[tuple[pd.DataFrame, pd.DataFrame, pd.DataFrame]]) -> MapResult:
     pose_df, obj_df, assoc = tables(p, poses, assign, locations, keep, alpha, evidence)
+    # wall times leave the tables (they would make reruns differ): to MapResult.timing / timing.json
+    seconds = [float(row.pop("seconds", 0.0)) for row in history]
     iters = pd.DataFrame(history).astype({"iteration": "int64", "n_objects": "int64", "n_inliers": "int64",
                                           "n_changed": "int64"})
     a, o, t = (pd.concat([tabs[n] for tabs in it_tables], ignore_index=True) for n in range(3))
-    return MapResult(pose_df, obj_df, assoc, iters, a, o, method, t)
+    timing = {"iteration_seconds": seconds, "parts": current_parts()}
+    return MapResult(pose_df, obj_df, assoc, iters, a, o, method, t, timing)
 
 
 def record(history: list[dict[str, float]], it: int, n_objects: int, n_inliers: int, err: float,

@@ -21,6 +21,7 @@ from scipy.stats import chi2
 from npslam_cli.class_model import log_predictive
 from npslam_cli.optimize.problem import Problem
 from npslam_cli.optimize.scores import Drift, log_gauss, mahalanobis2
+from npslam_cli.timing import timed
 
 RECENT = 5  # a tracklet's position is the mean of its last RECENT detections (the least drift)
 _NO = 1e9
@@ -37,6 +38,7 @@ class Tracklets:
         return len(self.members)
 
 
+@timed("association")
 def build_tracklets(p: Problem, poses: np.ndarray, ev: np.ndarray, alpha: np.ndarray, beta: float,
                     log_p0: float, gate: float, gap: int, soft: bool) -> Tracklets:
     """Group the detections into tracklets under the poses `poses` (dead reckoning is enough)."""

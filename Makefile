@@ -38,12 +38,12 @@ bench: $(STAMP)
 # acceptance summaries of the presets paper, hard, aliasing and tiles (K=10), every method
 reproduce-sim: $(STAMP)
 	$(VENV)/bin/npslam run --out runs/reproduce-sim/seed0 --methods ol,r-slam,nn,mu2016,np-graph,oracle --force
-	$(PY) -m npslam_cli.reproduce sim --out runs/reproduce-sim
+	$(VENV)/bin/npslam reproduce sim --out runs/reproduce-sim
 
 # the authors' simulation (../shared/data/mu2016_simulation, preset mu2016): seeds 0-9 in the table and
 # summary, and a full run with report.html for seeds 0-2 (runs/reproduce-paper/seedN/report)
 reproduce-paper: $(STAMP)
-	$(PY) -m npslam_cli.reproduce paper --out runs/reproduce-paper --seeds 0-9 --reports 0-2
+	$(VENV)/bin/npslam reproduce paper --out runs/reproduce-paper --seeds 0-9 --reports 0-2
 
 # the authors' Stata office log (no ground truth: the metrics that need none); report under runs/reproduce-office/report
 reproduce-office: $(STAMP)
@@ -57,7 +57,7 @@ CAB_SET := --set optimize.soft_counts=false
 reproduce-cabinet: $(STAMP)
 	$(VENV)/bin/npslam detect-ingest $(CAB) $(CAB_OUT)/log --intrinsics tum-fr3 --label cabinet \
 	  --groundtruth $(CAB)/truth_cam_poses.txt --odometry rgbd --force
-	$(VENV)/bin/npslam fbf-init $(CAB_OUT)/log $(CAB_OUT)/fbf --force
+	$(VENV)/bin/npslam fbf-init $(CAB_OUT)/log $(CAB_OUT)/fbf $(CAB_SET) --force
 	for m in ol r-slam nn np-graph; do \
 	  $(VENV)/bin/npslam optimize $(CAB_OUT)/fbf $(CAB_OUT)/optimize-$$m --method $$m $(CAB_SET) --force || exit 1; done
 	$(VENV)/bin/npslam report $(CAB_OUT)/optimize-ol $(CAB_OUT)/optimize-r-slam $(CAB_OUT)/optimize-nn \

@@ -3,15 +3,19 @@
 from __future__ import annotations
 
 import sys
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Annotated, Any, Optional  # noqa: UP035
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 import typer
 from rich.console import Console
 
 from npslam_cli import __version__
+
+if TYPE_CHECKING:
+    from npslam_cli.config import NpslamConfig
+    from npslam_cli.progress import Progress
 
 app = typer.Typer(
     name="npslam",
@@ -24,13 +28,15 @@ app = typer.Typer(
 out_console = Console() if sys.stdout.isatty() else Console(width=200)
 err_console = Console(stderr=True)
 
-ConfigOpt = Annotated[Optional[Path], typer.Option("--config", "-c", help="YAML config (see config.yaml in any output)",  # noqa: UP045
-                                                   rich_help_panel="Config")]
-SetOpt = Annotated[Optional[list[str]], typer.Option("--set", help="override one setting: section.key=value "  # noqa: UP045
-                                                    "(repeatable), e.g. --set optimize.tau=0.6", rich_help_panel="Config")]
+ConfigOpt = Annotated[Path | None, typer.Option("--config", "-c", help="YAML config (see config.yaml in any output)",
+                                                 rich_help_panel="Config")]
+SetOpt = Annotated[list[str] | None, typer.Option("--set", help="override one setting: section.key=value "
+                                                  "(repeatable), e.g. --set optimize.tau=0.6", rich_help_panel="Config")]
 ForceOpt = Annotated[bool, typer.Option("--force", help="replace an existing output folder", rich_help_panel="Output")]
 StaleOpt = Annotated[bool, typer.Option("--allow-stale", help="use inputs made from files that changed since (warn, "
                                         "do not stop)", rich_help_panel="Input")]
+# config.Method's names for the help (config is not imported for --help, which stays instant; test_config checks them)
+METHODS_HELP = "ol | r-slam | nn | mu2016 | np-graph | oracle"
 
 
 def _version(value: bool) -> None:
@@ -105,60 +111,26 @@ def error_boundary() -> Iterator[None]:
         raise typer.Exit(128 + signum) from None
 
 
-def _config(path: Path | None, sets: list[str] | None = None, **sections: dict[str, Any]) -> Any:
+def _config(path: Path | None, sets: list[str] | None = None, **sections: dict[str, Any]) -> NpslamConfig:
     """The config file, then the command's own options, then every --set section.key=value."""
-    import yaml
+    from npslam_cli.config import load_config, parse_sets
 
-    from npslam_cli.config import load_config
-    from npslam_cli.errors import ConfigError
-
-    merged: dict[str, dict[str, Any]] = {k: dict(v) for k, v in sections.items()}
-    for item in sets or []:
-        key, eq, value = item.partition("=")
-        parts = [p.strip() for p in key.split(".")]
-        if not eq or len(parts) < 2 or not all(parts):
-            raise ConfigError(f"--set {item}: expected section.key=value (e.g. optimize.tau=0.6)")
-        try:
-            parsed = yaml.safe_load(value)
-        except yaml.YAMLError as exc:
-            raise ConfigError(f"--set {item}: the value is not valid YAML ({' '.join(str(exc).split())})") from exc
-        node: dict[str, Any] = merged.setdefault(parts[0], {})
-        for part in parts[1:-1]:  # section.sub.key (e.g. optimize.noise.meas_sigma)
-            node = node.setdefault(part, {})
-            if not isinstance(node, dict):
-                raise ConfigError(f"--set {item}: {part} is a setting, not a section")
-        node[parts[-1]] = parsed
-    return load_config(path, merged)
+    return load_config(path, parse_sets(sets or [], {k: dict(v) for k, v in sections.items()}))
 
 
 @contextmanager
-def _progress() -> Iterator[Callable[[str, int, int], None]]:
-    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+def _progress() -> Iterator[Progress]:
+    """The one progress bar (on stderr, only on a terminal, gone when done): each report names its step,
+    and the bar shows that step's `done` of `total`."""
+    from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn
+    from rich.progress import Progress as Bar
 
-    with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("iter {task.completed}/{task.total}"),
-                  TimeElapsedColumn(), console=err_console, transient=True, disable=not sys.stderr.isatty()) as bar:
-        tasks: dict[str, Any] = {}
+    with Bar(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+             console=err_console, transient=True, disable=not sys.stderr.isatty()) as bar:
+        task = bar.add_task("", total=None)
 
-        def update(step: str, it: int, total: int) -> None:
-            if "t" not in tasks:
-                tasks["t"] = bar.add_task(step, total=total)
-            bar.update(tasks["t"], description=f"np-graph: {step}", completed=it)
-
-        yield update
-
-
-@contextmanager
-def _stage_progress() -> Iterator[Callable[[str, int, int], None]]:
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
-    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                  console=err_console, transient=True, disable=not sys.stderr.isatty()) as bar:
-        tasks: dict[str, Any] = {}
-
-        def update(step: str, done: int, total: int) -> None:
-            if step not in tasks:
-                tasks[step] = bar.add_task(step, total=total)
-            bar.update(tasks[step], completed=done)
+        def update(step: str, done: int, total: int, /) -> None:
+            bar.update(task, description=step, completed=done, total=total)
 
         yield update
 
@@ -166,8 +138,8 @@ def _stage_progress() -> Iterator[Callable[[str, int, int], None]]:
 @app.command("simulate")
 def simulate_cmd(
     out: Annotated[Path, typer.Argument(help="output folder (a measurement log)")],
-    seed: Annotated[Optional[int], typer.Option(help="random seed")] = None,  # noqa: UP045
-    preset: Annotated[Optional[str], typer.Option(help="paper | hard | aliasing | tiles (K: --set simulate.tiles=K) | mu2016")] = None,  # noqa: UP045
+    seed: Annotated[int | None, typer.Option(help="random seed")] = None,
+    preset: Annotated[str | None, typer.Option(help="paper | hard | aliasing | tiles (K: --set simulate.tiles=K) | mu2016")] = None,
     config: ConfigOpt = None,
     sets: SetOpt = None,
     force: ForceOpt = False,
@@ -189,14 +161,14 @@ def simulate_cmd(
 def detect_ingest_cmd(
     dataset: Annotated[Path, typer.Argument(help="a TUM RGB-D folder or a ROS 2 .mcap recording")],
     out: Annotated[Path, typer.Argument(help="output folder (a measurement log)")],
-    detections: Annotated[Optional[Path], typer.Option(help="detection log: folder of per-frame .txt, COCO .json, .csv/.parquet")] = None,  # noqa: UP045
-    detections_format: Annotated[Optional[str], typer.Option(help="yolo-txt | cubeslam-txt | coco-json | table")] = None,  # noqa: UP045
-    intrinsics: Annotated[Optional[str], typer.Option(help="fx,fy,cx,cy | tum-fr1/2/3 | YAML/JSON file")] = None,  # noqa: UP045
-    classes: Annotated[Optional[str], typer.Option(help="class-id names: coco80 | coco91 | a file")] = None,  # noqa: UP045
-    label: Annotated[Optional[str], typer.Option(help="label for detections without a class column")] = None,  # noqa: UP045
-    odometry: Annotated[Optional[str], typer.Option(help="TUM file | rgbd | groundtruth | recording")] = None,  # noqa: UP045
-    groundtruth: Annotated[Optional[Path], typer.Option(help="TUM ground-truth trajectory")] = None,  # noqa: UP045
-    fmt: Annotated[Optional[str], typer.Option("--format", help="tum | ros2-mcap (default: detected)")] = None,  # noqa: UP045
+    detections: Annotated[Path | None, typer.Option(help="detection log: folder of per-frame .txt, COCO .json, .csv/.parquet")] = None,
+    detections_format: Annotated[str | None, typer.Option(help="yolo-txt | cubeslam-txt | coco-json | table")] = None,
+    intrinsics: Annotated[str | None, typer.Option(help="fx,fy,cx,cy | tum-fr1/2/3 | YAML/JSON file")] = None,
+    classes: Annotated[str | None, typer.Option(help="class-id names: coco80 | coco91 | a file")] = None,
+    label: Annotated[str | None, typer.Option(help="label for detections without a class column")] = None,
+    odometry: Annotated[str | None, typer.Option(help="TUM file | rgbd | groundtruth | recording")] = None,
+    groundtruth: Annotated[Path | None, typer.Option(help="TUM ground-truth trajectory")] = None,
+    fmt: Annotated[str | None, typer.Option("--format", help="tum | ros2-mcap (default: detected)")] = None,
     config: ConfigOpt = None,
     sets: SetOpt = None,
     force: ForceOpt = False,
@@ -212,7 +184,7 @@ def detect_ingest_cmd(
     with error_boundary():
         cfg = _config(config, sets, ingest={"format": fmt, "detections_format": detections_format, "classes": classes,
                                       "label": label, "odometry": odometry})
-        with _stage_progress() as progress:
+        with _progress() as progress:
             res = pipeline.detect_ingest(cfg, dataset, out, detections, intrinsics, groundtruth, force, progress)
         print_ingest_summary(out_console, res.summary, out)
 
@@ -241,8 +213,8 @@ def fbf_init_cmd(
 def optimize_cmd(
     init: Annotated[Path, typer.Argument(help="fbf-init output folder")],
     out: Annotated[Path, typer.Argument(help="output folder")],
-    method: Annotated[Optional[str], typer.Option(help="np-graph | ol | r-slam | nn | mu2016 | oracle")] = None,  # noqa: UP045
-    log: Annotated[Optional[Path], typer.Option(help="measurement log (default: the one fbf-init used)")] = None,  # noqa: UP045
+    method: Annotated[str | None, typer.Option(help=f"{METHODS_HELP} (default: np-graph)")] = None,
+    log: Annotated[Path | None, typer.Option(help="measurement log (default: the one fbf-init used)")] = None,
     config: ConfigOpt = None,
     sets: SetOpt = None,
     force: ForceOpt = False,
@@ -267,7 +239,7 @@ def optimize_cmd(
 def report_cmd(
     runs: Annotated[list[Path], typer.Argument(help="optimize / fbf-init / run output folders (one log)")],
     out: Annotated[Path, typer.Option("--out", "-o", help="output folder")] = Path("runs/report"),
-    log: Annotated[Optional[Path], typer.Option(help="measurement log (default: the one the runs used)")] = None,  # noqa: UP045
+    log: Annotated[Path | None, typer.Option(help="measurement log (default: the one the runs used)")] = None,
     config: ConfigOpt = None,
     sets: SetOpt = None,
     force: ForceOpt = False,
@@ -288,11 +260,11 @@ def report_cmd(
 
 @app.command("run")
 def run_cmd(
-    log: Annotated[Optional[Path], typer.Argument(help="measurement log or dataset (default: simulate the paper preset)")] = None,  # noqa: UP045
+    log: Annotated[Path | None, typer.Argument(help="measurement log or dataset (default: simulate the paper preset)")] = None,
     out: Annotated[Path, typer.Option("--out", "-o", help="output folder")] = Path("runs/latest"),
-    methods: Annotated[str, typer.Option(help="comma-separated methods")] = "ol,r-slam,nn,mu2016,np-graph,oracle",
-    seed: Annotated[Optional[int], typer.Option(help="simulation seed (no LOG)")] = None,  # noqa: UP045
-    preset: Annotated[Optional[str], typer.Option(help="simulation preset (no LOG)")] = None,  # noqa: UP045
+    methods: Annotated[str | None, typer.Option(help=f"comma-separated, of {METHODS_HELP} (default: all)")] = None,
+    seed: Annotated[int | None, typer.Option(help="simulation seed (no LOG)")] = None,
+    preset: Annotated[str | None, typer.Option(help="simulation preset (no LOG)")] = None,
     config: ConfigOpt = None,
     sets: SetOpt = None,
     force: ForceOpt = False,
@@ -305,18 +277,40 @@ def run_cmd(
     from npslam_cli.report_table import print_metrics
 
     with error_boundary():
-        cfg = _config(config, sets, simulate={"seed": seed, "preset": preset})
-        wanted = tuple(m.strip() for m in methods.split(",") if m.strip())
-        from npslam_cli.errors import ConfigError
-        from npslam_cli.optimize import METHODS
-
-        unknown = [m for m in wanted if m not in METHODS]
-        if unknown:
-            raise ConfigError(f"--methods: unknown method(s) {', '.join(unknown)} (known: {', '.join(METHODS)})")
+        cfg = _config(config, sets, simulate={"seed": seed, "preset": preset}, run={"methods": methods})
         with _progress() as progress:
-            summary = pipeline.run(cfg, out, log, wanted, force, progress)
+            summary = pipeline.run(cfg, out, log, force=force, progress=progress)
         print_metrics(out_console, summary.metrics, out, summary.report.skipped)
         out_console.print(f"report: {out / 'report' / 'report.html'}")
+
+
+@app.command("reproduce")
+def reproduce_cmd(
+    what: Annotated[Literal["sim", "paper"], typer.Argument(help="sim: the presets; paper: the authors' simulation")],
+    out: Annotated[Path | None, typer.Option("--out", "-o", help="output folder (default: runs/reproduce-WHAT)")] = None,
+    seeds: Annotated[str, typer.Option(help="0-9, 3 or 0,2,5")] = "0-9",
+    presets: Annotated[str, typer.Option(help="sim: comma-separated presets")] = "paper,hard,aliasing,tiles",
+    methods: Annotated[str | None, typer.Option(help=f"comma-separated, of {METHODS_HELP} (default: all)")] = None,
+    reports: Annotated[str, typer.Option(help="paper: seeds that also get a full run with report.html")] = "",
+    workers: Annotated[int | None, typer.Option(min=1, help="processes (default: one per core)")] = None,
+    config: ConfigOpt = None,
+    sets: SetOpt = None,
+) -> None:
+    """Every method over seeds of the simulations: per-preset tables and the acceptance summaries.
+
+    Example: [bold]npslam reproduce paper --seeds 0-9 --reports 0-2[/bold]  (what make reproduce-paper runs)
+    """
+    from npslam_cli import reproduce
+
+    with error_boundary():
+        cfg = _config(config, sets, run={"methods": methods})
+        with _progress() as progress:
+            result, names, path = reproduce.run_reproduction(cfg, what, out or Path(f"runs/reproduce-{what}"), seeds,
+                                                             presets, reports, workers, progress)
+        reproduce.print_tables(out_console, result, names, cfg.run.methods)
+        for report in result["reports"]:
+            out_console.print(f"report {report}")
+        out_console.print(f"written {path}")
 
 
 if __name__ == "__main__":

@@ -4,13 +4,19 @@ from __future__ import annotations
 
 import difflib
 import re
+from collections.abc import Iterable
 from pathlib import Path
-from typing import Any, ClassVar, Literal
+from typing import Any, ClassVar, Literal, get_args
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from npslam_cli.errors import ConfigError
+
+# The methods, named once: `optimize.method`, `run.methods` and `npslam reproduce --methods` take these, in
+# the order tables and figures list them (baselines first, then np-graph, then the bound).
+Method = Literal["ol", "r-slam", "nn", "mu2016", "np-graph", "oracle"]
+METHOD_NAMES: tuple[Method, ...] = get_args(Method)
 
 
 class _Section(BaseModel):
@@ -18,7 +24,7 @@ class _Section(BaseModel):
 
 
 class SimulateConfig(_Section):
-    """The paper's simulation (ALGORITHM.md, 'The paper's simulation') and the other presets.
+    """The paper's simulation (docs/method.md, 'The paper's simulation') and the other presets.
 
     A preset's own defaults (`PRESET_DEFAULTS`) replace the fields the user did not set; which
     fields a preset uses is in its generator's docstring (`npslam_cli.simulate.simulate_*`).
@@ -63,12 +69,6 @@ class SimulateConfig(_Section):
         return self
 
 
-class FbfConfig(_Section):
-    """Frame-by-frame initialization: nothing to tune, kept for the manifest."""
-
-    odometry_source: Literal["log"] = "log"
-
-
 class NoiseConfig(_Section):
     """Noise sigmas used by the solver when the log does not give them."""
 
@@ -79,9 +79,10 @@ class NoiseConfig(_Section):
 
 
 class OptimizeConfig(_Section):
-    """The nonparametric pose graph and its baselines (ALGORITHM.md, steps 1-4)."""
+    """The nonparametric pose graph and its baselines (docs/method.md). fbf-init reads `noise` and the class
+    prior (`alpha_*`, `soft_counts`) too."""
 
-    method: Literal["np-graph", "ol", "r-slam", "nn", "mu2016", "oracle"] = "np-graph"
+    method: Method = "np-graph"
     dp_concentration: float = Field(1.0, gt=0, description="beta, the DP/CRP concentration")
     alpha_false: float = Field(0.5, gt=0, description="Dirichlet prior on label 0 (no object)")
     alpha_class: float = Field(0.1, gt=0, description="Dirichlet prior on each real label")
@@ -92,7 +93,7 @@ class OptimizeConfig(_Section):
     )
     pass_gap: int = Field(10, ge=1, description="frames without a detection that end a pass over an object (a tracklet)")
     chunk_frames: int = Field(20, ge=1, description="frames added to the incremental graph (ISAM2) per update")
-    decide_every: int = Field(1, ge=1, description="decide the ready tracklets every this many updates (each decision "
+    decide_every: int = Field(2, ge=1, description="decide the ready tracklets every this many updates (each decision "
                               "round reads joint marginals from ISAM2; on long logs that is the main cost)")
     closure_log_odds: float = Field(4.6, gt=0, description="a tracklet-to-object choice is taken only when every "
                                     "hypothesis within this log posterior ratio of the best agrees with it (4.6 = 100:1)")
@@ -102,7 +103,6 @@ class OptimizeConfig(_Section):
     local_sigma: float = Field(0.05, ge=0, description="local noise of a tracklet-object pairing beyond their means' (m)")
     isam_extra_steps: int = Field(0, ge=0, description="extra ISAM2 iterations after a chunk with loop closures")
     merge_gate: float = Field(0.9999, gt=0, lt=1, description="chi-square gate on two objects' marginals for a merge")
-    base_measure: Literal["uniform"] = "uniform"
     base_margin: float = Field(1.0, ge=0, description="margin around the mapped area for p0 (m)")
     tau: float = Field(0.5, gt=0, lt=1, description="drop objects whose p(label 0) exceeds tau")
     min_measurements: int = Field(3, ge=1, description="drop objects with fewer measurements (m_min): a detection or two "
@@ -131,7 +131,7 @@ class ReportConfig(_Section):
 
 
 class IngestConfig(_Section):
-    """detect-ingest: RGB-D boxes to centroid measurements (ALGORITHM.md, the real-world experiment)."""
+    """detect-ingest: RGB-D boxes to centroid measurements (docs/method.md, 'The real-world experiment')."""
 
     format: str | None = Field(None, description="recording format (default: detected): tum | ros2-mcap")
     detections_format: str | None = Field(
@@ -164,14 +164,34 @@ class IngestConfig(_Section):
                                    "camera_info, detections, odometry); default: found by message type")
 
 
+class RunConfig(_Section):
+    """`npslam run` and `npslam reproduce`: the methods compared (the oracle only where the log has the truth)."""
+
+    methods: tuple[Method, ...] = Field(METHOD_NAMES, min_length=1, description="methods to run, in this order (a list, "
+                                        "or comma-separated: ol,np-graph)")
+
+    @field_validator("methods", mode="before")
+    @classmethod
+    def _split(cls, value: Any) -> Any:
+        return [m.strip() for m in value.split(",") if m.strip()] if isinstance(value, str) else value
+
+    @field_validator("methods")
+    @classmethod
+    def _once(cls, methods: tuple[Method, ...]) -> tuple[Method, ...]:
+        twice = sorted({m for m in methods if methods.count(m) > 1})
+        if twice:
+            raise ValueError(f"each method once ({', '.join(twice)} is named more than once)")
+        return methods
+
+
 class NpslamConfig(_Section):
     """The root settings model: one section per stage."""
 
     simulate: SimulateConfig = Field(default_factory=SimulateConfig)
-    fbf: FbfConfig = Field(default_factory=FbfConfig)
     optimize: OptimizeConfig = Field(default_factory=OptimizeConfig)
     report: ReportConfig = Field(default_factory=ReportConfig)
     ingest: IngestConfig = Field(default_factory=IngestConfig)
+    run: RunConfig = Field(default_factory=RunConfig)
 
 
 def _merge(base: dict[str, Any], over: dict[str, Any], where: str) -> None:
@@ -209,6 +229,28 @@ def _hint(loc: tuple[Any, ...]) -> str:
     return " (did you mean " + " or ".join(f"{prefix + '.' if prefix else ''}{c}" for c in close[:3]) + "?)"
 
 
+def parse_sets(items: Iterable[str], into: dict[str, dict[str, Any]] | None = None) -> dict[str, dict[str, Any]]:
+    """`--set section.key=value` items (each value read as YAML; `section.sub.key` reaches nested settings)
+    as overrides for `load_config`, applied over `into` (the command's own options)."""
+    merged = into if into is not None else {}
+    for item in items:
+        key, eq, value = item.partition("=")
+        parts = [p.strip() for p in key.split(".")]
+        if not eq or len(parts) < 2 or not all(parts):
+            raise ConfigError(f"--set {item}: expected section.key=value (e.g. optimize.tau=0.6)")
+        try:
+            parsed = yaml.safe_load(value)
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"--set {item}: the value is not valid YAML ({' '.join(str(exc).split())})") from exc
+        node: dict[str, Any] = merged.setdefault(parts[0], {})
+        for part in parts[1:-1]:  # section.sub.key (e.g. optimize.noise.meas_sigma)
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"--set {item}: {part} is a setting, not a section")
+        node[parts[-1]] = parsed
+    return merged
+
+
 def load_config(path: Path | None, overrides: dict[str, dict[str, Any]] | None = None) -> NpslamConfig:
     """Read a YAML config (or the defaults) and apply per-section overrides from the CLI."""
     data: dict[str, Any] = {}
@@ -235,14 +277,26 @@ def load_config(path: Path | None, overrides: dict[str, dict[str, Any]] | None =
                                   f"found {values!r}")
         data = {k: (v if v is not None else {}) for k, v in data.items()}
     _merge(data, overrides or {}, str(path or "config"))
+    return validate_config(data, str(path or "config"))
+
+
+def validate_config(data: dict[str, Any], source: str = "config") -> NpslamConfig:
+    """The config from plain data (sections of settings); a ConfigError naming `source` and the first bad setting."""
     try:
         return NpslamConfig.model_validate(data)
     except ValidationError as exc:
         err = exc.errors()[0]
         where = ".".join(str(p) for p in err["loc"])
         if err["type"] == "extra_forbidden":
-            raise ConfigError(f"{path or 'config'}: {where}: unknown setting{_hint(tuple(err['loc']))}") from exc
-        raise ConfigError(f"{path or 'config'}: {where}: {err['msg']}") from exc
+            raise ConfigError(f"{source}: {where}: unknown setting{_hint(tuple(err['loc']))}") from exc
+        got = f" (got {err['input']!r})" if err["type"] == "literal_error" else ""
+        msg = str(err["msg"]).removeprefix("Value error, ")
+        raise ConfigError(f"{source}: {where}: {msg}{got}") from exc
+
+
+def with_methods(cfg: NpslamConfig, methods: Any) -> NpslamConfig:
+    """`cfg` with `run.methods` replaced (validated: names of `Method`, each once)."""
+    return validate_config({**cfg.model_dump(mode="json"), "run": {"methods": methods}}, "methods")
 
 
 def dump_config(config: NpslamConfig) -> str:

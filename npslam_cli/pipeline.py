@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import re
 import time
-from collections.abc import Callable
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -27,19 +27,19 @@ from npslam_cli.artifacts import (
 from npslam_cli.config import NpslamConfig, OptimizeConfig
 from npslam_cli.errors import ConfigError, InputError, SolverError
 from npslam_cli.mcap_io import write_map_mcap, write_measurement_mcap
-from npslam_cli.optimize import METHOD_ORDER, Progress, optimize, prepare, run_ol
+from npslam_cli.optimize import optimize, prepare, run_ol
+from npslam_cli.progress import Progress
 from npslam_cli.report import Report
-
-if TYPE_CHECKING:
-    from npslam_cli.ingest.build import IngestResult
 from npslam_cli.stage import (
     check_provenance,
     check_same_log,
     output_folder,
-    read_manifest,
     resolve_recorded,
     write_manifest,
 )
+
+if TYPE_CHECKING:
+    from npslam_cli.ingest.build import IngestResult
 
 # Every stage enters `output_folder` before its work: a bad or existing output, or one another process is
 # writing, is refused before anything is computed, and nothing is left behind on an error.
@@ -72,9 +72,11 @@ def simulate(cfg: NpslamConfig, out: Path, force: bool = False) -> MeasurementLo
 
 def detect_ingest(cfg: NpslamConfig, dataset: Path, out: Path, detections: Path | None = None,
                   intrinsics: str | None = None, groundtruth: Path | None = None, force: bool = False,
-                  progress: Callable[[str, int, int], None] | None = None) -> IngestResult:
-    """`npslam detect-ingest`: an RGB-D recording and its 2D detections to a measurement log."""
+                  progress: Progress | None = None) -> IngestResult:
+    """`npslam detect-ingest`: an RGB-D recording and its 2D detections to a measurement log, with
+    measurements.mcap (each frame's image, boxes and point clouds)."""
     from npslam_cli.ingest.build import ingest
+    from npslam_cli.ingest.media import frame_media
 
     files = [cfg.ingest.odometry if cfg.ingest.odometry not in ODOMETRY_SOURCES else None, intrinsics, cfg.ingest.classes]
     inputs = [Path(dataset)] + [Path(p) for p in (detections, groundtruth) if p is not None]
@@ -82,40 +84,15 @@ def detect_ingest(cfg: NpslamConfig, dataset: Path, out: Path, detections: Path 
     with output_folder(out, force, inputs) as tmp:
         res = ingest(dataset, cfg.ingest, detections, intrinsics, groundtruth, progress)
         res.log = check_log(res.log, Path(dataset))
-        _write_ingest(cfg, res, tmp, inputs)
+        media = frame_media(res)
+        write_log(res.log, tmp)
+        write_measurement_mcap(res.log, tmp / "measurements.mcap", media)
+        write_json(res.summary, tmp / "ingest_summary.json")
+        write_manifest(tmp, "detect-ingest", inputs, cfg)
     return res
 
 
 ODOMETRY_SOURCES = ("rgbd", "groundtruth", "recording")
-
-
-def _write_ingest(cfg: NpslamConfig, res: IngestResult, tmp: Path, inputs: list[Path]) -> None:
-    import cv2
-    import numpy as np
-
-    from npslam_cli.mcap_io import FrameMedia
-
-    rec = res.recording
-    assert rec is not None
-    by_frame: dict[int, list[int]] = {}
-    for n, c in enumerate(res.centroids):
-        by_frame.setdefault(c.frame, []).append(n)
-    media: dict[int, FrameMedia] = {}
-    for f in rec.frames:
-        rgb = f.load_rgb()
-        jpeg = None
-        if rgb is not None:
-            ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 85])
-            jpeg = buf.tobytes() if ok else None
-        dets = by_frame.get(f.index, [])
-        cs = [res.centroids[n] for n in dets]
-        pts = np.concatenate([c.points for c in cs]) if cs else np.zeros((0, 3), np.float32)
-        ids = np.concatenate([np.full(len(c.points), n) for n, c in zip(dets, cs, strict=True)]) if cs else np.zeros(0)
-        media[f.index] = FrameMedia(jpeg, [(n, *c.box, c.label) for n, c in zip(dets, cs, strict=True)], pts, ids)
-    write_log(res.log, tmp)
-    write_measurement_mcap(res.log, tmp / "measurements.mcap", media)
-    write_json(res.summary, tmp / "ingest_summary.json")
-    write_manifest(tmp, "detect-ingest", inputs, cfg)
 
 
 def load_log(folder: Path) -> MeasurementLog:
@@ -173,33 +150,18 @@ def optimize_run(cfg: NpslamConfig, init_dir: Path, out: Path, log_dir: Path | N
     return result
 
 
-def _map_folders(runs: list[Path]) -> list[Path]:
-    """The map folders `report` reads: each run, a `run` folder standing for its optimize-* results."""
-    out: list[Path] = []
-    for p in runs:
-        meta = read_manifest(p) if Path(p).is_dir() else None
-        out += sorted(Path(p).glob("optimize-*")) if meta is not None and meta["stage"] == "run" else [Path(p)]
-    return out
-
-
-def _recorded_logs(folders: list[Path]) -> list[Path]:
-    logs = []
-    for f in folders:
-        meta = read_manifest(f) if f.is_dir() else None
-        if meta is not None and "log" in meta:
-            logs.append(resolve_recorded(str(meta["log"]), f))
-    return logs
-
-
 def report(cfg: NpslamConfig, runs: list[Path], out: Path, log_dir: Path | None = None,
            force: bool = False, allow_stale: bool = False) -> Report:
     """`npslam report`: metrics, figures, report.html/md and map.mcap from one or more runs of one log
-    (stops when a run's inputs changed since it was made, or `log_dir` is not the runs' log)."""
-    from npslam_cli.report import build_report, collect_runs
+    (stops when a run's inputs changed since it was made, or `log_dir` is not the runs' log). Figure 2 is
+    the fbf-init output among the runs, or the one they started from: report runs no solver."""
+    from npslam_cli.report import build_report, collect_runs, fbf_init_of, map_folders, recorded_logs
 
     runs = [Path(r) for r in runs]
-    folders = _map_folders(runs)
-    inputs = runs + _recorded_logs(folders) + ([Path(log_dir)] if log_dir is not None else [])
+    folders = map_folders(runs)
+    init_dir = fbf_init_of(folders)  # its files are inputs of the optimize run, so that run's provenance covers them
+    fbf_dirs = [init_dir] if init_dir is not None and init_dir not in runs else []
+    inputs = runs + fbf_dirs + recorded_logs(folders) + ([Path(log_dir)] if log_dir is not None else [])
     with output_folder(out, force, inputs) as tmp:
         results, shared_log = collect_runs(runs)
         for f in folders:
@@ -213,8 +175,9 @@ def report(cfg: NpslamConfig, runs: list[Path], out: Path, log_dir: Path | None 
             for f in folders:
                 check_same_log(Path(log_dir), f)
         log = load_log(src)
-        rep = build_report(cfg, log, results, tmp)
-        write_manifest(tmp, "report", [Path(r) for r in runs], cfg, log=Path(src))
+        fbf = read_map(init_dir) if init_dir is not None and "fbf" not in results else None
+        rep = build_report(cfg, log, results, tmp, fbf)
+        write_manifest(tmp, "report", runs + fbf_dirs, cfg, log=Path(src))
     return rep
 
 
@@ -226,14 +189,15 @@ class RunSummary:
     report: Report
 
 
-DEFAULT_METHODS = METHOD_ORDER
-
-
-def run(cfg: NpslamConfig, out: Path, log_dir: Path | None = None, methods: tuple[str, ...] = DEFAULT_METHODS,
+def run(cfg: NpslamConfig, out: Path, log_dir: Path | None = None, methods: Sequence[str] | None = None,
         force: bool = False, progress: Progress | None = None) -> RunSummary:
-    """`npslam run`: [simulate] -> fbf-init -> optimize (each method) -> report, under one folder."""
+    """`npslam run`: [simulate] -> fbf-init -> optimize (each of `run.methods`, or `methods`) -> report, under
+    one folder."""
+    from npslam_cli.config import with_methods
     from npslam_cli.report import build_report
 
+    if methods is not None:
+        cfg = with_methods(cfg, list(methods))
     with output_folder(out, force, [Path(log_dir)] if log_dir is not None else _sources(cfg)) as tmp:
         if log_dir is None:
             log = simulate(cfg, tmp / "log")
@@ -241,16 +205,16 @@ def run(cfg: NpslamConfig, out: Path, log_dir: Path | None = None, methods: tupl
         else:
             log = load_log(log_dir)
             src = Path(log_dir)
-        fbf_init(cfg, src, tmp / "fbf")
+        init = fbf_init(cfg, src, tmp / "fbf")
         results: dict[str, MapResult] = {}
-        for m in methods:
+        for m in cfg.run.methods:
             if m == "oracle" and "gt_object" not in log.measurements.columns:
                 continue
             mcfg = cfg.model_copy(update={"optimize": cfg.optimize.model_copy(update={"method": m})})
             results[m] = optimize_run(mcfg, tmp / "fbf", tmp / f"optimize-{m}", log_dir=src, progress=progress)
         (tmp / "report").mkdir()
-        rep = build_report(cfg, log, results, tmp / "report")
-        write_manifest(tmp / "report", "report", [tmp / f"optimize-{m}" for m in results], cfg, log=src)
+        rep = build_report(cfg, log, results, tmp / "report", init)
+        write_manifest(tmp / "report", "report", [tmp / f"optimize-{m}" for m in results] + [tmp / "fbf"], cfg, log=src)
         write_json({"methods": rep.metrics, "skipped": rep.skipped}, tmp / "metrics.json")
         write_manifest(tmp, "run", [] if log_dir is None else [Path(log_dir)], cfg)
     return RunSummary(log, results, rep.metrics, rep)

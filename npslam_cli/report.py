@@ -18,9 +18,9 @@ import numpy as np
 import pandas as pd
 
 from npslam_cli.artifacts import MapResult, MeasurementLog, read_json, read_map, write_json
-from npslam_cli.config import NpslamConfig
+from npslam_cli.config import METHOD_NAMES, NpslamConfig
 from npslam_cli.errors import InputError
-from npslam_cli.stage import resolve_recorded
+from npslam_cli.stage import read_manifest, resolve_recorded
 
 FIGURES = {
     "ground_truth.png": "Figure 1: the ground-truth scene",
@@ -65,10 +65,9 @@ def collect_runs(paths: list[Path]) -> tuple[dict[str, MapResult], Path | None]:
             subs = sorted(p.glob("optimize-*"))
             if not subs:
                 raise InputError(p, "an npslam run folder without optimize-* results")
-            from npslam_cli.optimize import METHOD_ORDER
-
             named = [(str(_stage_of(s)["config"]["optimize"]["method"]), s) for s in subs]
-            found += sorted(named, key=lambda ns: METHOD_ORDER.index(ns[0]) if ns[0] in METHOD_ORDER else len(METHOD_ORDER))
+            order = list(METHOD_NAMES)
+            found += sorted(named, key=lambda ns: order.index(ns[0]) if ns[0] in order else len(order))
         elif meta["stage"] == "optimize":
             found.append((str(meta["config"]["optimize"]["method"]), p))
         elif meta["stage"] == "fbf-init":
@@ -86,6 +85,50 @@ def collect_runs(paths: list[Path]) -> tuple[dict[str, MapResult], Path | None]:
     if len(logs) > 1:
         raise InputError(paths[0], f"the runs come from different logs ({', '.join(sorted(logs))}): report one log at a time")
     return results, Path(logs.pop()) if logs else None
+
+
+def map_folders(runs: list[Path]) -> list[Path]:
+    """The map folders `report` reads: each run, a `run` folder standing for its optimize-* results."""
+    out: list[Path] = []
+    for p in runs:
+        meta = read_manifest(p) if Path(p).is_dir() else None
+        out += sorted(Path(p).glob("optimize-*")) if meta is not None and meta["stage"] == "run" else [Path(p)]
+    return out
+
+
+def recorded_logs(folders: list[Path]) -> list[Path]:
+    """The measurement logs these map folders' manifests name."""
+    logs = []
+    for f in folders:
+        meta = read_manifest(f) if f.is_dir() else None
+        if meta is not None and "log" in meta:
+            logs.append(resolve_recorded(str(meta["log"]), f))
+    return logs
+
+
+def _manifest(folder: Path) -> dict[str, Any] | None:
+    """A folder's manifest, or None when it has none or an unreadable one (`collect_runs` says why, for a run)."""
+    try:
+        return read_manifest(folder) if folder.is_dir() else None
+    except InputError:
+        return None
+
+
+def fbf_init_of(folders: list[Path]) -> Path | None:
+    """The fbf-init output among these map folders, else the one the first optimize output started from (a
+    folder among its manifest's inputs) if it is still there."""
+    metas = [(f, _manifest(f)) for f in folders]
+    for f, meta in metas:
+        if meta is not None and meta["stage"] == "fbf-init":
+            return f
+    for f, meta in metas:
+        if meta is None or meta["stage"] != "optimize":
+            continue
+        for parent in dict.fromkeys(resolve_recorded(str(k), f).parent for k in meta["inputs"]):
+            init = _manifest(parent)
+            if init is not None and init["stage"] == "fbf-init":
+                return parent
+    return None
 
 
 def _ate_by_iteration(result: MapResult, log: MeasurementLog) -> list[float]:
@@ -125,25 +168,33 @@ def aligned(result: MapResult, log: MeasurementLog, align: str = "always") -> tu
         iteration_poses=None if result.iteration_poses is None else _transform_poses(result.iteration_poses, T)), kind
 
 
+def fbf_map(results: dict[str, MapResult], fbf: MapResult | None = None) -> MapResult | None:
+    """The frame-by-frame map Figure 2 shows: the fbf-init output given, else a run of it, else ol (the
+    same map: dead reckoning, one object per detection). Never computed here: report runs no solver."""
+    return fbf if fbf is not None else results.get("fbf") or results.get("ol")
+
+
 def draw_figures(log: MeasurementLog, results: dict[str, MapResult], metrics: dict[str, dict[str, Any]],
-                 folder: Path, align: str = "always") -> tuple[list[str], dict[str, str]]:
-    """Every figure the runs allow, into `folder`; the names drawn and, for the rest, why not."""
+                 folder: Path, align: str = "always", fbf: MapResult | None = None) -> tuple[list[str], dict[str, str]]:
+    """Every figure the runs allow, into `folder`; the names drawn and, for the rest, why not (`fbf`: the
+    fbf-init output the runs started from, see `fbf_map`)."""
     from npslam_cli import figures
-    from npslam_cli.config import OptimizeConfig
-    from npslam_cli.optimize import optimize
 
     folder.mkdir(parents=True, exist_ok=True)
     drawn: list[str] = []
     skipped: dict[str, str] = {}
+    init = fbf_map(results, fbf)
     results = {n: aligned(r, log, align)[0] for n, r in results.items()}
     if log.gt_poses is not None:
         figures.ground_truth_scene(log, folder / "ground_truth.png")
         drawn.append("ground_truth.png")
     else:
         skipped["ground_truth.png"] = "the log has no ground-truth poses"
-    fbf = results.get("fbf") or aligned(optimize(log, log.odometry, OptimizeConfig(method="ol")), log, align)[0]
-    figures.fbf_scene(log, fbf, folder / "fbf_init.png")
-    drawn.append("fbf_init.png")
+    if init is not None:
+        figures.fbf_scene(log, aligned(init, log, align)[0], folder / "fbf_init.png")
+        drawn.append("fbf_init.png")
+    else:
+        skipped["fbf_init.png"] = "no fbf-init output: pass it among the runs (npslam report FBF RUN ...)"
     iterative = {n: r for n, r in results.items() if r.iterations is not None and len(r.iterations) > 2}
     if iterative:
         name = "np-graph" if "np-graph" in iterative else next(iter(iterative))
@@ -239,8 +290,10 @@ def html_page(rep: Report, figure_dir: Path) -> str:
     return "\n".join(parts) + "\n"
 
 
-def build_report(cfg: NpslamConfig, log: MeasurementLog, results: dict[str, MapResult], folder: Path) -> Report:
-    """Metrics, figures, pages and map.mcap for `results` (all on `log`), written into `folder`."""
+def build_report(cfg: NpslamConfig, log: MeasurementLog, results: dict[str, MapResult], folder: Path,
+                 fbf: MapResult | None = None) -> Report:
+    """Metrics, figures, pages and map.mcap for `results` (all on `log`), written into `folder` (`fbf`: the
+    fbf-init output for Figure 2, when it is not among the results)."""
     from npslam_cli.mcap_io import write_report_mcap
     from npslam_cli.metrics import evaluate
 
@@ -249,7 +302,7 @@ def build_report(cfg: NpslamConfig, log: MeasurementLog, results: dict[str, MapR
     skipped = {f"{k} metrics": v for k, v in skipped.items()}
     for m in metrics.values():
         m.pop("skipped", None)
-    drawn, fig_skipped = draw_figures(log, results, metrics, folder / "figures", cfg.report.align)
+    drawn, fig_skipped = draw_figures(log, results, metrics, folder / "figures", cfg.report.align, fbf)
     rep = Report(log, results, metrics, drawn, {**skipped, **fig_skipped})
     write_json({"methods": metrics, "skipped": rep.skipped, "figures": drawn}, folder / "metrics.json")
     (folder / "report.md").write_text(markdown(rep))

@@ -1,15 +1,14 @@
-"""`make reproduce-sim` and `make reproduce-paper`: every method over seeds, per-preset tables and
-acceptance summaries (one process per core).
+"""`npslam reproduce` (`make reproduce-sim`, `make reproduce-paper`): every method over seeds, per-preset
+tables and acceptance summaries (one process per core).
 
-python -m npslam_cli.reproduce sim   --out runs/reproduce-sim   [--seeds 0-9] [--presets paper,hard,aliasing,tiles]
-python -m npslam_cli.reproduce paper --out runs/reproduce-paper [--seeds 0-9] [--reports 0-2]
-(both take --methods ol,r-slam,...; `paper` runs the authors' simulation, preset mu2016, and
---reports writes a full pipeline run with report.html for those seeds)
+npslam reproduce sim   --out runs/reproduce-sim   [--seeds 0-9] [--presets paper,hard,aliasing,tiles]
+npslam reproduce paper --out runs/reproduce-paper [--seeds 0-9] [--reports 0-2]
+(both take --methods ol,r-slam,... and the config options; `paper` runs the authors' simulation, preset
+mu2016, and --reports writes a full pipeline run with report.html for those seeds)
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import time
@@ -20,15 +19,15 @@ from typing import Any
 
 from pydantic import ValidationError
 from rich.console import Console
-from rich.progress import track
 from rich.table import Table
 
-from npslam_cli.config import NpslamConfig, OptimizeConfig, ReportConfig, SimulateConfig
+from npslam_cli.config import NpslamConfig, SimulateConfig
+from npslam_cli.errors import ConfigError
 from npslam_cli.metrics import evaluate
-from npslam_cli.optimize import METHOD_ORDER, optimize
+from npslam_cli.optimize import optimize
+from npslam_cli.progress import Progress
 from npslam_cli.simulate import simulate
 
-METHODS = METHOD_ORDER
 PRESETS = ("paper", "hard", "aliasing", "tiles")
 # tiles: K = 10 copies of the scene (150 objects). nn and r-slam stay in: on tiles seed 0 (8418 detections)
 # nn took 18 s and r-slam 1 s, against np-graph 22 s, oracle 17 s and mu2016 90 s (five batch solves).
@@ -43,51 +42,54 @@ def sim_config(preset: str, seed: int) -> SimulateConfig:
     return SimulateConfig.model_validate({"preset": preset, "seed": seed, **PRESET_OPTIONS.get(preset, {})})
 
 
-def _one(job: tuple[str, int, tuple[str, ...]]) -> list[Row]:
-    preset, seed, methods = job
+def _one(job: tuple[str, int, NpslamConfig]) -> list[Row]:
+    preset, seed, cfg = job
     log = simulate(sim_config(preset, seed))
-    gate = ReportConfig().match_gate
     rows = []
-    for m in methods:
+    for m in cfg.run.methods:
         if m == "oracle" and "gt_object" not in log.measurements.columns:
             continue
         t0 = time.perf_counter()
-        res = optimize(log, log.odometry, OptimizeConfig(method=m))
+        res = optimize(log, log.odometry, cfg.optimize.model_copy(update={"method": m}))
         seconds = time.perf_counter() - t0
-        met = evaluate(res, log, gate=gate)
+        met = evaluate(res, log, cfg.report.match_gate, cfg.report.rpe_delta, cfg.report.align)
         rows.append({"preset": preset, "seed": seed, "method": m, "n_detections": len(log.measurements), "seconds": seconds,
                      **{k: v for k, v in met.items() if k != "skipped"}})
     return rows
 
 
-def _report(job: tuple[int, Path, tuple[str, ...]]) -> str:
+def _report(job: tuple[int, Path, NpslamConfig]) -> str:
     """A full pipeline run (log, fbf, every method, report.html) of the authors' simulation for one seed."""
     from npslam_cli import pipeline
 
-    seed, out, methods = job
-    cfg = NpslamConfig(simulate=sim_config("mu2016", seed))
+    seed, out, base = job
+    cfg = base.model_copy(update={"simulate": sim_config("mu2016", seed)})
     log_dir = out / "logs" / f"seed{seed}"
     pipeline.simulate(cfg, log_dir, force=True)
-    pipeline.run(cfg, out / f"seed{seed}", log_dir=log_dir, methods=methods, force=True)
+    pipeline.run(cfg, out / f"seed{seed}", log_dir=log_dir, force=True)
     return str(out / f"seed{seed}" / "report" / "report.html")
 
 
-def reproduce(seeds: list[int], presets: tuple[str, ...], methods: tuple[str, ...] = METHODS,
-              workers: int | None = None, reports: tuple[tuple[int, Path, tuple[str, ...]], ...] = ()) -> dict[str, Any]:
-    """Metrics of every method on every preset and seed, one process per core, rows in job order
-    (the tiles jobs, the longest, start first); `reports` also writes full runs (`_report`)."""
-    jobs = [(p, s, methods) for p in presets for s in seeds]
+def reproduce(seeds: list[int], presets: tuple[str, ...], cfg: NpslamConfig | None = None, workers: int | None = None,
+              reports: tuple[tuple[int, Path], ...] = (), progress: Progress | None = None) -> dict[str, Any]:
+    """Metrics of `cfg.run.methods` (default: every method) on every preset and seed, one process per core,
+    rows in job order (the tiles jobs, the longest, start first); `reports` (seed, folder) also writes full
+    runs (`_report`). `cfg`'s optimize and report sections apply; the simulations are the presets'."""
+    cfg = cfg or NpslamConfig()
+    jobs = [(p, s, cfg) for p in presets for s in seeds]
     order = sorted(range(len(jobs)), key=lambda n: jobs[n][0] != "tiles")
     per_job: dict[int, list[Row]] = {}
     written: list[str] = []
     with ProcessPoolExecutor(max_workers=workers or os.cpu_count()) as pool:
         futs: dict[Future[Any], int] = {pool.submit(_one, jobs[n]): n for n in order}
-        futs.update({pool.submit(_report, r): -1 for r in reports})
-        for f in track(as_completed(futs), total=len(futs), description="reproduce", transient=True):
+        futs.update({pool.submit(_report, (seed, out, cfg)): -1 for seed, out in reports})
+        for done, f in enumerate(as_completed(futs), 1):
             if futs[f] < 0:
                 written.append(f.result())
             else:
                 per_job[futs[f]] = f.result()
+            if progress:
+                progress("reproduce", done, len(futs))
     return {"rows": [r for n in range(len(jobs)) for r in per_job[n]], "reports": sorted(written)}
 
 
@@ -154,7 +156,7 @@ def print_tables(console: Console, result: dict[str, Any], presets: tuple[str, .
             its = [str(rs["np-graph"]["iterations"])] if "np-graph" in shown and "np-graph" in rs else []
             t.add_row(str(s), str(any_r["n_detections"]), str(any_r.get("n_true", "-")), *cells, *its)
         console.print(t)
-        summ = result[f"summary_{preset}"] = summary(result["rows"], preset)
+        summ = result.get(f"summary_{preset}") or summary(result["rows"], preset)
         judged = [m for m in ("np-graph", "mu2016") if m in summ]
         if judged and CRITERIA.get(preset):
             verdict = "" if "np-graph" not in summ else ", np-graph " + ("accepted" if summ["accepted"] else "NOT accepted")
@@ -167,48 +169,44 @@ def print_tables(console: Console, result: dict[str, Any], presets: tuple[str, .
         console.print(f"summary {preset}: " + ", ".join(f"{k}={v}" for k, v in summ.items() if k not in judged))
 
 
-def _seeds(text: str) -> list[int]:
-    """'0-9', '3' or '0,2,5'."""
+def parse_seeds(text: str, option: str = "--seeds") -> list[int]:
+    """'0-9', '3' or '0,2,5' (a ConfigError naming `option` for anything else)."""
     out: list[int] = []
     for part in text.split(","):
         lo, _, hi = part.strip().partition("-")
+        if not lo.isdigit() or not (hi or lo).isdigit() or int(hi or lo) < int(lo):
+            raise ConfigError(f"{option} {text}: expected seeds as 0-9, 3 or 0,2,5")
         out += list(range(int(lo), int(hi or lo) + 1))
     return out
 
 
-def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("what", choices=["sim", "paper"])
-    ap.add_argument("--out", type=Path, default=None, help="default runs/reproduce-<what>")
-    ap.add_argument("--seeds", default="0-9", help="0-9, 3 or 0,2,5")
-    ap.add_argument("--presets", default=",".join(PRESETS), help="sim only: comma-separated presets")
-    ap.add_argument("--methods", default=",".join(METHODS), help="comma-separated methods")
-    ap.add_argument("--reports", default="", help="paper only: seeds that also get a full run with report.html")
-    ap.add_argument("--workers", type=int, default=None, help="processes (default: one per core)")
-    a = ap.parse_args(argv)
-    out = a.out or Path(f"runs/reproduce-{a.what}")
-    seeds = _seeds(a.seeds)
-    methods = tuple(m.strip() for m in a.methods.split(",") if m.strip())
-    unknown = [m for m in methods if m not in METHODS]
-    if unknown:
-        ap.error(f"unknown methods {unknown} (known: {', '.join(METHODS)})")
-    presets = ("mu2016",) if a.what == "paper" else tuple(p.strip() for p in a.presets.split(",") if p.strip())
-    for p in presets:
+def run_reproduction(cfg: NpslamConfig, what: str, out: Path, seeds: str = "0-9", presets: str = ",".join(PRESETS),
+                     reports: str = "", workers: int | None = None,
+                     progress: Progress | None = None) -> tuple[dict[str, Any], tuple[str, ...], Path]:
+    """`npslam reproduce sim|paper`: the jobs, the result (`reproduce`) written to out/reproduce-<what>.json;
+    returns it, the presets and the file. `paper` is the preset mu2016; `reports` (paper only) are the seeds
+    that also get a full run with report.html."""
+    seed_list = parse_seeds(seeds)
+    names = ("mu2016",) if what == "paper" else tuple(p.strip() for p in presets.split(",") if p.strip())
+    if not names:
+        raise ConfigError("--presets: name at least one preset")
+    for p in names:
         try:
-            sim_config(p, seeds[0])
+            sim_config(p, seed_list[0])
         except ValidationError as exc:
-            ap.error(f"preset {p!r} is not available: {exc.errors()[0]['msg']}")
-    reports = tuple((s, out, METHODS) for s in _seeds(a.reports)) if a.what == "paper" and a.reports else ()
-    result = reproduce(seeds, presets, methods, a.workers, reports)
-    console = Console(width=220)
-    print_tables(console, result, presets, methods)
-    for path in result["reports"]:
-        console.print(f"report {path}")
-    out.mkdir(parents=True, exist_ok=True)
-    name = out / f"reproduce-{a.what}.json"
-    name.write_text(json.dumps(result, indent=2, default=float) + "\n")
-    console.print(f"written {name}")
+            raise ConfigError(f"--presets: preset {p!r} is not available: {exc.errors()[0]['msg']}") from exc
+    full = tuple((s, Path(out)) for s in parse_seeds(reports, "--reports")) if what == "paper" and reports else ()
+    result = reproduce(seed_list, names, cfg, workers, full, progress)
+    Path(out).mkdir(parents=True, exist_ok=True)
+    path = Path(out) / f"reproduce-{what}.json"
+    summarised = {**result, **{f"summary_{p}": summary(result["rows"], p) for p in names}}
+    path.write_text(json.dumps(summarised, indent=2, default=float) + "\n")
+    return summarised, names, path
 
 
-if __name__ == "__main__":
-    main()
+if __name__ == "__main__":  # python -m npslam_cli.reproduce ... is npslam reproduce ...
+    import sys
+
+    from npslam_cli.cli import app
+
+    app(["reproduce", *sys.argv[1:]], prog_name="npslam")

@@ -5,12 +5,11 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+from helpers import SHARED_DATA
 
 from npslam_cli.artifacts import MeasurementLog
 from npslam_cli.config import SimulateConfig
 from npslam_cli.simulate import simulate
-
-SHARED = Path(__file__).resolve().parent.parent.parent / "shared" / "data"
 
 
 @pytest.fixture(scope="session")
@@ -28,9 +27,9 @@ def small_log() -> MeasurementLog:
 @pytest.fixture(scope="session")
 def shared_data() -> Path:
     """../shared/data beside the checkout (CI lays it there too)."""
-    if not SHARED.is_dir():
+    if not SHARED_DATA.is_dir():
         pytest.skip("../shared/data is not beside the checkout")
-    return SHARED
+    return SHARED_DATA
 
 
 # --- reliability tests: small stage outputs on disk, a synthetic RGB-D recording, a CLI failure check ------

@@ -312,7 +312,8 @@ def test_rgbd_odometry_on_keyframes(cabinet, tmp_path):
     d = tmp_path / "rec"
     _small_tum(cabinet, d, range(0, 8))
     res = ingest(d, IngestConfig(label="cabinet", odometry="rgbd"), intrinsics="tum-fr3", groundtruth=d / "gt.txt")
-    assert res.summary["odometry"] == "rgbd" and "odometry_failed_steps" in res.summary
+    assert res.summary["odometry"] == "rgbd"
+    assert res.summary["odometry_failed_steps"] == []  # open3d converges on every step here: no fallback
     err = trajectory_errors(res.log.odometry, res.log.gt_poses)
     assert err["aligned"] == "se3" and err["ate_rmse"] < 0.1
 

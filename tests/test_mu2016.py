@@ -1,4 +1,4 @@
-"""Baseline mu2016: the published code's rules (ALGORITHM.md), on the paper's scene and the Stata log."""
+"""Baseline mu2016: the published code's rules (docs/method.md), on the paper's scene and the Stata log."""
 
 from __future__ import annotations
 

@@ -153,3 +153,27 @@ def test_report_cli(tmp_path):
     r = runner.invoke(app, ["report", str(tmp_path / "sim"), "--out", str(tmp_path / "rep2")])
     assert r.exit_code == 1 and len(r.output.strip().splitlines()) == 1 and "simulate output" in r.output
     assert not (tmp_path / "rep2").exists()
+
+
+def test_report_runs_no_solver(stages, monkeypatch):
+    """Figure 2 comes from the fbf-init output the run started from (found through its manifest), never from a
+    solve of report's own; with no fbf-init to find (and no ol run) the figure is left out, saying why."""
+    import shutil
+
+    from npslam_cli import pipeline
+    from npslam_cli.graph import PoseGraph
+
+    cfg = NpslamConfig.model_validate({"optimize": {"method": "nn"}})
+    pipeline.optimize_run(cfg, stages / "fbf", stages / "nn")
+
+    def no_solve(*args, **kwargs):
+        raise AssertionError("report ran the solver")
+
+    monkeypatch.setattr(PoseGraph, "optimize", no_solve)
+    rep = pipeline.report(cfg, [stages / "nn"], stages / "rep")
+    assert "fbf_init.png" in rep.figures and set(rep.results) == {"nn"}
+    manifest = json.loads((stages / "rep" / "manifest.json").read_text())
+    assert any(k.startswith("../fbf/") for k in manifest["inputs"])
+    shutil.rmtree(stages / "fbf")
+    rep = build_report(cfg, rep.log, rep.results, stages / "rep2")
+    assert "fbf_init.png" not in rep.figures and "fbf-init" in rep.skipped["fbf_init.png"]

@@ -17,26 +17,25 @@ import numpy as np
 import pandas as pd
 
 from npslam_cli.artifacts import MapResult, MeasurementLog
-from npslam_cli.config import OptimizeConfig
+from npslam_cli.config import Method, OptimizeConfig
 from npslam_cli.errors import MethodError
 from npslam_cli.geometry import POSE_COLUMNS
 from npslam_cli.optimize.baselines import run_nn, run_ol, run_oracle, run_r_slam
 from npslam_cli.optimize.mu2016 import run_mu2016
 from npslam_cli.optimize.np_graph import run_np_graph
-from npslam_cli.optimize.problem import Problem, Progress, Solution, prepare, solve
+from npslam_cli.optimize.problem import Problem, Solution, prepare, solve
+from npslam_cli.progress import Progress
 from npslam_cli.timing import collect, part
 
-__all__ = ["METHODS", "METHOD_ORDER", "Problem", "Progress", "Solution", "optimize", "prepare", "run_ol", "solve"]
+__all__ = ["METHODS", "Problem", "Solution", "optimize", "prepare", "run_ol", "solve"]
 
-# the order tables and figures list the methods in: baselines first, then np-graph, then the bound
-METHOD_ORDER = ("ol", "r-slam", "nn", "mu2016", "np-graph", "oracle")
-
-METHODS: dict[str, Callable[[Problem, np.ndarray, OptimizeConfig, Progress | None], MapResult]] = {
-    "np-graph": run_np_graph,
+# each method's function, by its name (the names and their order: config.Method, config.METHOD_NAMES)
+METHODS: dict[Method, Callable[[Problem, np.ndarray, OptimizeConfig, Progress | None], MapResult]] = {
     "ol": run_ol,
     "r-slam": run_r_slam,
     "nn": run_nn,
     "mu2016": run_mu2016,
+    "np-graph": run_np_graph,
     "oracle": run_oracle,
 }
 

@@ -12,8 +12,9 @@ from npslam_cli.artifacts import MapResult
 from npslam_cli.class_model import dirichlet_prior, label_evidence
 from npslam_cli.config import OptimizeConfig
 from npslam_cli.errors import MethodError
-from npslam_cli.optimize.problem import Problem, Progress, solve, solve_incremental
+from npslam_cli.optimize.problem import Problem, solve, solve_incremental
 from npslam_cli.optimize.tables import finish, iteration_frames, record, tables
+from npslam_cli.progress import Progress
 
 
 def fbf_objects(p: Problem, poses: np.ndarray) -> dict[int, np.ndarray]:

@@ -28,9 +28,10 @@ from npslam_cli.graph import IncrementalGraph, L
 from npslam_cli.optimize.candidates import group, look
 from npslam_cli.optimize.closures import NEW, decide
 from npslam_cli.optimize.duplicates import merge_online
-from npslam_cli.optimize.problem import Problem, Progress
+from npslam_cli.optimize.problem import Problem
 from npslam_cli.optimize.scores import Drift
 from npslam_cli.optimize.tracklets import Tracklets
+from npslam_cli.progress import Progress
 from npslam_cli.timing import timed
 
 RECENT = 500  # frames: solved objects seen this recently are read again after every update (positions)

@@ -1,5 +1,5 @@
 """Baseline `mu2016`: the association rules of the authors' published code (BeipengMu/objectSLAM,
-`Processer.m`, `DPsample` and `optimize`), as ALGORITHM.md "The published code's rules" states them.
+`Processer.m`, `DPsample` and `optimize`), as docs/method.md "The published code's rules" states them.
 
 - Start frame by frame: dead-reckoned poses, one object per detection, each holding a count
   vector over the C labels.
@@ -33,8 +33,9 @@ from scipy.spatial import cKDTree
 from npslam_cli.artifacts import MapResult
 from npslam_cli.config import OptimizeConfig
 from npslam_cli.graph import PoseGraph
-from npslam_cli.optimize.problem import Problem, Progress
+from npslam_cli.optimize.problem import Problem
 from npslam_cli.optimize.tables import finish, iteration_frames, record, tables
+from npslam_cli.progress import Progress
 from npslam_cli.timing import timed
 
 ODOM_SIGMA = 1.0 / np.sqrt(10.0)  # information diag(10, 10, 10)

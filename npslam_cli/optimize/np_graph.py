@@ -1,4 +1,4 @@
-"""np-graph: the nonparametric pose graph (ALGORITHM.md, steps 0-4), built to survive drift,
+"""np-graph: the nonparametric pose graph (docs/method.md, steps 0-4 and the levels), built to survive drift,
 perceptual aliasing and long logs.
 
 The objective is the paper's: the CRP prior over associations, the Dirichlet-categorical class
@@ -28,10 +28,11 @@ from npslam_cli.config import OptimizeConfig
 from npslam_cli.optimize.associate import AssociationInput, associate, n_moved, same_partition
 from npslam_cli.optimize.baselines import fbf_objects
 from npslam_cli.optimize.incremental import associate_incremental
-from npslam_cli.optimize.problem import Problem, Progress, Solution, base_log_density, solve
+from npslam_cli.optimize.problem import Problem, Solution, base_log_density, solve
 from npslam_cli.optimize.refine import keep_flags, merge_duplicates
 from npslam_cli.optimize.tables import finish, iteration_frames, record, tables
 from npslam_cli.optimize.tracklets import build_tracklets
+from npslam_cli.progress import Progress
 
 
 class _History:

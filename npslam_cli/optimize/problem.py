@@ -3,7 +3,6 @@ the factor-graph solve given an association (solve -> Solution)."""
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -15,8 +14,6 @@ from npslam_cli.config import OptimizeConfig
 from npslam_cli.geometry import POSE_COLUMNS, rotate_covariances, sensor_to_world, to_matrices
 from npslam_cli.graph import PoseGraph
 from npslam_cli.timing import timed
-
-Progress = Callable[[str, int, int], None]
 
 DEFAULT_ODOM_SIGMA_XY = 0.05
 DEFAULT_ODOM_SIGMA_THETA = 0.02

@@ -74,19 +74,24 @@ def clip_box(box: tuple[float, float, float, float], intr: Intrinsics, margin: f
     return (u0, v0, u1, v1) if u1 > u0 and v1 > v0 else None
 
 
-def box_cloud(depth: np.ndarray, bounds: tuple[int, int, int, int], intr: Intrinsics, cfg: IngestConfig) -> np.ndarray:
-    """The valid depth pixels inside `bounds`, back-projected by open3d (N, 3) in the camera frame."""
+def _box_pcd(depth: np.ndarray, bounds: tuple[int, int, int, int], intr: Intrinsics, cfg: IngestConfig) -> Any:
+    """The valid depth pixels inside `bounds` as an open3d point cloud (camera frame), or None when there are none."""
     import open3d as o3d
 
     u0, v0, u1, v1 = bounds
     crop = np.ascontiguousarray(depth[v0:v1, u0:u1], dtype=np.float32)
     crop[(crop < cfg.min_depth) | (crop > cfg.max_depth) | ~np.isfinite(crop)] = 0.0
     if int(np.count_nonzero(crop)) == 0:
-        return np.zeros((0, 3))
+        return None
     cam = o3d.camera.PinholeCameraIntrinsic(crop.shape[1], crop.shape[0], intr.fx, intr.fy, intr.cx - u0, intr.cy - v0)
-    pcd = o3d.geometry.PointCloud.create_from_depth_image(o3d.geometry.Image(cast(Any, crop)), cam, depth_scale=1.0,
-                                                          depth_trunc=cfg.max_depth, stride=1)
-    return np.asarray(pcd.points)
+    return o3d.geometry.PointCloud.create_from_depth_image(o3d.geometry.Image(cast(Any, crop)), cam, depth_scale=1.0,
+                                                           depth_trunc=cfg.max_depth, stride=1)
+
+
+def box_cloud(depth: np.ndarray, bounds: tuple[int, int, int, int], intr: Intrinsics, cfg: IngestConfig) -> np.ndarray:
+    """The valid depth pixels inside `bounds`, back-projected by open3d (N, 3) in the camera frame."""
+    pcd = _box_pcd(depth, bounds, intr, cfg)
+    return np.zeros((0, 3)) if pcd is None else np.asarray(pcd.points)
 
 
 def central(points: np.ndarray, bounds: tuple[int, int, int, int], intr: Intrinsics) -> np.ndarray:
@@ -98,13 +103,15 @@ def central(points: np.ndarray, bounds: tuple[int, int, int, int], intr: Intrins
     return np.asarray((u >= u0 + du) & (u <= u1 - du) & (v >= v0 + dv) & (v <= v1 - dv))
 
 
-def object_points(points: np.ndarray, cfg: IngestConfig, bounds: tuple[int, int, int, int] | None = None,
+def object_points(points: Any, cfg: IngestConfig, bounds: tuple[int, int, int, int] | None = None,
                   intr: Intrinsics | None = None) -> np.ndarray:
-    """The object's part of a box's cloud: voxel downsampling, statistical outlier removal, then the DBSCAN
-    cluster with the most points in the box's central half (the largest cluster without `bounds`)."""
+    """The object's part of a box's cloud ((N, 3) array, or the open3d cloud itself, which saves a copy):
+    voxel downsampling, statistical outlier removal, then the DBSCAN cluster with the most points in the
+    box's central half (the largest cluster without `bounds`)."""
     import open3d as o3d
 
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    pcd = points if isinstance(points, o3d.geometry.PointCloud) else \
+        o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
     pcd = pcd.voxel_down_sample(cfg.voxel_size)
     if len(pcd.points) > cfg.outlier_neighbors:
         pcd, _ = pcd.remove_statistical_outlier(nb_neighbors=cfg.outlier_neighbors, std_ratio=cfg.outlier_std_ratio)
@@ -150,9 +157,13 @@ def frame_measurements(frame: Frame, dets: pd.DataFrame, intr: Intrinsics,
     if len(dets) == 0:
         return out, dropped
     depth = frame.load_depth()
-    for row, d in zip(dets.index, dets.itertuples(index=False), strict=True):
-        box = (float(d.x1), float(d.y1), float(d.x2), float(d.y2))
-        if d.score < cfg.min_score:
+    # plain arrays, column by column: pandas' itertuples (or a sub-frame) costs as much as a small box
+    rows, labels = dets.index.to_numpy(), dets["label"].to_numpy()
+    scores = dets["score"].to_numpy(dtype=float)
+    xyxy = np.column_stack([dets[c].to_numpy(dtype=float) for c in ("x1", "y1", "x2", "y2")])
+    for row, label, score, (x1, y1, x2, y2) in zip(rows, labels, scores, xyxy, strict=True):
+        box = (float(x1), float(y1), float(x2), float(y2))
+        if score < cfg.min_score:
             dropped[LOW_SCORE] += 1
             continue
         bounds = clip_box(box, intr, cfg.box_margin)
@@ -162,15 +173,17 @@ def frame_measurements(frame: Frame, dets: pd.DataFrame, intr: Intrinsics,
         if depth is None:
             dropped[NO_DEPTH] += 1
             continue
-        cloud = box_cloud(depth, bounds, intr, cfg)
-        if len(cloud) < cfg.min_points:
+        pcd = _box_pcd(depth, bounds, intr, cfg)
+        n_cloud = 0 if pcd is None else len(pcd.points)
+        if n_cloud < cfg.min_points:
             dropped[FEW_POINTS] += 1
             continue
-        pts = object_points(cloud, cfg, bounds, intr)
+        max_z = float(np.asarray(pcd.points)[:, 2].max())  # a view of open3d's buffer, no copy
+        pts = object_points(pcd, cfg, bounds, intr)
         if len(pts) < cfg.min_points:
             dropped[NO_CLUSTER] += 1
             continue
-        xyz = object_centre(pts, cfg.center_offset, float(cloud[:, 2].max()))
-        out.append(Centroid(int(row), frame.index, str(d.label), float(d.score), xyz,
+        xyz = object_centre(pts, cfg.center_offset, max_z)
+        out.append(Centroid(int(row), frame.index, str(label), float(score), xyz,
                             centroid_covariance(xyz, cfg.centroid_sigma), len(pts), box, pts.astype(np.float32)))
     return out, dropped

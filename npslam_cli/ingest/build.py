@@ -1,11 +1,23 @@
-"""From a recording to a measurement log: centroids per frame (in parallel), odometry, ground truth."""
+"""From a recording to a measurement log: centroids per frame (in parallel), odometry, ground truth.
+
+The back-projection runs over the frames that have boxes. open3d holds the GIL through its
+filters (voxel grid, statistical outliers, DBSCAN), so threads keep only one core busy with
+them: where `fork` is available (Linux) the frames go to one forked worker process per core
+(`ingest.workers`, 0 = every core the process may run on), which inherit the recording and
+decode their own frames; elsewhere, or for a handful of frames, to threads. Either way the
+results come back in frame order, so the output does not depend on the workers.
+"""
 
 from __future__ import annotations
 
+import itertools
+import os
+import signal
+import sys
 import threading
 from collections import Counter
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, ThreadPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -21,6 +33,8 @@ from npslam_cli.ingest.backproject import Centroid, frame_measurements
 
 FRAME_ID = "camera_color_optical_frame"
 Progress = Callable[[str, int, int], None]
+FrameResult = tuple[list[Centroid], Counter[str]]
+MIN_FORK_FRAMES = 4  # fewer frames with boxes than this: threads (forking costs more than it saves)
 
 
 @dataclass
@@ -87,6 +101,109 @@ def _odometry(choice: str | None, rec: Recording, gt: pd.DataFrame | None, cfg: 
     return _pose_table(poses, t, np.arange(len(t))), {"odometry": str(choice)}
 
 
+def _cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+def _back_project(rec: Recording, groups: dict[int, pd.DataFrame], cfg: IngestConfig,
+                  progress: Progress | None) -> list[FrameResult]:
+    """`frame_measurements` of every frame, in frame order (frames without boxes give nothing)."""
+    n = len(rec.frames)
+    per_frame: list[FrameResult] = [([], Counter()) for _ in range(n)]
+    todo = sorted(k for k in groups if 0 <= k < n)
+    done = [n - len(todo)]
+    lock = threading.Lock()
+
+    def tick() -> None:
+        with lock:
+            done[0] += 1
+            if progress:
+                progress("back-project", done[0], n)
+
+    workers = min(cfg.workers or _cores(), max(len(todo), 1))
+    if workers > 1 and len(todo) >= MIN_FORK_FRAMES and sys.platform == "linux" and \
+            _in_processes(rec, groups, cfg, todo, workers, per_frame, tick):
+        return per_frame
+
+    def work(k: int) -> FrameResult:
+        res = frame_measurements(rec.frames[k], groups[k], rec.intrinsics, cfg)
+        tick()
+        return res
+
+    with ThreadPoolExecutor(max_workers=cfg.workers or None) as pool:
+        for k, res in zip(todo, pool.map(work, todo), strict=True):  # map keeps frame order
+            per_frame[k] = res
+    return per_frame
+
+
+# What the forked workers inherit: the recording, its boxes by frame and the config, by job token.
+_JOBS: dict[int, tuple[Recording, dict[int, pd.DataFrame], IngestConfig]] = {}
+_TOKENS = itertools.count()
+
+
+@dataclass
+class _Failed:
+    """An InputError raised in a worker (its two-argument constructor does not survive pickling)."""
+
+    path: str
+    problem: str
+
+
+def _worker_init() -> None:
+    """In a forked worker: no console (a thread of the parent may have held its lock at the fork) and
+    Ctrl-C is the parent's to handle (it cancels the frames not started yet)."""
+    sys.stdout = sys.stderr = open(os.devnull, "w")  # noqa: SIM115 - lives as long as the worker
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    for sig in ("SIGTERM", "SIGHUP"):
+        if hasattr(signal, sig):
+            signal.signal(getattr(signal, sig), signal.SIG_DFL)
+
+
+def _worker_frame(token: int, k: int) -> FrameResult | _Failed:
+    rec, groups, cfg = _JOBS[token]
+    try:
+        return frame_measurements(rec.frames[k], groups[k], rec.intrinsics, cfg)
+    except InputError as exc:
+        return _Failed(str(exc.path), exc.problem)
+
+
+def _in_processes(rec: Recording, groups: dict[int, pd.DataFrame], cfg: IngestConfig, todo: list[int], workers: int,
+                  per_frame: list[FrameResult], tick: Callable[[], None]) -> bool:
+    """The frames `todo` on `workers` forked processes; False when no process pool can be made here
+    (no POSIX semaphores in some sandboxes): then the caller uses threads."""
+    import multiprocessing
+
+    import open3d  # noqa: F401 - imported once here, not once per worker
+
+    try:
+        pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("fork"),
+                                   initializer=_worker_init)
+    except (OSError, ImportError, NotImplementedError, ValueError):
+        return False
+    token = next(_TOKENS)
+    _JOBS[token] = (rec, groups, cfg)
+    try:
+        pending: dict[Future[FrameResult | _Failed], int] = {pool.submit(_worker_frame, token, k): k for k in todo}
+        while pending:
+            finished, _ = wait(pending, return_when=FIRST_COMPLETED)
+            for fut in finished:
+                res = fut.result()
+                if isinstance(res, _Failed):
+                    raise InputError(res.path, res.problem)
+                per_frame[pending.pop(fut)] = res
+                tick()
+    except BaseException:
+        pool.shutdown(wait=True, cancel_futures=True)
+        raise
+    finally:
+        _JOBS.pop(token, None)
+    pool.shutdown(wait=True)
+    return True
+
+
 def ingest(dataset: Path, cfg: IngestConfig, detections: Path | None = None, intrinsics: str | None = None,
            groundtruth: Path | None = None, progress: Progress | None = None) -> IngestResult:
     """detect-ingest without the writing: the measurement log of a recording."""
@@ -97,21 +214,8 @@ def ingest(dataset: Path, cfg: IngestConfig, detections: Path | None = None, int
     gt = _ground_truth(groundtruth, rec, cfg) if groundtruth is not None else None
     dets = rec.detections
     groups = {int(k): g for k, g in dets.groupby("frame")}
-    empty = dets.iloc[0:0]
     n = len(rec.frames)
-    done = [0]
-    lock = threading.Lock()
-
-    def work(k: int) -> tuple[list[Centroid], Counter[str]]:
-        res = frame_measurements(rec.frames[k], groups.get(k, empty), rec.intrinsics, cfg)
-        with lock:
-            done[0] += 1
-            if progress:
-                progress("back-project", done[0], n)
-        return res
-
-    with ThreadPoolExecutor(max_workers=cfg.workers or None) as pool:
-        per_frame = list(pool.map(work, range(n)))  # map keeps frame order: the output is deterministic
+    per_frame = _back_project(rec, groups, cfg, progress)
     centroids = [c for cs, _ in per_frame for c in cs]
     dropped = Counter(rec.dropped)
     for _, d in per_frame:

@@ -10,6 +10,7 @@ per frame gives their times (detect-ingest does that). 16-bit depth is divided b
 from __future__ import annotations
 
 import re
+import struct
 from collections.abc import Callable
 from pathlib import Path
 
@@ -63,14 +64,30 @@ def load_depth(path: Path, scale: float) -> np.ndarray | None:
         return None
     if d.ndim == 3:
         d = d[..., 0]
-    return (d.astype(np.float32) / scale) if d.dtype == np.uint16 else d.astype(np.float32)
+    out = d.astype(np.float32)
+    if d.dtype == np.uint16:
+        out /= scale  # in place: the same float32 division, one image less
+    return out
 
 
 def load_rgb(path: Path) -> np.ndarray | None:
     if not path.is_file():
         return None
+    if hasattr(cv2, "IMREAD_COLOR_RGB"):  # OpenCV >= 4.10 decodes to RGB: the same pixels, no conversion pass
+        return cv2.imread(str(path), cv2.IMREAD_COLOR_RGB)
     img = cv2.imread(str(path), cv2.IMREAD_COLOR)
     return None if img is None else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def image_size(path: Path) -> tuple[int, int] | None:
+    """(width, height) of an image file: from a PNG's header, else by decoding it; None if unreadable."""
+    with open(path, "rb") as f:
+        head = f.read(24)
+    if head[:8] == b"\x89PNG\r\n\x1a\n" and head[12:16] == b"IHDR":
+        w, h = struct.unpack(">II", head[16:24])
+        return int(w), int(h)
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    return None if img is None else (int(img.shape[1]), int(img.shape[0]))
 
 
 def _rgb_loader(path: Path) -> Callable[[], np.ndarray | None]:
@@ -134,10 +151,9 @@ class TumFolder:
             raise InputError(path, "no camera intrinsics: pass --intrinsics fx,fy,cx,cy (or tum-fr1/2/3, or a YAML file), "
                              "or put intrinsics.yaml in the folder")
         first = next((d for _, _, d in pairs if d is not None and d.is_file()), None)
-        if first is not None:
-            img = cv2.imread(str(first), cv2.IMREAD_UNCHANGED)
-            if img is not None:
-                intr = Intrinsics(intr.fx, intr.fy, intr.cx, intr.cy, int(img.shape[1]), int(img.shape[0]))
+        size = image_size(first) if first is not None else None
+        if size is not None:
+            intr = Intrinsics(intr.fx, intr.fy, intr.cx, intr.cy, size[0], size[1])
         det_path = detections
         if det_path is None:
             det_path = next((path / c for c in DETECTION_CANDIDATES if (path / c).exists()), None)

@@ -13,11 +13,11 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
-from npslam_cli.class_model import dirichlet_prior, label_evidence
 from npslam_cli.config import NpslamConfig, OptimizeConfig, SimulateConfig
-from npslam_cli.optimize import optimize, prepare, solve
-from npslam_cli.optimize.associate import AssociationInput, associate
-from npslam_cli.simulate import simulate
+from npslam_cli.core.class_model import dirichlet_prior, label_evidence
+from npslam_cli.core.optimize import optimize, prepare, solve
+from npslam_cli.core.optimize.associate import AssociationInput, associate
+from npslam_cli.sources.simulate import simulate
 
 
 @pytest.fixture(scope="module")
@@ -58,7 +58,7 @@ def test_bench_ingest_cabinet(benchmark, bench_record):
     from pathlib import Path
 
     from npslam_cli.config import IngestConfig
-    from npslam_cli.ingest.build import ingest
+    from npslam_cli.sources.ingest.build import ingest
 
     cab = Path(__file__).resolve().parent.parent.parent / "shared" / "data" / "tum_fr3_cabinet_cubeslam"
     if not cab.is_dir():

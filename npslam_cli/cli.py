@@ -149,7 +149,7 @@ def simulate_cmd(
     Example: [bold]npslam simulate runs/sim --seed 3 --preset hard[/bold]
     """
     from npslam_cli import pipeline
-    from npslam_cli.report_table import print_log_summary
+    from npslam_cli.report.tables import print_log_summary
 
     with error_boundary():
         cfg = _config(config, sets, simulate={"seed": seed, "preset": preset})
@@ -179,7 +179,7 @@ def detect_ingest_cmd(
     --label cabinet --groundtruth ../shared/data/tum_fr3_cabinet_cubeslam/truth_cam_poses.txt[/bold]
     """
     from npslam_cli import pipeline
-    from npslam_cli.report_table import print_ingest_summary
+    from npslam_cli.report.tables import print_ingest_summary
 
     with error_boundary():
         cfg = _config(config, sets, ingest={"format": fmt, "detections_format": detections_format, "classes": classes,
@@ -202,7 +202,7 @@ def fbf_init_cmd(
     Example: [bold]npslam fbf-init runs/sim runs/sim-fbf[/bold]
     """
     from npslam_cli import pipeline
-    from npslam_cli.report_table import print_map_summary
+    from npslam_cli.report.tables import print_map_summary
 
     with error_boundary():
         result = pipeline.fbf_init(_config(config, sets), log, out, force)
@@ -225,7 +225,7 @@ def optimize_cmd(
     Example: [bold]npslam optimize runs/sim-fbf runs/sim-np --method np-graph[/bold]
     """
     from npslam_cli import pipeline
-    from npslam_cli.report_table import print_map_summary
+    from npslam_cli.report.tables import print_map_summary
 
     with error_boundary():
         cfg = _config(config, sets, optimize={"method": method})
@@ -250,7 +250,7 @@ def report_cmd(
     Example: [bold]npslam report runs/np runs/ol --out runs/report[/bold]
     """
     from npslam_cli import pipeline
-    from npslam_cli.report_table import print_metrics
+    from npslam_cli.report.tables import print_metrics
 
     with error_boundary():
         rep = pipeline.report(_config(config, sets), runs, out, log_dir=log, force=force, allow_stale=allow_stale)
@@ -274,7 +274,7 @@ def run_cmd(
     Example: [bold]npslam run --out runs/demo[/bold]  (the paper's simulation, every method)
     """
     from npslam_cli import pipeline
-    from npslam_cli.report_table import print_metrics
+    from npslam_cli.report.tables import print_metrics
 
     with error_boundary():
         cfg = _config(config, sets, simulate={"seed": seed, "preset": preset}, run={"methods": methods})

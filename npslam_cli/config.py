@@ -27,7 +27,7 @@ class SimulateConfig(_Section):
     """The paper's simulation (docs/method.md, 'The paper's simulation') and the other presets.
 
     A preset's own defaults (`PRESET_DEFAULTS`) replace the fields the user did not set; which
-    fields a preset uses is in its generator's docstring (`npslam_cli.simulate.simulate_*`).
+    fields a preset uses is in its generator's docstring (`npslam_cli.sources.simulate.simulate_*`).
     """
 
     PRESET_DEFAULTS: ClassVar[dict[str, dict[str, Any]]] = {

@@ -12,7 +12,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from npslam_cli.artifacts import (
+from npslam_cli.config import NpslamConfig, OptimizeConfig
+from npslam_cli.core.optimize import optimize, prepare, run_ol
+from npslam_cli.errors import ConfigError, InputError, SolverError
+from npslam_cli.io.artifacts import (
     LOG_FILES,
     MapResult,
     MeasurementLog,
@@ -24,12 +27,9 @@ from npslam_cli.artifacts import (
     write_log,
     write_map,
 )
-from npslam_cli.config import NpslamConfig, OptimizeConfig
-from npslam_cli.errors import ConfigError, InputError, SolverError
-from npslam_cli.mcap_io import write_map_mcap, write_measurement_mcap
-from npslam_cli.optimize import optimize, prepare, run_ol
+from npslam_cli.io.mcap import write_map_mcap, write_measurement_mcap
 from npslam_cli.progress import Progress
-from npslam_cli.report import Report
+from npslam_cli.report.pages import Report
 from npslam_cli.stage import (
     check_provenance,
     check_same_log,
@@ -39,7 +39,7 @@ from npslam_cli.stage import (
 )
 
 if TYPE_CHECKING:
-    from npslam_cli.ingest.build import IngestResult
+    from npslam_cli.sources.ingest.build import IngestResult
 
 # Every stage enters `output_folder` before its work: a bad or existing output, or one another process is
 # writing, is refused before anything is computed, and nothing is left behind on an error.
@@ -49,14 +49,14 @@ def _sources(cfg: NpslamConfig) -> list[Path]:
     """The files a simulation reads (the authors' simulation.mat for the mu2016 preset)."""
     if cfg.simulate.preset != "mu2016":
         return []
-    from npslam_cli.simulate import mu2016_source
+    from npslam_cli.sources.simulate import mu2016_source
 
     return [mu2016_source(cfg.simulate)]
 
 
 def simulate(cfg: NpslamConfig, out: Path, force: bool = False) -> MeasurementLog:
     """`npslam simulate`: the paper's simulation as a measurement log with ground truth."""
-    from npslam_cli.simulate import simulate as run_simulation
+    from npslam_cli.sources.simulate import simulate as run_simulation
 
     inputs = _sources(cfg)
     with output_folder(out, force, inputs) as tmp:
@@ -75,8 +75,8 @@ def detect_ingest(cfg: NpslamConfig, dataset: Path, out: Path, detections: Path 
                   progress: Progress | None = None) -> IngestResult:
     """`npslam detect-ingest`: an RGB-D recording and its 2D detections to a measurement log, with
     measurements.mcap (each frame's image, boxes and point clouds)."""
-    from npslam_cli.ingest.build import ingest
-    from npslam_cli.ingest.media import frame_media
+    from npslam_cli.sources.ingest.build import ingest
+    from npslam_cli.sources.ingest.media import frame_media
 
     files = [cfg.ingest.odometry if cfg.ingest.odometry not in ODOMETRY_SOURCES else None, intrinsics, cfg.ingest.classes]
     inputs = [Path(dataset)] + [Path(p) for p in (detections, groundtruth) if p is not None]
@@ -100,7 +100,7 @@ def load_log(folder: Path) -> MeasurementLog:
     folder = Path(folder)
     if folder.is_dir() and all((folder / f).exists() for f in LOG_FILES[:1]):
         return read_log(folder)
-    from npslam_cli.datasets import load_dataset
+    from npslam_cli.sources.datasets import load_dataset
 
     return check_log(load_dataset(folder), folder)
 
@@ -155,7 +155,7 @@ def report(cfg: NpslamConfig, runs: list[Path], out: Path, log_dir: Path | None 
     """`npslam report`: metrics, figures, report.html/md and map.mcap from one or more runs of one log
     (stops when a run's inputs changed since it was made, or `log_dir` is not the runs' log). Figure 2 is
     the fbf-init output among the runs, or the one they started from: report runs no solver."""
-    from npslam_cli.report import build_report, collect_runs, fbf_init_of, map_folders, recorded_logs
+    from npslam_cli.report.pages import build_report, collect_runs, fbf_init_of, map_folders, recorded_logs
 
     runs = [Path(r) for r in runs]
     folders = map_folders(runs)
@@ -194,7 +194,7 @@ def run(cfg: NpslamConfig, out: Path, log_dir: Path | None = None, methods: Sequ
     """`npslam run`: [simulate] -> fbf-init -> optimize (each of `run.methods`, or `methods`) -> report, under
     one folder."""
     from npslam_cli.config import with_methods
-    from npslam_cli.report import build_report
+    from npslam_cli.report.pages import build_report
 
     if methods is not None:
         cfg = with_methods(cfg, list(methods))

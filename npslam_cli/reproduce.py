@@ -22,11 +22,11 @@ from rich.console import Console
 from rich.table import Table
 
 from npslam_cli.config import NpslamConfig, SimulateConfig
+from npslam_cli.core.optimize import optimize
 from npslam_cli.errors import ConfigError
-from npslam_cli.metrics import evaluate
-from npslam_cli.optimize import optimize
 from npslam_cli.progress import Progress
-from npslam_cli.simulate import simulate
+from npslam_cli.report.metrics import evaluate
+from npslam_cli.sources.simulate import simulate
 
 PRESETS = ("paper", "hard", "aliasing", "tiles")
 # tiles: K = 10 copies of the scene (150 objects). nn and r-slam stay in: on tiles seed 0 (8418 detections)

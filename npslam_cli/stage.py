@@ -19,9 +19,9 @@ from pathlib import Path
 from typing import Any
 
 from npslam_cli import __version__
-from npslam_cli.artifacts import LOG_FILES, read_json, write_json
 from npslam_cli.config import NpslamConfig, dump_config
 from npslam_cli.errors import InputError, OutputBusyError, OutputError, OutputExistsError, StaleInputError, StaleInputWarning
+from npslam_cli.io.artifacts import LOG_FILES, read_json, write_json
 
 
 def sha256(path: Path) -> str:

@@ -7,9 +7,9 @@ from pathlib import Path
 import pytest
 from helpers import SHARED_DATA
 
-from npslam_cli.artifacts import MeasurementLog
 from npslam_cli.config import SimulateConfig
-from npslam_cli.simulate import simulate
+from npslam_cli.io.artifacts import MeasurementLog
+from npslam_cli.sources.simulate import simulate
 
 
 @pytest.fixture(scope="session")

@@ -9,7 +9,10 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from npslam_cli.artifacts import (
+from npslam_cli.config import OptimizeConfig
+from npslam_cli.core.optimize import prepare, run_ol
+from npslam_cli.errors import InputError
+from npslam_cli.io.artifacts import (
     SCHEMA_DIR,
     read_log,
     read_map,
@@ -18,9 +21,6 @@ from npslam_cli.artifacts import (
     write_map,
     write_tum,
 )
-from npslam_cli.config import OptimizeConfig
-from npslam_cli.errors import InputError
-from npslam_cli.optimize import prepare, run_ol
 
 
 @pytest.mark.parametrize("path", sorted(SCHEMA_DIR.glob("*.schema.json")), ids=lambda p: p.name)

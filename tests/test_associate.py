@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from npslam_cli.class_model import dirichlet_prior, label_evidence
-from npslam_cli.optimize.associate import AssociationInput, associate, compact, n_moved, same_partition
+from npslam_cli.core.class_model import dirichlet_prior, label_evidence
+from npslam_cli.core.optimize.associate import AssociationInput, associate, compact, n_moved, same_partition
 
 SIGMA = 0.1
 LOG_P0 = float(np.log(1.0 / 100.0))  # uniform over a 10 m x 10 m area

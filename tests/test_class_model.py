@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from npslam_cli.class_model import class_posterior, dirichlet_prior, label_evidence, log_predictive
-from npslam_cli.optimize.scores import class_join, class_new
+from npslam_cli.core.class_model import class_posterior, dirichlet_prior, label_evidence, log_predictive
+from npslam_cli.core.optimize.scores import class_join, class_new
 
 ALPHA = dirichlet_prior(2, 0.5, 0.1)  # (alpha_0, alpha_1, alpha_2)
 

@@ -79,7 +79,7 @@ def test_method_names_once():
     """One list of names: optimize.method, run.methods and the solver registry agree, and run.methods is
     checked (known names, each once, at least one; a comma-separated string is a list)."""
     from npslam_cli.cli import METHODS_HELP
-    from npslam_cli.optimize import METHODS
+    from npslam_cli.core.optimize import METHODS
 
     assert tuple(METHODS) == METHOD_NAMES == NpslamConfig().run.methods
     assert " | ".join(METHOD_NAMES) == METHODS_HELP

@@ -8,13 +8,13 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from npslam_cli.artifacts import MeasurementLog
 from npslam_cli.config import SimulateConfig
-from npslam_cli.datasets import _registry, load_dataset
-from npslam_cli.datasets.mu2016_sim import Mu2016Simulation, load_mu2016
+from npslam_cli.core.geometry import yaw_of
 from npslam_cli.errors import InputError
-from npslam_cli.geometry import yaw_of
-from npslam_cli.simulate import simulate
+from npslam_cli.io.artifacts import MeasurementLog
+from npslam_cli.sources.datasets import _registry, load_dataset
+from npslam_cli.sources.datasets.mu2016_sim import Mu2016Simulation, load_mu2016
+from npslam_cli.sources.simulate import simulate
 
 
 @pytest.fixture(scope="module")
@@ -113,7 +113,7 @@ def test_mu2016_missing_source(tmp_path: Path):
 
 def test_mu2016_default_source_not_found(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
     """With no simulate.source and no ../shared/data beside the folder or the repo: an InputError naming the setting."""
-    import npslam_cli.simulate as sim_module
+    import npslam_cli.sources.simulate as sim_module
 
     monkeypatch.chdir(tmp_path)
     monkeypatch.setattr(sim_module, "__file__", str(tmp_path / "pkg" / "simulate.py"))

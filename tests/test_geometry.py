@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from npslam_cli.geometry import (
+from npslam_cli.core.geometry import (
     compose_chain,
     from_matrices,
     planar,

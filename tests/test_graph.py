@@ -7,8 +7,8 @@ import gtsam
 import numpy as np
 import pytest
 
-from npslam_cli.geometry import planar
-from npslam_cli.graph import PoseGraph
+from npslam_cli.core.geometry import planar
+from npslam_cli.core.graph import PoseGraph
 
 SIGMA_M = 0.1  # measurement noise, isotropic (m)
 SIGMA_XY, SIGMA_TH = 0.05, 0.02  # odometry noise per step

@@ -15,14 +15,14 @@ from rosbags.highlevel import AnyReader
 from typer.testing import CliRunner
 
 from npslam_cli import pipeline
-from npslam_cli.artifacts import read_log, read_tum
 from npslam_cli.cli import app
 from npslam_cli.config import IngestConfig, NpslamConfig
-from npslam_cli.geometry import POSE_COLUMNS, sensor_to_world, to_matrices
-from npslam_cli.ingest import Frame, constant
-from npslam_cli.ingest.build import ingest
-from npslam_cli.ingest.detections import COCO80, COCO91, read_detections
-from npslam_cli.mcap_io import msgdef, typestore
+from npslam_cli.core.geometry import POSE_COLUMNS, sensor_to_world, to_matrices
+from npslam_cli.io.artifacts import read_log, read_tum
+from npslam_cli.io.mcap import msgdef, typestore
+from npslam_cli.sources.ingest import Frame, constant
+from npslam_cli.sources.ingest.build import ingest
+from npslam_cli.sources.ingest.detections import COCO80, COCO91, read_detections
 
 CAB = "tum_fr3_cabinet_cubeslam"
 LOH = "tum_fr3_long_office_household"
@@ -307,7 +307,7 @@ def test_ingest_output_and_mcap(cabinet, tmp_path):
 
 def test_rgbd_odometry_on_keyframes(cabinet, tmp_path):
     """RGB-D visual odometry (ORB + PnP guess, open3d refinement) over a few keyframes tracks the ground truth."""
-    from npslam_cli.metrics import trajectory_errors
+    from npslam_cli.report.metrics import trajectory_errors
 
     d = tmp_path / "rec"
     _small_tum(cabinet, d, range(0, 8))

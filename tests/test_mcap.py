@@ -8,8 +8,8 @@ from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 
 from npslam_cli.config import OptimizeConfig
-from npslam_cli.mcap_io import write_map_mcap, write_measurement_mcap
-from npslam_cli.optimize import optimize
+from npslam_cli.core.optimize import optimize
+from npslam_cli.io.mcap import write_map_mcap, write_measurement_mcap
 
 
 def _messages(path: Path):
@@ -46,13 +46,13 @@ def test_map_mcap_marker_count(paper_log, tmp_path):
 
 
 def test_fast_cdr_equals_mcap_ros2():
-    """npslam_cli.cdr's bulk encoders give the bytes mcap-ros2-support's dynamic encoder gives."""
+    """npslam_cli.io.cdr's bulk encoders give the bytes mcap-ros2-support's dynamic encoder gives."""
     import numpy as np
     import pandas as pd
     from mcap_ros2._dynamic import serialize_dynamic
 
-    from npslam_cli import cdr
-    from npslam_cli.mcap_io import msgdef
+    from npslam_cli.io import cdr
+    from npslam_cli.io.mcap import msgdef
 
     def enc(name):
         return serialize_dynamic(name, msgdef(name))[name]

@@ -5,8 +5,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from npslam_cli.ingest.backproject import Centroid
-from npslam_cli.ingest.media import jpeg, measurement_media
+from npslam_cli.sources.ingest.backproject import Centroid
+from npslam_cli.sources.ingest.media import jpeg, measurement_media
 
 
 def _centroid(frame: int, n_points: int, label: str) -> Centroid:

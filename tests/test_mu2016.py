@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 
 from npslam_cli.config import OptimizeConfig
-from npslam_cli.metrics import trajectory_errors
-from npslam_cli.optimize import optimize, prepare
-from npslam_cli.optimize.mu2016 import ObjectSet, sweep
+from npslam_cli.core.optimize import optimize, prepare
+from npslam_cli.core.optimize.mu2016 import ObjectSet, sweep
+from npslam_cli.report.metrics import trajectory_errors
 
 
 def test_paper_scene_count_and_ate(paper_log):
@@ -64,7 +64,7 @@ def test_sweep_rules_by_hand():
 
 def test_stata_3d_one_round(shared_data):
     """The authors' Stata office log (SE(3), 3D points) runs one round and merges detections."""
-    from npslam_cli.datasets import load_dataset
+    from npslam_cli.sources.datasets import load_dataset
 
     log = load_dataset(shared_data / "mu2016_stata_objects")
     cfg = OptimizeConfig(method="mu2016", mu2016_rounds=1)

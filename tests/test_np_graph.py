@@ -9,17 +9,17 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from npslam_cli.artifacts import MapResult, MeasurementLog
-from npslam_cli.class_model import dirichlet_prior, label_evidence
 from npslam_cli.config import OptimizeConfig, SimulateConfig
-from npslam_cli.geometry import POSE_COLUMNS
-from npslam_cli.metrics import evaluate
-from npslam_cli.optimize import optimize, prepare
-from npslam_cli.optimize.closures import NEW, Pending, decide, score
-from npslam_cli.optimize.problem import base_log_density, solve, solve_incremental
-from npslam_cli.optimize.scores import Drift, merge_log_odds
-from npslam_cli.optimize.tracklets import build_tracklets
-from npslam_cli.simulate import noisy_odometry, simulate
+from npslam_cli.core.class_model import dirichlet_prior, label_evidence
+from npslam_cli.core.geometry import POSE_COLUMNS
+from npslam_cli.core.optimize import optimize, prepare
+from npslam_cli.core.optimize.closures import NEW, Pending, decide, score
+from npslam_cli.core.optimize.problem import base_log_density, solve, solve_incremental
+from npslam_cli.core.optimize.scores import Drift, merge_log_odds
+from npslam_cli.core.optimize.tracklets import build_tracklets
+from npslam_cli.io.artifacts import MapResult, MeasurementLog
+from npslam_cli.report.metrics import evaluate
+from npslam_cli.sources.simulate import noisy_odometry, simulate
 
 D = 2
 LOG_ODDS = OptimizeConfig().closure_log_odds  # 4.6 = 100:1

@@ -6,13 +6,13 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from npslam_cli.artifacts import MeasurementLog
 from npslam_cli.config import OptimizeConfig, SimulateConfig
+from npslam_cli.core.geometry import to_matrices, world_to_sensor
+from npslam_cli.core.optimize import optimize
 from npslam_cli.errors import MethodError
-from npslam_cli.geometry import to_matrices, world_to_sensor
-from npslam_cli.metrics import object_errors, trajectory_errors
-from npslam_cli.optimize import optimize
-from npslam_cli.simulate import simulate
+from npslam_cli.io.artifacts import MeasurementLog
+from npslam_cli.report.metrics import object_errors, trajectory_errors
+from npslam_cli.sources.simulate import simulate
 
 
 def _run(log: MeasurementLog, method: str, **kw):
@@ -116,7 +116,7 @@ def test_deterministic(small_log):
 
 def test_stata_office_3d(shared_data):
     """The authors' Stata log loads and np-graph runs in 3D: fewer objects than r-slam's spread suggests."""
-    from npslam_cli.datasets import load_dataset
+    from npslam_cli.sources.datasets import load_dataset
 
     log = load_dataset(shared_data / "mu2016_stata_objects")
     assert len(log.odometry) == 696 and len(log.measurements) == 1591 and not log.planar

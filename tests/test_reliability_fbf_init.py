@@ -15,9 +15,9 @@ import pandas as pd
 import pytest
 from typer.testing import CliRunner
 
-from npslam_cli.artifacts import read_log, read_tum
 from npslam_cli.cli import app
 from npslam_cli.errors import InputError
+from npslam_cli.io.artifacts import read_log, read_tum
 
 runner = CliRunner()
 

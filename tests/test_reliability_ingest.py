@@ -10,7 +10,7 @@ from typer.testing import CliRunner
 
 from npslam_cli.cli import app
 from npslam_cli.errors import InputError
-from npslam_cli.ingest import Intrinsics, parse_intrinsics
+from npslam_cli.sources.ingest import Intrinsics, parse_intrinsics
 
 runner = CliRunner()
 
@@ -92,7 +92,7 @@ def test_bad_intrinsics_file(tiny_tum, tmp_path, cli_fails, text):
 
 def test_recording_intrinsics_are_checked():
     """Intrinsics a recording brings (a CameraInfo) go through the same check."""
-    from npslam_cli.ingest import check_intrinsics
+    from npslam_cli.sources.ingest import check_intrinsics
 
     with pytest.raises(InputError, match="camera intrinsics"):
         check_intrinsics(Intrinsics(float("nan"), 500.0, 320.0, 240.0), "rec.mcap")
@@ -126,7 +126,7 @@ def test_output_inside_the_recording(tiny_tum, cli_fails):
 
 def test_output_exists_checked_before_ingesting(tiny_tum, tmp_path, monkeypatch):
     """An existing output is refused before the recording is read (RGB-D odometry took 20 s first)."""
-    import npslam_cli.ingest.build as build
+    import npslam_cli.sources.ingest.build as build
 
     (tmp_path / "log").mkdir()
     called = []

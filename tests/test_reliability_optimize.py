@@ -15,9 +15,9 @@ import pytest
 from typer.testing import CliRunner
 
 from npslam_cli import pipeline
-from npslam_cli.artifacts import read_log
 from npslam_cli.cli import app
 from npslam_cli.config import NpslamConfig, OptimizeConfig
+from npslam_cli.io.artifacts import read_log
 from npslam_cli.stage import output_folder
 
 runner = CliRunner()
@@ -156,7 +156,7 @@ def test_two_writers_in_the_work_at_once(stages, monkeypatch):
     import threading
     import time
 
-    import npslam_cli.optimize as opt
+    import npslam_cli.core.optimize as opt
     from npslam_cli.errors import NpslamError
 
     real = opt.METHODS["oracle"]

@@ -13,14 +13,14 @@ import pandas as pd
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
-from npslam_cli.artifacts import MeasurementLog, read_tum, validate_table
-from npslam_cli.class_model import dirichlet_prior, label_evidence
 from npslam_cli.config import load_config
+from npslam_cli.core.class_model import dirichlet_prior, label_evidence
+from npslam_cli.core.optimize.associate import AssociationInput, associate, compact, same_partition
+from npslam_cli.core.optimize.problem import base_log_density
 from npslam_cli.errors import ConfigError, InputError
-from npslam_cli.ingest import Frame, constant, parse_intrinsics
-from npslam_cli.ingest.detections import read_detections
-from npslam_cli.optimize.associate import AssociationInput, associate, compact, same_partition
-from npslam_cli.optimize.problem import base_log_density
+from npslam_cli.io.artifacts import MeasurementLog, read_tum, validate_table
+from npslam_cli.sources.ingest import Frame, constant, parse_intrinsics
+from npslam_cli.sources.ingest.detections import read_detections
 
 FAST = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 numbers = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.integers(-10**6, 10**6).map(float),
@@ -113,7 +113,7 @@ def test_log_checks_give_a_usable_log_or_input_error(tmp_path_factory, log):
     """Any odometry and measurement values through the schema and the log checks: a log with strictly
     increasing stamps, unit quaternions, bounded finite values and positive definite covariances, or
     InputError."""
-    from npslam_cli.artifacts import check_log
+    from npslam_cli.io.artifacts import check_log
 
     where = tmp_path_factory.mktemp("log")
     try:

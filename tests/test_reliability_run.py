@@ -87,7 +87,7 @@ def test_run_output_exists_checked_first(stages, monkeypatch):
     """An existing run folder is refused before the simulation (or anything) runs."""
     from typer.testing import CliRunner
 
-    import npslam_cli.simulate as sim
+    import npslam_cli.sources.simulate as sim
     from npslam_cli.cli import app
 
     (stages / "run").mkdir()

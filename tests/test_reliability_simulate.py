@@ -11,10 +11,10 @@ from contextlib import contextmanager
 import pytest
 from typer.testing import CliRunner
 
-from npslam_cli.artifacts import schema
 from npslam_cli.cli import app
 from npslam_cli.config import IngestConfig, SimulateConfig
 from npslam_cli.errors import ConfigError
+from npslam_cli.io.artifacts import schema
 
 runner = CliRunner()
 SMALL = ["--set", "simulate.n_poses=60"]
@@ -131,7 +131,7 @@ def test_output_under_a_file(tmp_path, cli_fails):
 
 def test_output_exists_checked_before_simulating(tmp_path, monkeypatch):
     """An existing output is refused before the simulation runs."""
-    import npslam_cli.simulate as sim
+    import npslam_cli.sources.simulate as sim
 
     out = tmp_path / "sim"
     out.mkdir()

@@ -15,10 +15,10 @@ from typer.testing import CliRunner
 
 from npslam_cli.cli import app
 from npslam_cli.config import NpslamConfig, OptimizeConfig
-from npslam_cli.geometry import planar
-from npslam_cli.metrics import association_scores, object_errors, trajectory_errors
-from npslam_cli.optimize import optimize
-from npslam_cli.report import FIGURES, build_report
+from npslam_cli.core.geometry import planar
+from npslam_cli.core.optimize import optimize
+from npslam_cli.report.metrics import association_scores, object_errors, trajectory_errors
+from npslam_cli.report.pages import FIGURES, build_report
 
 
 def _poses(xy: np.ndarray, yaw: np.ndarray) -> pd.DataFrame:
@@ -161,7 +161,7 @@ def test_report_runs_no_solver(stages, monkeypatch):
     import shutil
 
     from npslam_cli import pipeline
-    from npslam_cli.graph import PoseGraph
+    from npslam_cli.core.graph import PoseGraph
 
     cfg = NpslamConfig.model_validate({"optimize": {"method": "nn"}})
     pipeline.optimize_run(cfg, stages / "fbf", stages / "nn")

@@ -9,13 +9,13 @@ import numpy as np
 import pytest
 from helpers import drifted, fabricate_log, out_and_back
 
-from npslam_cli.class_model import dirichlet_prior, label_evidence
 from npslam_cli.config import NoiseConfig, OptimizeConfig
-from npslam_cli.geometry import POSE_COLUMNS
-from npslam_cli.optimize import prepare
-from npslam_cli.optimize.problem import solve
-from npslam_cli.optimize.refine import merge_duplicates
-from npslam_cli.optimize.scores import crp_join, crp_merge, crp_new, log_gauss, mahalanobis2, merge_log_odds
+from npslam_cli.core.class_model import dirichlet_prior, label_evidence
+from npslam_cli.core.geometry import POSE_COLUMNS
+from npslam_cli.core.optimize import prepare
+from npslam_cli.core.optimize.problem import solve
+from npslam_cli.core.optimize.refine import merge_duplicates
+from npslam_cli.core.optimize.scores import crp_join, crp_merge, crp_new, log_gauss, mahalanobis2, merge_log_odds
 
 ALPHA = dirichlet_prior(2, 0.5, 0.1)
 LOG_P0 = math.log(1.0 / 100.0)  # a 10 m x 10 m map

@@ -7,8 +7,8 @@ import numpy as np
 import pandas as pd
 
 from npslam_cli.config import SimulateConfig
-from npslam_cli.scenes import loop_length
-from npslam_cli.simulate import simulate
+from npslam_cli.sources.scenes import loop_length
+from npslam_cli.sources.simulate import simulate
 
 
 def test_paper_counts(paper_log):

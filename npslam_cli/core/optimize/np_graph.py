@@ -1,0 +1,138 @@
+"""np-graph: the nonparametric pose graph (docs/method.md, steps 0-4 and the levels), built to survive drift,
+perceptual aliasing and long logs.
+
+The objective is the paper's: the CRP prior over associations, the Dirichlet-categorical class
+evidence with label 0 for "no object", and the graph likelihood. It is maximised in levels,
+each one a named step below and recorded as one iteration:
+
+0. fbf_init                 every detection its own object, dead-reckoned poses
+1. build_tracklets          detections to tracklets within passes (drift there is small)
+2. associate_incremental    tracklets to objects in time order on an ISAM2 graph, gated by the
+                            relative (joint-marginal) uncertainty, loop closures taken only as
+                            jointly consistent groups (closures.decide)
+3+. refine                  the paper's alternation on the whole log: solve, merge_duplicates,
+                            associate (single-detection CRP sweeps), class_posterior,
+                            prune_false_positives; until no assignment changes
+The final map is the Gaussian MAP given the final association.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from npslam_cli.config import OptimizeConfig
+from npslam_cli.core.class_model import dirichlet_prior, label_evidence
+from npslam_cli.core.optimize.associate import AssociationInput, associate, n_moved, same_partition
+from npslam_cli.core.optimize.baselines import fbf_objects
+from npslam_cli.core.optimize.incremental import associate_incremental
+from npslam_cli.core.optimize.problem import Problem, Solution, base_log_density, solve
+from npslam_cli.core.optimize.refine import keep_flags, merge_duplicates
+from npslam_cli.core.optimize.tables import finish, iteration_frames, record, tables
+from npslam_cli.core.optimize.tracklets import build_tracklets
+from npslam_cli.io.artifacts import MapResult
+from npslam_cli.progress import Progress
+
+
+class _History:
+    """Per-iteration records and tables (Figure 3 draws them)."""
+
+    def __init__(self, p: Problem, alpha: np.ndarray, ev: np.ndarray) -> None:
+        self.p, self.alpha, self.ev = p, alpha, ev
+        self.rows: list[dict[str, float]] = []
+        self.tabs: list = []
+
+    def add(self, poses: np.ndarray, assign: np.ndarray, locs: dict[int, np.ndarray], keep: dict[int, bool],
+            err: float, seconds: float, changed: int) -> None:
+        p_df, o_df, a_df = tables(self.p, poses, assign, locs, keep, self.alpha, self.ev)
+        record(self.rows, len(self.rows), len(o_df), int((a_df["object"] >= 0).sum()), err, seconds, changed)
+        self.tabs.append(iteration_frames(len(self.tabs), a_df, o_df, p_df))
+
+
+def _locations(p: Problem, poses: np.ndarray, assign: np.ndarray, solved: dict[int, np.ndarray]) -> dict[int, np.ndarray]:
+    """Solved locations, and the mean world point for objects left out of the graph."""
+    w, _ = p.world(poses)
+    locs = dict(solved)
+    for k in np.unique(assign[assign >= 0]).tolist():
+        if k not in locs:
+            v = np.zeros(3)
+            v[: p.dim] = w[assign == k].mean(axis=0)
+            locs[k] = v
+    return locs
+
+
+def prune_false_positives(assign: np.ndarray, keep: dict[int, bool]) -> np.ndarray:
+    """Step 4: measurements of objects that are not kept leave the graph (-1)."""
+    return np.array([k if keep.get(int(k), False) else -1 for k in assign], dtype=np.int64)
+
+
+def run_np_graph(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: Progress | None = None) -> MapResult:
+    """The nonparametric pose graph (see the module docstring)."""
+    alpha = dirichlet_prior(len(p.classes), cfg.alpha_false, cfg.alpha_class)
+    ev = label_evidence(p.label, p.score, len(p.classes), cfg.soft_counts)
+    n = len(p.det)
+    hist = _History(p, alpha, ev)
+    # 0. frame by frame
+    assign = np.arange(n, dtype=np.int64)
+    hist.add(poses, assign, fbf_objects(p, poses), {}, 0.0, 0.0, 0)
+    if n == 0:
+        return finish(p, poses, assign, {}, {}, alpha, ev, "np-graph", hist.rows, hist.tabs)
+    w0, _ = p.world(poses)
+    log_p0 = base_log_density(w0, cfg.base_margin)
+    # 1. tracklets
+    t0 = time.perf_counter()
+    tr = build_tracklets(p, poses, ev, alpha, cfg.dp_concentration, log_p0, cfg.gate_chi2, cfg.pass_gap, cfg.soft_counts)
+    assign = tr.of.copy()
+    keep = keep_flags(assign, ev, alpha, cfg)
+    hist.add(poses, assign, _locations(p, poses, assign, {}), keep, 0.0, time.perf_counter() - t0, n_moved(np.arange(n), assign))
+    # 2. tracklets to objects, incrementally
+    t0 = time.perf_counter()
+    inc = associate_incremental(p, poses, tr, ev, alpha, cfg, log_p0, progress)
+    assign, poses = inc.assign, inc.poses
+    keep = keep_flags(assign, ev, alpha, cfg)
+    hist.add(poses, assign, _locations(p, poses, assign, inc.locations), keep, 0.0, time.perf_counter() - t0,
+             n_moved(tr.of, assign))
+    # 3+. batch refinement: solve, merge, re-associate, class posterior, prune
+    sol: Solution | None = None
+    settled = False
+    for it in range(3, cfg.max_iters + 1):  # iterations 0-2 were the levels above
+        if progress:
+            progress("refine", it, cfg.max_iters)
+        t0 = time.perf_counter()
+        sol = solve(p, poses, prune_false_positives(assign, keep), cfg)
+        poses = sol.poses
+        prev, prev_keep = assign.copy(), keep
+        assign, _ = merge_duplicates(p, sol, assign, keep, ev, alpha, cfg, log_p0, tr.of)
+        w, c = p.world(poses)
+        inp = AssociationInput(w, c, p.label, p.score, ev, alpha, cfg.dp_concentration, log_p0, cfg.gate_chi2,
+                               cfg.soft_counts, p.frame_index if cfg.one_detection_per_frame else None)
+        assign = associate(inp, assign, cfg.max_sweeps).assignment
+        keep = keep_flags(assign, ev, alpha, cfg)
+        hist.add(poses, assign, _locations(p, poses, assign, sol.locations), keep, sol.error,
+                 time.perf_counter() - t0, n_moved(prev, assign))
+        if same_partition(prev, assign):
+            settled = _same_inliers(prev, prev_keep, assign, keep)
+            break
+    # the map: the Gaussian MAP given the final association (the last solve's, when nothing changed after it)
+    t0 = time.perf_counter()
+    reuse = sol is not None and settled
+    sol = _relabelled(sol, prev, assign) if sol is not None and reuse else solve(p, poses, prune_false_positives(assign, keep), cfg)
+    locs = _locations(p, sol.poses, assign, sol.locations)
+    last = hist.rows.pop()  # the last iteration's row now holds the final map (and keeps its count of changes)
+    hist.tabs.pop()
+    hist.add(sol.poses, assign, locs, keep, sol.error, last["seconds"] + time.perf_counter() - t0, int(last["n_changed"]))
+    return finish(p, sol.poses, assign, locs, keep, alpha, ev, "np-graph", hist.rows, hist.tabs)
+
+
+def _same_inliers(a: np.ndarray, keep_a: dict[int, bool], b: np.ndarray, keep_b: dict[int, bool]) -> bool:
+    """Two associations of one partition leave the same measurements in the graph."""
+    return bool(np.array_equal(prune_false_positives(a, keep_a) >= 0, prune_false_positives(b, keep_b) >= 0))
+
+
+def _relabelled(sol: Solution, before: np.ndarray, after: np.ndarray) -> Solution:
+    """A solution under the ids of an equal partition."""
+    _, first = np.unique(after, return_index=True)
+    old_of = {int(after[i]): int(before[i]) for i in first}
+    locs = {k: sol.locations[o] for k, o in old_of.items() if o in sol.locations}
+    return Solution(sol.poses, locs, sol.error, sol.graph)

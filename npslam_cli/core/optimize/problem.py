@@ -1,0 +1,177 @@
+"""The problem the methods solve: a measurement log as arrays (prepare), and step 3 of the method,
+the factor-graph solve given an association (solve -> Solution)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from npslam_cli.config import OptimizeConfig
+from npslam_cli.core.geometry import POSE_COLUMNS, rotate_covariances, sensor_to_world, to_matrices
+from npslam_cli.core.graph import PoseGraph
+from npslam_cli.io.artifacts import MeasurementLog, cov_matrices
+from npslam_cli.timing import timed
+
+DEFAULT_ODOM_SIGMA_XY = 0.05
+DEFAULT_ODOM_SIGMA_THETA = 0.02
+DEFAULT_MEAS_SIGMA = 0.1
+
+
+@dataclass
+class Problem:
+    """A measurement log prepared for the solver: arrays indexed by measurement and by frame."""
+
+    planar: bool
+    classes: list[str]
+    det: np.ndarray
+    frame_index: np.ndarray  # row of the pose table for each measurement
+    label: np.ndarray  # 1..C
+    score: np.ndarray
+    offset: np.ndarray  # (N, 3) sensor frame
+    cov: np.ndarray  # (N, 3, 3) sensor frame
+    odometry: np.ndarray  # (T, 7) odometry poses, for the between-factors
+    frames: pd.DataFrame  # frame, stamp
+    sigma_xy: float
+    sigma_theta: float
+    prior_sigma: float
+    gt_object: np.ndarray | None
+    _factors: dict[str, list[Any]] = field(default_factory=dict, repr=False)
+
+    def measurement_model(self, i: int) -> Any:
+        """gtsam's bearing, range and noise of measurement i (built once, shared by every solve)."""
+        cache = self._factors.setdefault("meas", [None] * len(self.det))
+        if cache[i] is None:
+            cache[i] = PoseGraph(self.planar).bearing_range(self.offset[i], self.cov[i])
+        return cache[i]
+
+    def odometry_step(self, t: int) -> Any:
+        """gtsam's relative motion and noise from frame t-1 to frame t (built once)."""
+        cache = self._factors.setdefault("odom", [None] * len(self.odometry))
+        if cache[t] is None:
+            cache[t] = PoseGraph(self.planar).odometry_step(self.odometry[t - 1], self.odometry[t], self.sigma_xy,
+                                                            self.sigma_theta)
+        return cache[t]
+
+    @property
+    def dim(self) -> int:
+        return 2 if self.planar else 3
+
+    def world(self, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """World points and world covariances of every measurement under `poses`."""
+        T = to_matrices(poses)[self.frame_index]
+        w = sensor_to_world(T, self.offset)
+        c = rotate_covariances(T, self.cov)
+        d = self.dim
+        return w[:, :d], c[:, :d, :d]
+
+
+def prepare(log: MeasurementLog, cfg: OptimizeConfig) -> Problem:
+    """Arrays for the solver from a measurement log (sigmas: config, then dataset.json, then defaults)."""
+    noise = log.dataset.get("noise", {})
+    sigma_xy = cfg.noise.odom_sigma_xy or noise.get("odom_sigma_xy") or DEFAULT_ODOM_SIGMA_XY
+    sigma_th = cfg.noise.odom_sigma_theta or noise.get("odom_sigma_theta") or DEFAULT_ODOM_SIGMA_THETA
+    meas_sigma = cfg.noise.meas_sigma or noise.get("meas_sigma") or DEFAULT_MEAS_SIGMA
+    m = log.measurements.sort_values("det").reset_index(drop=True)
+    odom = log.odometry
+    row_of = pd.Series(np.arange(len(odom)), index=odom["frame"].to_numpy())
+    classes = list(log.dataset["classes"])
+    lab = {c: n + 1 for n, c in enumerate(classes)}
+    cov = cov_matrices(m, float(meas_sigma), log.planar)
+    if log.planar:
+        cov[:, 2, 2] = 1.0  # unused third axis; keeps the matrices invertible
+    gt = m["gt_object"].to_numpy() if "gt_object" in m.columns else None
+    return Problem(
+        planar=log.planar, classes=classes, det=m["det"].to_numpy(),
+        frame_index=row_of.loc[m["frame"].to_numpy()].to_numpy(),
+        label=m["label"].map(lab).to_numpy().astype(np.int64), score=m["score"].to_numpy(dtype=float),
+        offset=m[["x", "y", "z"]].to_numpy(dtype=float), cov=cov,
+        odometry=odom[POSE_COLUMNS].to_numpy(dtype=float), frames=odom[["frame", "stamp"]].copy(),
+        sigma_xy=float(sigma_xy), sigma_theta=float(sigma_th), prior_sigma=cfg.noise.prior_sigma, gt_object=gt,
+    )
+
+
+@dataclass
+class Solution:
+    """A solved graph: poses, object locations, the graph error and the graph (for marginals)."""
+
+    poses: np.ndarray
+    locations: dict[int, np.ndarray]
+    error: float
+    graph: PoseGraph
+
+
+@timed("solve")
+def solve(p: Problem, poses: np.ndarray, assign: np.ndarray, cfg: OptimizeConfig,
+          robust: str | None = None, robust_k: float | None = None) -> Solution:
+    """Poses and object locations given the association (assign = -1 leaves a measurement out)."""
+    g = PoseGraph(p.planar)
+    for t, row in enumerate(poses):
+        g.add_pose(t, row)
+    g.add_prior(0, p.odometry[0], p.prior_sigma)
+    for t in range(1, len(poses)):
+        g.add_odometry(t - 1, t, p.odometry[t - 1], p.odometry[t], p.sigma_xy, p.sigma_theta, p.odometry_step(t))
+    w, _ = p.world(poses)
+    ids = np.unique(assign[assign >= 0])
+    for k in ids:
+        loc = np.zeros(3)
+        loc[: p.dim] = np.median(w[assign == k], axis=0) if robust else w[assign == k].mean(axis=0)
+        g.add_object(int(k), loc)
+    for i in np.flatnonzero(assign >= 0):
+        g.add_measurement(int(p.frame_index[i]), int(assign[i]), p.offset[i], p.cov[i], robust,
+                          cfg.robust_k if robust_k is None else robust_k, p.measurement_model(int(i)))
+    err = g.optimize(cfg.lm_max_iterations)
+    objs = g.objects()
+    return Solution(g.poses(), {int(k): objs[n] for n, k in enumerate(g.object_ids)}, err, g)
+
+
+def base_log_density(w: np.ndarray, margin: float) -> float:
+    """log p0: uniform over the mapped area (or volume), with a margin."""
+    ext = w.max(axis=0) - w.min(axis=0) + 2.0 * margin
+    return float(-np.sum(np.log(np.maximum(ext, 1e-3))))
+
+
+
+
+@timed("solve")
+def solve_incremental(p: Problem, poses: np.ndarray, assign: np.ndarray, cfg: OptimizeConfig, chunk: int = 50) -> Solution:
+    """The same MAP as `solve`, built a chunk of frames at a time with ISAM2 (each chunk initialised
+    from the solved pose before it), then refined by one batch LM: on a long log batch LM from dead
+    reckoning starts outside its basin."""
+    from npslam_cli.core.geometry import from_matrices
+    from npslam_cli.core.graph import IncrementalGraph
+
+    g = IncrementalGraph(p.planar)
+    rel = np.linalg.inv(to_matrices(p.odometry)[:-1]) @ to_matrices(p.odometry)[1:]
+    g.add_pose(0, p.odometry[0])
+    g.add_prior(0, p.odometry[0], p.prior_sigma)
+    order = np.argsort(p.frame_index, kind="stable")
+    order = order[assign[order] >= 0]
+    seen: set[int] = set()
+    pos = 0
+    T = to_matrices(p.odometry[:1])[0]
+    n = len(p.odometry)
+    for t0 in range(1, max(n, 2), chunk):
+        t1 = min(t0 + chunk, n)
+        T = g.pose_matrix(t0 - 1)
+        for t in range(t0, t1):
+            T = T @ rel[t - 1]
+            g.add_pose(t, from_matrices(T[None])[0])
+            g.add_odometry(t - 1, t, p.odometry[t - 1], p.odometry[t], p.sigma_xy, p.sigma_theta, p.odometry_step(t))
+        while pos < len(order) and p.frame_index[order[pos]] < t1:
+            i = int(order[pos])
+            k = int(assign[i])
+            if k not in seen:
+                Ti = g.pose_matrix(int(p.frame_index[i]))
+                g.add_object(k, Ti[:3, :3] @ p.offset[i] + Ti[:3, 3])
+                seen.add(k)
+            g.add_measurement(int(p.frame_index[i]), k, p.offset[i], p.cov[i], model=p.measurement_model(i))
+            pos += 1
+        g.update()
+    g.solve_all()
+    init = from_matrices(g.pose_matrices())
+    if n == 1:
+        init = p.odometry.copy()
+    return solve(p, init, assign, cfg)

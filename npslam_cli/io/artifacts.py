@@ -1,0 +1,396 @@
+"""One read/write pair per artifact, each checked against its schema in data_schemas/."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from functools import cache
+from pathlib import Path
+from typing import Any
+
+import jsonschema
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from npslam_cli.errors import InputError
+
+SCHEMA_DIR = Path(__file__).resolve().parents[2] / "data_schemas"
+
+
+@cache
+def schema(name: str) -> dict[str, Any]:
+    """The JSON Schema of an artifact, by name (`measurements`, `poses`, ...)."""
+    path = SCHEMA_DIR / f"{name}.schema.json"
+    return dict(json.loads(path.read_text()))
+
+
+def validate_table(df: pd.DataFrame, name: str, path: Path | str) -> pd.DataFrame:
+    """Check a table against its row schema, column by column; raise InputError naming the problem."""
+    sch = schema(name)
+    props: dict[str, Any] = sch["properties"]
+    missing = [c for c in sch["required"] if c not in df.columns]
+    if missing:
+        raise InputError(path, f"missing column(s) {', '.join(missing)} (a {name} table needs them)")
+    for col, spec in props.items():
+        if col not in df.columns:
+            continue
+        s = df[col]
+        kind = spec["type"]
+        if kind == "integer":
+            if not pd.api.types.is_integer_dtype(s):
+                if pd.api.types.is_float_dtype(s) and s.notna().all() and (s % 1 == 0).all():
+                    df[col] = s.astype("int64")
+                    s = df[col]
+                else:
+                    raise InputError(path, f"column {col}: expected integers, found {s.dtype}")
+        elif kind == "number":
+            if not pd.api.types.is_numeric_dtype(s) or pd.api.types.is_bool_dtype(s):
+                raise InputError(path, f"column {col}: expected numbers, found {s.dtype}")
+            bad = ~np.isfinite(s.to_numpy(dtype=float))
+            if bad.any():
+                raise InputError(path, f"row {int(np.flatnonzero(bad)[0])}, column {col}: not a finite number")
+        elif kind == "string":
+            if not (pd.api.types.is_string_dtype(s) or s.dtype == object) or s.isna().any():
+                raise InputError(path, f"column {col}: expected strings")
+            df[col] = s.astype(str)
+        elif kind == "array":
+            _check_arrays(s, spec, col, path)
+            continue
+        vals = df[col]
+        if "minimum" in spec and (vals < spec["minimum"]).any():
+            row = int(np.flatnonzero((vals < spec["minimum"]).to_numpy())[0])
+            raise InputError(path, f"row {row}, column {col}: {vals.iloc[row]:g} is below {spec['minimum']:g}{_bound(spec)}")
+        if "maximum" in spec and (vals > spec["maximum"]).any():
+            row = int(np.flatnonzero((vals > spec["maximum"]).to_numpy())[0])
+            raise InputError(path, f"row {row}, column {col}: {vals.iloc[row]:g} is above {spec['maximum']:g}{_bound(spec)}")
+        if spec.get("x-unique") and vals.duplicated().any():
+            row = int(np.flatnonzero(vals.duplicated().to_numpy())[0])
+            raise InputError(path, f"row {row}, column {col}: duplicate value {vals.iloc[row]}")
+    return df
+
+
+def _bound(spec: dict[str, Any]) -> str:
+    return f" ({spec['x-bound']})" if "x-bound" in spec else ""
+
+
+def _check_arrays(s: pd.Series, spec: dict[str, Any], col: str, path: Path | str) -> None:
+    n = spec.get("minItems")
+    for row, v in enumerate(s):
+        arr = np.asarray(v, dtype=float) if v is not None else np.empty(0)
+        if n is not None and arr.shape != (n,):
+            raise InputError(path, f"row {row}, column {col}: expected {n} numbers, found {arr.size}")
+        if not np.isfinite(arr).all():
+            raise InputError(path, f"row {row}, column {col}: not finite")
+
+
+def read_table(path: Path, name: str) -> pd.DataFrame:
+    """Read a Parquet artifact and validate it."""
+    if not path.is_file():
+        raise InputError(path, "file not found")
+    try:
+        df = pq.read_table(path).to_pandas()
+    except (pa.ArrowException, OSError) as exc:
+        raise InputError(path, f"not a readable Parquet file ({str(exc).splitlines()[0]})") from exc
+    return validate_table(df, name, path)
+
+
+def write_table(df: pd.DataFrame, path: Path, name: str) -> None:
+    """Validate and write a Parquet artifact (deterministic: no pandas index)."""
+    validate_table(df, name, path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    pq.write_table(pa.Table.from_pandas(df, preserve_index=False), path)
+
+
+def read_json(path: Path, name: str) -> dict[str, Any]:
+    """Read a JSON artifact and validate it with jsonschema."""
+    if not path.is_file():
+        raise InputError(path, "file not found")
+    try:
+        data = json.loads(path.read_bytes().decode("utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise InputError(path, f"not valid JSON ({exc})") from exc
+    try:
+        jsonschema.validate(data, schema(name))
+    except jsonschema.ValidationError as exc:
+        where = "/".join(str(p) for p in exc.absolute_path) or "top level"
+        raise InputError(path, f"{where}: {exc.message}") from exc
+    return dict(data)
+
+
+def write_json(data: dict[str, Any], path: Path, name: str | None = None) -> None:
+    """Write a JSON artifact (validated when it has a schema)."""
+    if name is not None:
+        jsonschema.validate(data, schema(name))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")
+
+
+@dataclass
+class MeasurementLog:
+    """What `simulate` and `detect-ingest` write and every later stage reads."""
+
+    measurements: pd.DataFrame
+    odometry: pd.DataFrame
+    dataset: dict[str, Any]
+    gt_poses: pd.DataFrame | None = None
+    gt_objects: pd.DataFrame | None = None
+    source: Path | None = field(default=None, compare=False)
+
+    @property
+    def planar(self) -> bool:
+        return bool(self.dataset["planar"])
+
+    @property
+    def has_gt_objects(self) -> bool:
+        m = self.measurements
+        return "gt_object" in m.columns and self.gt_objects is not None
+
+
+LOG_FILES = ("measurements.parquet", "odometry.parquet", "dataset.json")
+
+
+def read_log(folder: Path) -> MeasurementLog:
+    """Read and cross-check a measurement log folder."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise InputError(folder, "not a folder (expected a measurement log)")
+    meas = read_table(folder / "measurements.parquet", "measurements")
+    odom = read_table(folder / "odometry.parquet", "odometry")
+    dataset = read_json(folder / "dataset.json", "dataset")
+    gt_dir = folder / "ground_truth"
+    gt_poses = gt_objects = None
+    if (gt_dir / "poses.parquet").exists():
+        gt_poses = read_table(gt_dir / "poses.parquet", "poses")
+    if (gt_dir / "objects.parquet").exists():
+        gt_objects = read_table(gt_dir / "objects.parquet", "gt_objects")
+    return check_log(MeasurementLog(meas, odom, dataset, gt_poses, gt_objects, source=folder), folder)
+
+
+QUAT_TOL = 0.01  # a quaternion norm this close to 1 is rounding (normalised); further off, not a rotation
+MIN_VARIANCE = 1e-10  # m^2: bounds on a measurement covariance's eigenvalues (10 um .. 1 km sigma)
+MAX_VARIANCE = 1e6
+MIN_RANGE = 1e-3  # m: a centroid closer to the sensor has no bearing
+
+
+def _where(folder: Path, name: str) -> tuple[Path, str]:
+    """The file a problem is in: `folder/name` when it is there (a log folder), else the folder or dataset
+    file the log came from, with the table named in the text."""
+    folder = Path(folder)
+    if (folder / name).is_file():
+        return folder / name, ""
+    return folder, f"{name.removesuffix('.parquet').removesuffix('.json')}: "
+
+
+def check_poses(poses: pd.DataFrame, folder: Path, name: str = "odometry.parquet") -> pd.DataFrame:
+    """Poses that are rotations in time order: unit quaternions (normalised within QUAT_TOL, refused beyond)
+    and stamps that increase strictly with the frame. Returns the table sorted by frame."""
+    path, pre = _where(folder, name)
+    if poses.empty:
+        raise InputError(path, f"{pre}no poses (a log needs one pose per frame)")
+    poses = poses.sort_values("frame", kind="stable").reset_index(drop=True)
+    q = poses[["qx", "qy", "qz", "qw"]].to_numpy(dtype=float)
+    with np.errstate(over="ignore"):  # a norm of inf is refused just below
+        norm = np.linalg.norm(q, axis=1)
+    bad = np.abs(norm - 1.0) > QUAT_TOL
+    if bad.any():
+        row = int(np.flatnonzero(bad)[0])
+        raise InputError(path, f"{pre}frame {int(poses['frame'].iloc[row])}: the quaternion's norm is {norm[row]:.6g}, "
+                         f"not 1 (a rotation is a unit quaternion; within {QUAT_TOL} of 1 it is normalised)")
+    poses[["qx", "qy", "qz", "qw"]] = q / norm[:, None]
+    stamps = poses["stamp"].to_numpy(dtype=float)
+    back = np.flatnonzero(np.diff(stamps) <= 0)
+    if len(back):
+        k = int(back[0])
+        f0, f1 = int(poses["frame"].iloc[k]), int(poses["frame"].iloc[k + 1])
+        raise InputError(path, f"{pre}frame {f1}: stamp {stamps[k + 1]:.9g} is not after frame {f0}'s ({stamps[k]:.9g}): "
+                         "stamps must increase strictly with the frame")
+    return poses
+
+
+def check_measurements(meas: pd.DataFrame, planar: bool, folder: Path) -> None:
+    """Measurements a solver can use: at least one, not at the sensor's origin, and (with `cov`) positive
+    definite covariances with variances in [MIN_VARIANCE, MAX_VARIANCE]."""
+    path, pre = _where(folder, "measurements.parquet")
+    if meas.empty:
+        raise InputError(path, f"{pre}no measurements (nothing to map: a log needs at least one detection)")
+    d = 2 if planar else 3
+    xyz = meas[["x", "y", "z"]].to_numpy(dtype=float)[:, :d]
+    near = np.linalg.norm(xyz, axis=1) < MIN_RANGE
+    if near.any():
+        row = int(np.flatnonzero(near)[0])
+        raise InputError(path, f"{pre}row {row} (det {int(meas['det'].iloc[row])}): the measurement is at the sensor's "
+                         f"origin (closer than {MIN_RANGE} m): it has no bearing")
+    if "cov" not in meas.columns:
+        return
+    cov = np.stack([np.asarray(c, dtype=float).reshape(3, 3) for c in meas["cov"]])[:, :d, :d]
+    asym = np.abs(cov - cov.transpose(0, 2, 1)).max(axis=(1, 2)) > 1e-9 * np.maximum(1.0, np.abs(cov).max(axis=(1, 2)))
+    eig = np.linalg.eigvalsh((cov + cov.transpose(0, 2, 1)) / 2.0)
+    bad = asym | (eig[:, 0] < MIN_VARIANCE) | (eig[:, -1] > MAX_VARIANCE)
+    if bad.any():
+        row = int(np.flatnonzero(bad)[0])
+        what = "not symmetric" if asym[row] else (
+            f"eigenvalues {', '.join(f'{v:.3g}' for v in eig[row])} m², each must lie in [{MIN_VARIANCE:g}, {MAX_VARIANCE:g}]")
+        raise InputError(path, f"{pre}row {row} (det {int(meas['det'].iloc[row])}), column cov: not a usable covariance "
+                         f"({what}): it must be symmetric positive definite")
+
+
+def check_log(log: MeasurementLog, folder: Path) -> MeasurementLog:
+    """Cross-check a measurement log (a folder's or a dataset loader's; `folder` names it in errors): poses
+    (`check_poses`), measurements (`check_measurements`), frames, labels and ground-truth object ids that
+    exist. Returns the log with its poses sorted by frame and quaternions normalised."""
+    log.odometry = check_poses(log.odometry, folder)
+    if log.gt_poses is not None:
+        log.gt_poses = check_poses(log.gt_poses, folder, "ground_truth/poses.parquet")
+    meas = log.measurements
+    check_measurements(meas, log.planar, folder)
+    path, pre = _where(folder, "measurements.parquet")
+    unknown = ~meas["frame"].isin(log.odometry["frame"])
+    if unknown.any():
+        row = int(np.flatnonzero(unknown.to_numpy())[0])
+        raise InputError(path, f"{pre}row {row}: frame {int(meas['frame'].iloc[row])} is not in odometry.parquet")
+    classes = list(log.dataset["classes"])
+    unknown_label = ~meas["label"].isin(classes)
+    if unknown_label.any():
+        row = int(np.flatnonzero(unknown_label.to_numpy())[0])
+        raise InputError(path, f"{pre}row {row}: label {meas['label'].iloc[row]!r} is not among dataset.json classes")
+    if len(set(classes)) != len(classes):
+        dup = next(c for c in classes if classes.count(c) > 1)
+        raise InputError(_where(folder, "dataset.json")[0], f"classes: {dup!r} is listed twice (class names must be unique)")
+    if "gt_object" in meas.columns and log.gt_objects is not None:
+        stray = (meas["gt_object"] >= 0) & ~meas["gt_object"].isin(log.gt_objects["object"])
+        if stray.any():
+            row = int(np.flatnonzero(stray.to_numpy())[0])
+            raise InputError(path, f"{pre}row {row}: gt_object {int(meas['gt_object'].iloc[row])} is not in "
+                             "ground_truth/objects.parquet (-1 marks a false positive)")
+    return log
+
+
+def write_log(log: MeasurementLog, folder: Path) -> list[Path]:
+    """Write a measurement log (Parquet + dataset.json); returns the files written."""
+    written = [folder / "measurements.parquet", folder / "odometry.parquet", folder / "dataset.json"]
+    write_table(log.measurements, written[0], "measurements")
+    write_table(log.odometry, written[1], "odometry")
+    write_json(log.dataset, written[2], "dataset")
+    if log.gt_poses is not None:
+        written.append(folder / "ground_truth" / "poses.parquet")
+        write_table(log.gt_poses, written[-1], "poses")
+    if log.gt_objects is not None:
+        written.append(folder / "ground_truth" / "objects.parquet")
+        write_table(log.gt_objects, written[-1], "gt_objects")
+    return written
+
+
+@dataclass
+class MapResult:
+    """What `fbf-init` and `optimize` write: a trajectory, objects and the association."""
+
+    poses: pd.DataFrame
+    objects: pd.DataFrame
+    associations: pd.DataFrame
+    iterations: pd.DataFrame | None = None
+    iteration_associations: pd.DataFrame | None = None
+    iteration_objects: pd.DataFrame | None = None
+    method: str = "ol"
+    iteration_poses: pd.DataFrame | None = None
+    timing: dict[str, Any] | None = None  # wall seconds per part and per iteration (timing.json, never hashed)
+
+
+def write_map(result: MapResult, folder: Path) -> list[Path]:
+    """Write a map result: Parquet tables and a TUM trajectory."""
+    files = {
+        "poses.parquet": (result.poses, "poses"),
+        "objects.parquet": (result.objects, "objects"),
+        "associations.parquet": (result.associations, "associations"),
+        "iterations.parquet": (result.iterations, "iterations"),
+        "iteration_associations.parquet": (result.iteration_associations, "iteration_associations"),
+        "iteration_objects.parquet": (result.iteration_objects, "iteration_objects"),
+        "iteration_poses.parquet": (result.iteration_poses, "iteration_poses"),
+    }
+    written = []
+    for fname, (df, name) in files.items():
+        if df is not None:
+            write_table(df, folder / fname, name)
+            written.append(folder / fname)
+    write_tum(result.poses, folder / "trajectory.tum")
+    written.append(folder / "trajectory.tum")
+    return written
+
+
+def read_map(folder: Path) -> MapResult:
+    """Read a map result folder (fbf-init or optimize output)."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise InputError(folder, "not a folder (expected an fbf-init or optimize output)")
+    poses = check_poses(read_table(folder / "poses.parquet", "poses"), folder, "poses.parquet")
+    objects = read_table(folder / "objects.parquet", "objects")
+    assoc = read_table(folder / "associations.parquet", "associations")
+    opt: dict[str, pd.DataFrame | None] = {}
+    for name in ("iterations", "iteration_associations", "iteration_objects", "iteration_poses"):
+        p = folder / f"{name}.parquet"
+        opt[name] = read_table(p, name) if p.exists() else None
+    bad = ~assoc["object"].isin(objects["object"]) & (assoc["object"] >= 0)
+    if bad.any():
+        row = int(np.flatnonzero(bad.to_numpy())[0])
+        raise InputError(folder / "associations.parquet", f"row {row}: unknown object {assoc['object'].iloc[row]}")
+    method = "ol"
+    manifest = folder / "manifest.json"
+    if manifest.exists():
+        meta = read_json(manifest, "manifest")
+        if meta["stage"] != "fbf-init":
+            method = str(meta["config"].get("optimize", {}).get("method", "ol"))
+    return MapResult(poses, objects, assoc, opt["iterations"], opt["iteration_associations"],
+                     opt["iteration_objects"], method, opt["iteration_poses"])
+
+
+def write_tum(poses: pd.DataFrame, path: Path) -> None:
+    """A TUM trajectory file: `timestamp tx ty tz qx qy qz qw` (readable by evo)."""
+    cols = ["stamp", "x", "y", "z", "qx", "qy", "qz", "qw"]
+    lines = ["# timestamp tx ty tz qx qy qz qw"]
+    lines += [" ".join(f"{v:.9f}" for v in row) for row in poses[cols].to_numpy()]
+    path.write_text("\n".join(lines) + "\n")
+
+
+def read_tum(path: Path) -> pd.DataFrame:
+    """Read a TUM trajectory file into pose rows (frame = row number)."""
+    if not path.is_file():
+        raise InputError(path, "file not found")
+    rows = []
+    for lineno, line in enumerate(path.read_text().splitlines(), start=1):
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        parts = line.replace(",", " ").split()
+        if len(parts) != 8:
+            raise InputError(path, f"line {lineno}: TUM trajectory rows need 8 entries, found {len(parts)}")
+        try:
+            rows.append([float(p) for p in parts])
+        except ValueError as exc:
+            raise InputError(path, f"line {lineno}: not a number ({exc})") from exc
+    if not rows:
+        raise InputError(path, "no poses")
+    arr = np.asarray(rows)
+    with np.errstate(over="ignore"):
+        norm = np.linalg.norm(arr[:, 4:8], axis=1)
+    bad = np.abs(norm - 1.0) > QUAT_TOL
+    if bad.any():
+        k = int(np.flatnonzero(bad)[0])
+        raise InputError(path, f"pose {k}: the quaternion's norm is {norm[k]:.6g}, not 1 (not a rotation)")
+    arr[:, 4:8] /= norm[:, None]  # files round quaternions to a few decimals
+    df = pd.DataFrame(arr, columns=["stamp", "x", "y", "z", "qx", "qy", "qz", "qw"])
+    df.insert(0, "frame", np.arange(len(df), dtype=np.int64))
+    return validate_table(df, "poses", path)
+
+
+def cov_matrices(meas: pd.DataFrame, default_sigma: float, planar: bool) -> np.ndarray:
+    """The (N, 3, 3) sensor-frame covariance of every measurement (from `cov` or a default)."""
+    n = len(meas)
+    if "cov" in meas.columns:
+        cov = np.stack([np.asarray(c, dtype=float).reshape(3, 3) for c in meas["cov"]]) if n else np.zeros((0, 3, 3))
+    else:
+        cov = np.tile(np.eye(3) * default_sigma**2, (n, 1, 1))
+    if planar:
+        cov[:, 2, :] = 0.0
+        cov[:, :, 2] = 0.0
+    return cov

@@ -1,0 +1,73 @@
+"""Readable rich tables for the end of every command."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from rich.console import Console
+from rich.table import Table
+
+from npslam_cli.io.artifacts import MapResult, MeasurementLog
+
+
+def print_log_summary(console: Console, log: MeasurementLog, out: Path) -> None:
+    m = log.measurements
+    t = Table(title=f"measurement log → {out}")
+    for c in ("frames", "detections", "classes", "planar", "true objects", "false positives"):
+        t.add_column(c, justify="right")
+    fps = int((m["gt_object"] < 0).sum()) if "gt_object" in m.columns else "-"
+    t.add_row(str(len(log.odometry)), str(len(m)), str(len(log.dataset["classes"])), str(log.planar),
+              str(len(log.gt_objects)) if log.gt_objects is not None else "-", str(fps))
+    console.print(t)
+
+
+def print_map_summary(console: Console, results: dict[str, MapResult], out: Path) -> None:
+    t = Table(title=f"result → {out}")
+    for c in ("method", "objects", "inliers", "iterations", "objects per iteration"):
+        t.add_column(c, justify="right")
+    for name, r in results.items():
+        its = r.iterations
+        path = " → ".join(str(v) for v in its["n_objects"]) if its is not None else "-"
+        n_it = str(int(its["iteration"].max())) if its is not None else "-"
+        t.add_row(name, str(len(r.objects)), str(int((r.associations["object"] >= 0).sum())), n_it, path)
+    console.print(t)
+
+
+def print_metrics(console: Console, metrics: dict[str, dict[str, Any]], out: Path,
+                  skipped: dict[str, str] | None = None) -> None:
+    """The report's metrics table, one row per method, and what was left out and why."""
+    from rich.markup import escape
+
+    from npslam_cli.report.pages import table_rows
+
+    head, rows = table_rows(metrics)
+    t = Table(title=f"npslam → {out}")
+    t.add_column(head[0])
+    for h in head[1:]:
+        t.add_column(escape(h), justify="right")
+    for r in rows:
+        t.add_row(*r)
+    console.print(t)
+    for what, why in (skipped or {}).items():
+        console.print(f"[dim]left out {what}: {why}[/dim]")
+
+
+def print_ingest_summary(console: Console, summary: dict[str, Any], out: Path) -> None:
+    """detect-ingest's summary: frames, detections in, measurements out, dropped by reason."""
+    t = Table(title=f"detect-ingest → {out}")
+    for c in ("frames", "with detections", "detections in", "measurements out", "ground-truth frames", "odometry"):
+        t.add_column(c, justify="right")
+    t.add_row(str(summary["frames"]), str(summary["frames_with_detections"]), str(summary["detections_in"]),
+              str(summary["measurements_out"]), str(summary["ground_truth_frames"]), str(summary["odometry"]))
+    console.print(t)
+    if summary["dropped"]:
+        d = Table(title="dropped detections")
+        d.add_column("reason")
+        d.add_column("count", justify="right")
+        for reason, n in summary["dropped"].items():
+            d.add_row(reason, str(n))
+        console.print(d)
+    if summary.get("odometry_failed_steps"):
+        console.print(f"RGB-D odometry did not converge on {len(summary['odometry_failed_steps'])} step(s); "
+                      f"{summary['odometry_fallback']} was used there")

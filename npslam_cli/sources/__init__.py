@@ -1,0 +1,1 @@
+"""Where measurement logs come from: recordings (ingest/), the authors' datasets (datasets/), the simulations."""

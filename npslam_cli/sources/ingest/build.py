@@ -1,0 +1,148 @@
+"""From a recording to a measurement log: centroids per frame (in parallel), odometry, ground truth."""
+
+from __future__ import annotations
+
+import threading
+from collections import Counter
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from npslam_cli.config import IngestConfig
+from npslam_cli.errors import InputError
+from npslam_cli.io.artifacts import MeasurementLog, read_tum, validate_table
+from npslam_cli.sources.ingest import Intrinsics, Recording, interpolate_poses, parse_intrinsics, read_recording
+from npslam_cli.sources.ingest.backproject import Centroid, frame_measurements
+
+FRAME_ID = "camera_color_optical_frame"
+Progress = Callable[[str, int, int], None]
+
+
+@dataclass
+class IngestResult:
+    """The log, what happened on the way, and what `measurements.mcap` shows per frame."""
+
+    log: MeasurementLog
+    summary: dict[str, Any]
+    centroids: list[Centroid] = field(default_factory=list)
+    recording: Recording | None = None
+
+
+def _pose_table(poses: np.ndarray, stamps: np.ndarray, frames: np.ndarray) -> pd.DataFrame:
+    df = pd.DataFrame(poses, columns=["x", "y", "z", "qx", "qy", "qz", "qw"])
+    df.insert(0, "stamp", stamps)
+    df.insert(0, "frame", frames.astype(np.int64))
+    return df
+
+
+def _ground_truth(path: Path, rec: Recording, cfg: IngestConfig) -> pd.DataFrame:
+    """Ground truth at the frames: row i is frame i when the frames have no times of their own and the
+    file has one row per frame (CubeSLAM's keyframes); otherwise interpolated at the frame times."""
+    gt = read_tum(Path(path))
+    if not rec.timed:
+        if len(gt) != len(rec.frames):
+            raise InputError(Path(path), f"{len(gt)} poses for {len(rec.frames)} untimed frames: with image files "
+                             "named by index, the ground truth needs one row per frame")
+        for f, t in zip(rec.frames, gt["stamp"].to_numpy(), strict=True):
+            f.stamp = float(t)
+        rec.timed = True
+        return gt.assign(frame=np.arange(len(gt), dtype=np.int64))
+    t = np.array([f.stamp for f in rec.frames])
+    poses, ok = interpolate_poses(gt, t, cfg.gt_tolerance)
+    idx = np.flatnonzero(ok)
+    return _pose_table(poses[idx], t[idx], idx)
+
+
+def _odometry(choice: str | None, rec: Recording, gt: pd.DataFrame | None, cfg: IngestConfig,
+              progress: Progress | None) -> tuple[pd.DataFrame, dict[str, Any]]:
+    t = np.array([f.stamp for f in rec.frames])
+    if choice is None:
+        choice = "recording" if rec.odometry is not None else "rgbd"
+    if choice == "recording":
+        if rec.odometry is None:
+            raise InputError(Path(rec.source), "the recording has no odometry: use --odometry rgbd, groundtruth or a file")
+        return rec.odometry, {"odometry": "recording"}
+    if choice == "groundtruth":
+        if gt is None:
+            raise InputError(Path(rec.source), "--odometry groundtruth needs --groundtruth")
+        if len(gt) != len(rec.frames):
+            raise InputError(Path(rec.source), f"the ground truth covers {len(gt)} of {len(rec.frames)} frames")
+        return gt, {"odometry": "groundtruth"}
+    if choice == "rgbd":
+        from npslam_cli.sources.ingest.odometry import rgbd_odometry
+
+        res = rgbd_odometry(rec.frames, rec.intrinsics, cfg, (lambda k, n: progress("rgbd odometry", k, n)) if progress else None)
+        return res.poses, {"odometry": "rgbd", "odometry_failed_steps": res.failed_steps,
+                           "odometry_fallback": "constant velocity"}
+    src = read_tum(Path(choice))
+    poses, ok = interpolate_poses(src, t, cfg.gt_tolerance)
+    if not ok.all():
+        k = int(np.flatnonzero(~ok)[0])
+        raise InputError(Path(choice), f"the trajectory does not cover frame {k} at t={t[k]:.3f}")
+    return _pose_table(poses, t, np.arange(len(t))), {"odometry": str(choice)}
+
+
+def ingest(dataset: Path, cfg: IngestConfig, detections: Path | None = None, intrinsics: str | None = None,
+           groundtruth: Path | None = None, progress: Progress | None = None) -> IngestResult:
+    """detect-ingest without the writing: the measurement log of a recording."""
+    dataset = Path(dataset)
+    intr: Intrinsics | None = parse_intrinsics(intrinsics, dataset if dataset.is_dir() else dataset.parent) \
+        if intrinsics is not None or dataset.is_dir() else None
+    rec = read_recording(dataset, cfg, intr, detections)
+    gt = _ground_truth(groundtruth, rec, cfg) if groundtruth is not None else None
+    dets = rec.detections
+    groups = {int(k): g for k, g in dets.groupby("frame")}
+    empty = dets.iloc[0:0]
+    n = len(rec.frames)
+    done = [0]
+    lock = threading.Lock()
+
+    def work(k: int) -> tuple[list[Centroid], Counter[str]]:
+        res = frame_measurements(rec.frames[k], groups.get(k, empty), rec.intrinsics, cfg)
+        with lock:
+            done[0] += 1
+            if progress:
+                progress("back-project", done[0], n)
+        return res
+
+    with ThreadPoolExecutor(max_workers=cfg.workers or None) as pool:
+        per_frame = list(pool.map(work, range(n)))  # map keeps frame order: the output is deterministic
+    centroids = [c for cs, _ in per_frame for c in cs]
+    dropped = Counter(rec.dropped)
+    for _, d in per_frame:
+        dropped.update(d)
+    if not centroids:
+        reasons = ", ".join(f"{k}: {v}" for k, v in sorted(dropped.items())) or "no detections"
+        raise InputError(dataset, f"no detection gave a measurement ({reasons})")
+    odom, odom_info = _odometry(cfg.odometry, rec, gt, cfg, progress)
+    stamps = np.array([f.stamp for f in rec.frames])
+    meas = pd.DataFrame({
+        "det": np.arange(len(centroids), dtype=np.int64),
+        "frame": np.array([c.frame for c in centroids], dtype=np.int64),
+        "stamp": stamps[[c.frame for c in centroids]],
+        "label": [c.label for c in centroids],
+        "score": [c.score for c in centroids],
+        "x": [float(c.xyz[0]) for c in centroids], "y": [float(c.xyz[1]) for c in centroids],
+        "z": [float(c.xyz[2]) for c in centroids],
+        "cov": [c.cov.reshape(-1).tolist() for c in centroids],
+        "n_points": np.array([c.n_points for c in centroids], dtype=np.int64),
+        "x1": [c.box[0] for c in centroids], "y1": [c.box[1] for c in centroids],
+        "x2": [c.box[2] for c in centroids], "y2": [c.box[3] for c in centroids],
+    })
+    where = dataset / "measurements" if dataset.is_dir() else dataset
+    meas = validate_table(meas, "measurements", where)
+    classes = sorted(set(meas["label"]))
+    dataset_json = {"planar": False, "classes": classes, "frame_id": FRAME_ID, "source": str(dataset),
+                    "noise": {"odom_sigma_xy": cfg.odom_sigma_xy, "odom_sigma_theta": cfg.odom_sigma_theta,
+                              "meas_sigma": cfg.centroid_sigma}}
+    log = MeasurementLog(meas, validate_table(odom.reset_index(drop=True), "odometry", where), dataset_json,
+                         gt.reset_index(drop=True) if gt is not None else None, None)
+    summary = {"frames": n, "frames_with_detections": len(groups), "detections_in": rec.n_detections_read,
+               "measurements_out": len(centroids), "dropped": {k: v for k, v in sorted(dropped.items()) if v},
+               "ground_truth_frames": 0 if gt is None else len(gt), "classes": classes, **odom_info}
+    return IngestResult(log, summary, centroids, rec)

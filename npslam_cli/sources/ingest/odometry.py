@@ -1,0 +1,123 @@
+"""Odometry for an ingested recording: RGB-D visual odometry with open3d, or a TUM trajectory.
+
+`rgbd_odometry` registers every frame to the one before it in two steps: an initial guess from
+ORB features matched between the two colour images and OpenCV's PnP RANSAC on the previous
+frame's depth (it copes with the large motions between keyframes), refined by open3d's hybrid
+(photometric + geometric) RGB-D odometry. Without enough PnP inliers the guess is the previous
+step's motion. Where open3d reports no convergence (or a frame lacks colour or depth) the
+documented fallback is the PnP estimate when there is one, else constant velocity (the step
+repeats the previous step's motion; identity for the first). The first pose is the identity
+(the `odom` frame is the first camera pose).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from typing import Any, cast
+
+import numpy as np
+import pandas as pd
+
+from npslam_cli.config import IngestConfig
+from npslam_cli.core.geometry import POSE_COLUMNS, from_matrices
+from npslam_cli.sources.ingest import Frame, Intrinsics
+
+
+@dataclass
+class OdometryResult:
+    poses: pd.DataFrame
+    failed_steps: list[int]  # frame k whose step k-1 -> k fell back to constant velocity
+
+
+def _rgbd(frame: Frame, cfg: IngestConfig) -> object | None:
+    import open3d as o3d
+
+    rgb, depth = frame.load_rgb(), frame.load_depth()
+    if rgb is None or depth is None or rgb.shape[:2] != depth.shape[:2]:
+        return None
+    return o3d.geometry.RGBDImage.create_from_color_and_depth(
+        o3d.geometry.Image(cast(Any, np.ascontiguousarray(rgb))),
+        o3d.geometry.Image(cast(Any, np.ascontiguousarray(depth, dtype=np.float32))),
+        depth_scale=1.0, depth_trunc=cfg.max_depth, convert_rgb_to_intensity=True)
+
+
+MIN_PNP_INLIERS = 12
+
+
+def pnp_guess(rgb_prev: np.ndarray | None, depth_prev: np.ndarray | None, rgb_cur: np.ndarray | None,
+              intr: Intrinsics, cfg: IngestConfig) -> np.ndarray | None:
+    """T_{k-1 <- k} from ORB matches and PnP RANSAC (3D points of frame k-1, pixels of frame k), or None."""
+    import cv2
+
+    if rgb_prev is None or depth_prev is None or rgb_cur is None:
+        return None
+    orb = cv2.ORB.create(nfeatures=2000)
+    g0, g1 = cv2.cvtColor(rgb_prev, cv2.COLOR_RGB2GRAY), cv2.cvtColor(rgb_cur, cv2.COLOR_RGB2GRAY)
+    k0, d0 = orb.detectAndCompute(g0, None)
+    k1, d1 = orb.detectAndCompute(g1, None)
+    if d0 is None or d1 is None:
+        return None
+    matches = cv2.BFMatcher(cv2.NORM_HAMMING, crossCheck=True).match(d0, d1)
+    obj, img = [], []
+    for m in matches:
+        u, v = k0[m.queryIdx].pt
+        z = float(depth_prev[int(round(v)) % depth_prev.shape[0], int(round(u)) % depth_prev.shape[1]])
+        if cfg.min_depth < z < cfg.max_depth:
+            obj.append(((u - intr.cx) * z / intr.fx, (v - intr.cy) * z / intr.fy, z))
+            img.append(k1[m.trainIdx].pt)
+    if len(obj) < MIN_PNP_INLIERS:
+        return None
+    K = np.array([[intr.fx, 0, intr.cx], [0, intr.fy, intr.cy], [0, 0, 1.0]])
+    ok, rvec, tvec, inliers = cv2.solvePnPRansac(np.array(obj), np.array(img), K, None, iterationsCount=200,
+                                                 reprojectionError=3.0, confidence=0.999, flags=cv2.SOLVEPNP_ITERATIVE)
+    if not ok or inliers is None or len(inliers) < MIN_PNP_INLIERS:
+        return None
+    T = np.eye(4)  # x_k = R x_{k-1} + t: the pose of k-1 in k; invert for the pose of k in k-1
+    T[:3, :3], T[:3, 3] = cv2.Rodrigues(rvec)[0], tvec.ravel()
+    return np.asarray(np.linalg.inv(T))
+
+
+def _step(src: object | None, dst: object | None, intr: Intrinsics, cfg: IngestConfig,
+          init: np.ndarray) -> tuple[bool, np.ndarray]:
+    """T_{k-1 <- k}: the pose of frame k (src) in frame k-1 (dst)."""
+    import open3d as o3d
+
+    if src is None or dst is None:
+        return False, init
+    cam = o3d.camera.PinholeCameraIntrinsic(intr.width, intr.height, intr.fx, intr.fy, intr.cx, intr.cy)
+    opt = o3d.pipelines.odometry.OdometryOption()
+    opt.depth_diff_max = cfg.rgbd_max_depth_diff
+    opt.depth_min = cfg.min_depth
+    opt.depth_max = cfg.max_depth
+    ok, T, _ = o3d.pipelines.odometry.compute_rgbd_odometry(
+        src, dst, cam, init, o3d.pipelines.odometry.RGBDOdometryJacobianFromHybridTerm(), opt)
+    return bool(ok), np.asarray(T)
+
+
+def rgbd_odometry(frames: list[Frame], intr: Intrinsics, cfg: IngestConfig,
+                  progress: Callable[[int, int], None] | None = None) -> OdometryResult:
+    """Chained frame-to-frame RGB-D odometry (see the module docstring for the fallback)."""
+    workers = cfg.workers or None
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        images = list(pool.map(lambda f: _rgbd(f, cfg), frames))
+        guesses = list(pool.map(lambda k: pnp_guess(frames[k - 1].load_rgb(), frames[k - 1].load_depth(),
+                                                    frames[k].load_rgb(), intr, cfg), range(1, len(frames))))
+    T = [np.eye(4)]
+    failed: list[int] = []
+    prev_step = np.eye(4)
+    for k in range(1, len(frames)):
+        guess = guesses[k - 1]
+        ok, step = _step(images[k], images[k - 1], intr, cfg, guess if guess is not None else prev_step)
+        if not ok:
+            failed.append(k)
+            step = guess if guess is not None else prev_step
+        T.append(T[-1] @ step)
+        prev_step = step
+        if progress:
+            progress(k, len(frames) - 1)
+    df = pd.DataFrame(from_matrices(np.stack(T)), columns=POSE_COLUMNS)
+    df.insert(0, "stamp", [f.stamp for f in frames])
+    df.insert(0, "frame", np.arange(len(frames), dtype=np.int64))
+    return OdometryResult(df, failed)

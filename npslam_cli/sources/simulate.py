@@ -1,0 +1,277 @@
+"""The paper's simulation: objects on a plane, a robot that passes through them several times,
+noisy odometry, range- and field-of-view-limited noisy position measurements, and (preset
+`hard`) confused labels and low-score false positives. Also the presets `aliasing` (an office
+of look-alike objects), `tiles` (the paper's world repeated) and `mu2016` (the authors' own
+simulated scene, `npslam_cli.sources.datasets.mu2016_sim`)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from npslam_cli.config import SimulateConfig
+from npslam_cli.core.geometry import planar
+from npslam_cli.errors import ConfigError, InputError
+from npslam_cli.io.artifacts import MeasurementLog
+from npslam_cli.sources import scenes
+
+Row = tuple[int, str, float, float, float, int]  # frame, label, score, x, y, gt_object
+MAX_DRAWS_PER_OBJECT = 1000  # place_objects gives up after this many draws per object
+CLASS_NAMES = ["chair", "screen", "keyboard", "cup", "toy_car", "lamp", "plant", "book", "bottle", "bag"]
+
+
+def place_objects(cfg: SimulateConfig, rng: np.random.Generator) -> pd.DataFrame:
+    """Objects uniformly in the square, at least `min_object_separation` apart, round-robin classes."""
+    n = cfg.n_classes * cfg.objects_per_class
+    pts = np.zeros((n, 2))
+    placed = 0
+    # rejection sampling, bounded: a scene too crowded for the separation would otherwise draw for ever
+    for _ in range(MAX_DRAWS_PER_OBJECT * n):
+        if placed == n:
+            break
+        p = rng.uniform(0.0, cfg.area, size=2)
+        if (np.linalg.norm(pts[:placed] - p, axis=1) >= cfg.min_object_separation).all():
+            pts[placed] = p
+            placed += 1
+    if placed < n:
+        raise ConfigError(f"simulate: could not place {n} objects ({cfg.n_classes} classes x {cfg.objects_per_class}) "
+                          f"at least {cfg.min_object_separation:g} m apart in a {cfg.area:g} m square (placed {placed} "
+                          f"in {MAX_DRAWS_PER_OBJECT * n} draws): enlarge simulate.area, or lower "
+                          "simulate.min_object_separation or simulate.objects_per_class")
+    xy = pts
+    labels = [class_names(cfg)[k % cfg.n_classes] for k in range(n)]
+    return pd.DataFrame({"object": np.arange(n, dtype=np.int64), "label": labels,
+                         "x": xy[:, 0], "y": xy[:, 1], "z": np.zeros(n)})
+
+
+def class_names(cfg: SimulateConfig) -> list[str]:
+    if cfg.n_classes <= len(CLASS_NAMES):
+        return CLASS_NAMES[: cfg.n_classes]
+    return [f"class{k}" for k in range(cfg.n_classes)]
+
+
+def lawnmower_path(cfg: SimulateConfig) -> np.ndarray:
+    """True planar poses (x, y, yaw), `step` apart by arc length, along back-and-forth rows.
+
+    Rows run along x at y = 12.5%, 37.5%, 62.5%, 87.5% of the area (up), then 75%, 50%, 25%
+    (down, between the first ones), and so on, joined by half circles. Every object is passed
+    by several rows from both directions, so the loops close row by row as in the paper.
+    """
+    a = cfg.area
+    pattern = [0.125, 0.375, 0.625, 0.875, 0.75, 0.5, 0.25]
+    x0, x1 = 0.15 * a, 0.85 * a
+    need = cfg.n_poses * cfg.step + 1.0
+    pts: list[np.ndarray] = []
+    length, row, heading = 0.0, 0, 1.0
+    while length < need:
+        y = pattern[row % len(pattern)] * a
+        xs = np.linspace(x0, x1, 200) if heading > 0 else np.linspace(x1, x0, 200)
+        pts.append(np.column_stack([xs, np.full_like(xs, y)]))
+        y_next = pattern[(row + 1) % len(pattern)] * a
+        r = (y_next - y) / 2.0
+        phi = np.linspace(-np.pi / 2, np.pi / 2, 100)[1:-1]
+        cx = xs[-1]
+        arc_x = cx + heading * abs(r) * np.cos(phi)
+        arc_y = y + r + r * np.sin(phi)
+        pts.append(np.column_stack([arc_x, arc_y]))
+        length += (x1 - x0) + np.pi * abs(r)
+        row, heading = row + 1, -heading
+    curve = np.vstack(pts)
+    seg = np.linalg.norm(np.diff(curve, axis=0), axis=1)
+    arc = np.concatenate([[0.0], np.cumsum(seg)])
+    want = np.arange(cfg.n_poses) * cfg.step
+    x = np.interp(want, arc, curve[:, 0])
+    y = np.interp(want, arc, curve[:, 1])
+    ahead = want + 0.05
+    yaw = np.arctan2(np.interp(ahead, arc, curve[:, 1]) - y, np.interp(ahead, arc, curve[:, 0]) - x)
+    return np.column_stack([x, y, yaw])
+
+
+def _wrap(a: np.ndarray) -> np.ndarray:
+    return np.asarray((a + np.pi) % (2.0 * np.pi) - np.pi)
+
+
+def noisy_odometry(truth: np.ndarray, cfg: SimulateConfig, rng: np.random.Generator) -> np.ndarray:
+    """Dead-reckoned poses from true relative motions plus Gaussian noise per step."""
+    c, s = np.cos(truth[:-1, 2]), np.sin(truth[:-1, 2])
+    d = truth[1:, :2] - truth[:-1, :2]
+    rel = np.column_stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1],
+                           _wrap(truth[1:, 2] - truth[:-1, 2])])
+    rel = rel + rng.normal(0.0, 1.0, rel.shape) * [cfg.odom_sigma_xy, cfg.odom_sigma_xy, cfg.odom_sigma_theta]
+    out = np.empty_like(truth)
+    out[0] = truth[0]
+    for t, (dx, dy, dth) in enumerate(rel, start=1):
+        x, y, th = out[t - 1]
+        out[t] = [x + np.cos(th) * dx - np.sin(th) * dy, y + np.sin(th) * dx + np.cos(th) * dy, _wrap(np.array(th + dth))]
+    return out
+
+
+def _visible(pose: np.ndarray, pts: np.ndarray, cfg: SimulateConfig) -> tuple[np.ndarray, np.ndarray]:
+    x, y, th = pose
+    d = pts - [x, y]
+    local = np.column_stack([np.cos(th) * d[:, 0] + np.sin(th) * d[:, 1], -np.sin(th) * d[:, 0] + np.cos(th) * d[:, 1]])
+    rng_ = np.linalg.norm(local, axis=1)
+    bearing = np.arctan2(local[:, 1], local[:, 0])
+    vis = (rng_ <= cfg.max_range) & (rng_ > 0.2) & (np.abs(bearing) <= np.radians(cfg.fov_deg) / 2.0)
+    return vis, local
+
+
+def observe(truth: np.ndarray, objects: pd.DataFrame, names: list[str], cfg: SimulateConfig, rng: np.random.Generator,
+            confuse: bool = False, clutter: bool = False, phantoms: np.ndarray | None = None) -> list[Row]:
+    """Detections from the true poses: each visible object seen with chance `p_detect`, score U(0.6, 1),
+    position noise `meas_sigma`; with `confuse`, the label replaced by another class with chance
+    `p_confuse` (score U(0.4, 0.8)); with `clutter`, detections of `phantoms` (chance 0.3 each when in
+    view) and Poisson(`p_false_positive`) random false positives per frame, scored U(0.05, `fp_score_max`)."""
+    obj_xy = objects[["x", "y"]].to_numpy()
+    obj_label = objects["label"].to_numpy()
+    obj_id = objects["object"].to_numpy()
+    rows: list[Row] = []
+    for t, pose in enumerate(truth):
+        vis, local = _visible(pose, obj_xy, cfg)
+        for k in np.flatnonzero(vis):
+            if rng.random() >= cfg.p_detect:
+                continue
+            label, score = str(obj_label[k]), float(rng.uniform(0.6, 1.0))
+            if confuse and rng.random() < cfg.p_confuse:
+                label = names[(names.index(label) + int(rng.integers(1, len(names)))) % len(names)]
+                score = float(rng.uniform(0.4, 0.8))
+            o = local[k] + rng.normal(0.0, cfg.meas_sigma, 2)
+            rows.append((t, label, score, float(o[0]), float(o[1]), int(obj_id[k])))
+        if not clutter:
+            continue
+        if phantoms is not None and len(phantoms):
+            pvis, plocal = _visible(pose, phantoms, cfg)
+            for k in np.flatnonzero(pvis):
+                if rng.random() < 0.3:
+                    o = plocal[k] + rng.normal(0.0, cfg.meas_sigma, 2)
+                    rows.append((t, names[int(rng.integers(len(names)))], float(rng.uniform(0.05, cfg.fp_score_max)),
+                                 float(o[0]), float(o[1]), -1))
+        for _ in range(rng.poisson(cfg.p_false_positive)):
+            r = rng.uniform(0.5, cfg.max_range)
+            b = rng.uniform(-1.0, 1.0) * np.radians(cfg.fov_deg) / 2.0
+            rows.append((t, names[int(rng.integers(len(names)))], float(rng.uniform(0.05, cfg.fp_score_max)),
+                         float(r * np.cos(b)), float(r * np.sin(b)), -1))
+    return rows
+
+
+def build_log(cfg: SimulateConfig, truth: np.ndarray, odom: np.ndarray, rows: list[Row], names: list[str],
+              objects: pd.DataFrame) -> MeasurementLog:
+    """The measurement log of a simulated scene (the robot drives at 1 m/s: stamps are arc length)."""
+    n = len(truth)
+    frame = np.array([r[0] for r in rows], dtype=np.int64)
+    stamps = np.arange(n) * (cfg.step / 1.0)
+    meas = pd.DataFrame({
+        "det": np.arange(len(rows), dtype=np.int64),
+        "frame": frame,
+        "stamp": stamps[frame],
+        "label": [r[1] for r in rows],
+        "score": np.array([r[2] for r in rows]),
+        "x": np.array([r[3] for r in rows]),
+        "y": np.array([r[4] for r in rows]),
+        "z": np.zeros(len(rows)),
+        "gt_object": np.array([r[5] for r in rows], dtype=np.int64),
+    })
+
+    def pose_table(p: np.ndarray) -> pd.DataFrame:
+        df = pd.DataFrame(planar(p[:, 0], p[:, 1], p[:, 2]), columns=["x", "y", "z", "qx", "qy", "qz", "qw"])
+        df.insert(0, "stamp", stamps)
+        df.insert(0, "frame", np.arange(n, dtype=np.int64))
+        return df
+
+    source = f"npslam simulate --preset {cfg.preset} --seed {cfg.seed}"
+    if cfg.preset == "tiles":
+        source += f" (simulate.tiles={cfg.tiles})"
+    dataset = {
+        "planar": True,
+        "classes": names,
+        "sensor": {"max_range": cfg.max_range, "fov_deg": cfg.fov_deg},
+        "noise": {"odom_sigma_xy": cfg.odom_sigma_xy, "odom_sigma_theta": cfg.odom_sigma_theta,
+                  "meas_sigma": cfg.meas_sigma},
+        "source": source,
+        "frame_id": "base_link",
+    }
+    return MeasurementLog(meas, pose_table(odom), dataset, pose_table(truth), objects)
+
+
+def simulate_paper(cfg: SimulateConfig) -> MeasurementLog:
+    """Presets `paper` and `hard`: the paper's scene (`place_objects`, `lawnmower_path`); `hard` adds
+    label confusions, two phantom spots and random low-score false positives."""
+    rng = np.random.default_rng(cfg.seed)
+    objects = place_objects(cfg, rng)
+    names = class_names(cfg)
+    truth = lawnmower_path(cfg)
+    odom = noisy_odometry(truth, cfg, rng)
+    hard = cfg.preset == "hard"
+    # A hard scene also has a few spots that fool the detector again and again (posters, reflections).
+    phantoms = rng.uniform(1.0, cfg.area - 1.0, size=(2 if hard else 0, 2))
+    rows = observe(truth, objects, names, cfg, rng, confuse=hard, clutter=hard, phantoms=phantoms)
+    return build_log(cfg, truth, odom, rows, names, objects)
+
+
+def simulate_aliasing(cfg: SimulateConfig) -> MeasurementLog:
+    """Preset `aliasing`: an office of look-alike objects (`scenes.aliasing_objects`: ten chairs in two
+    rows and four screens in a row, 1.2 m apart, and a plant, a lamp and a bag), driven around on a
+    closed loop (`scenes.office_loop`, `n_poses` poses, three laps by default) whose dead reckoning
+    drifts by more than the chairs' spacing. Labels are confused (`p_confuse`), random low-score false
+    positives added (`p_false_positive`, `fp_score_max`). Fixed: the layout and route. Used: seed,
+    n_poses, step, odom_sigma_*, max_range, fov_deg, meas_sigma, p_detect, p_confuse,
+    p_false_positive, fp_score_max (the preset's own defaults in `SimulateConfig.PRESET_DEFAULTS`)."""
+    rng = np.random.default_rng(cfg.seed)
+    truth = scenes.sample_curve(scenes.office_loop(), cfg.n_poses, cfg.step, closed=True)
+    odom = noisy_odometry(truth, cfg, rng)
+    objects = scenes.aliasing_objects(rng)
+    names = list(scenes.ALIASING_CLASSES)
+    rows = observe(truth, objects, names, cfg, rng, confuse=True, clutter=True)
+    return build_log(cfg, truth, odom, rows, names, objects)
+
+
+def simulate_tiles(cfg: SimulateConfig) -> MeasurementLog:
+    """Preset `tiles`: `tiles` independent paper scenes side by side on a grid (`scenes.tile_origins`,
+    visited row by row as a serpentine; tile k's objects from `place_objects`, ids k * n ... k * n + n - 1),
+    one lawnmower over each (`scenes.tiles_path`, about 608 poses per 10 m tile) joined by transits,
+    one odometry chain, the paper's detection model. Used: seed, tiles, n_classes,
+    objects_per_class, area, min_object_separation, step, odom_sigma_*, max_range, fov_deg,
+    meas_sigma, p_detect; not n_poses (the path's length follows from the tiles)."""
+    rng = np.random.default_rng(cfg.seed)
+    per_tile = [place_objects(cfg, rng) for _ in range(cfg.tiles)]
+    n = len(per_tile[0])
+    for k, (df, origin) in enumerate(zip(per_tile, scenes.tile_origins(cfg.tiles, cfg.area), strict=True)):
+        df["object"] += k * n
+        df["x"] += origin[0]
+        df["y"] += origin[1]
+    objects = pd.concat(per_tile, ignore_index=True)
+    truth = scenes.tiles_path(cfg.area, cfg.tiles, cfg.step)
+    odom = noisy_odometry(truth, cfg, rng)
+    names = class_names(cfg)
+    rows = observe(truth, objects, names, cfg, rng)
+    return build_log(cfg, truth, odom, rows, names, objects)
+
+
+def mu2016_source(cfg: SimulateConfig) -> Path:
+    """The authors' simulation file: `simulate.source`, else ../shared/data/mu2016_simulation beside
+    the current folder or beside the repository."""
+    if cfg.source is not None:
+        return Path(cfg.source)
+    rel = Path("..") / "shared" / "data" / "mu2016_simulation"
+    candidates = [Path.cwd() / rel, Path(__file__).resolve().parents[2] / rel]
+    for c in candidates:
+        if (c / "simulation.mat").is_file():
+            return c.resolve()
+    raise InputError(candidates[0], "no simulation.mat here nor beside the repository "
+                     "(set simulate.source to the mu2016_simulation folder or its simulation.mat)")
+
+
+def simulate(cfg: SimulateConfig) -> MeasurementLog:
+    """The simulation of `cfg.preset` as a measurement log with ground truth; deterministic in `cfg.seed`."""
+    if cfg.preset == "aliasing":
+        return simulate_aliasing(cfg)
+    if cfg.preset == "tiles":
+        return simulate_tiles(cfg)
+    if cfg.preset == "mu2016":
+        from npslam_cli.sources.datasets.mu2016_sim import load_mu2016
+
+        return load_mu2016(mu2016_source(cfg), seed=cfg.seed, odom_sigma_xy=cfg.odom_sigma_xy,
+                           odom_sigma_theta=cfg.odom_sigma_theta, meas_sigma=cfg.meas_sigma)
+    return simulate_paper(cfg)

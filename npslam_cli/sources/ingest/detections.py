@@ -23,8 +23,9 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from npslam_cli.core.time_sync import nearest
 from npslam_cli.errors import InputError
-from npslam_cli.sources.ingest import DETECTION_COLUMNS, Frame, nearest
+from npslam_cli.sources.ingest import DETECTION_COLUMNS, Frame
 
 COCO80 = [
     "person", "bicycle", "car", "motorcycle", "airplane", "bus", "train", "truck", "boat", "traffic light",

@@ -19,7 +19,6 @@ from npslam_cli.io.artifacts import (
     LOG_FILES,
     MapResult,
     MeasurementLog,
-    check_log,
     read_json,
     read_log,
     read_map,
@@ -27,6 +26,7 @@ from npslam_cli.io.artifacts import (
     write_log,
     write_map,
 )
+from npslam_cli.io.checks import check_log
 from npslam_cli.io.mcap import write_map_mcap, write_measurement_mcap
 from npslam_cli.progress import Progress
 from npslam_cli.report.pages import Report

@@ -8,7 +8,8 @@ import numpy as np
 import pandas as pd
 
 from npslam_cli.core.geometry import POSE_COLUMNS, planar, to_matrices, world_to_sensor
-from npslam_cli.io.artifacts import MeasurementLog, check_log
+from npslam_cli.io.artifacts import MeasurementLog
+from npslam_cli.io.checks import check_log
 
 # ../shared/data beside the checkout (CI lays it there too); tests and benchmarks read the real data from here
 SHARED_DATA = Path(__file__).resolve().parent.parent.parent / "shared" / "data"

@@ -113,7 +113,7 @@ def test_log_checks_give_a_usable_log_or_input_error(tmp_path_factory, log):
     """Any odometry and measurement values through the schema and the log checks: a log with strictly
     increasing stamps, unit quaternions, bounded finite values and positive definite covariances, or
     InputError."""
-    from npslam_cli.io.artifacts import check_log
+    from npslam_cli.io.checks import check_log
 
     where = tmp_path_factory.mktemp("log")
     try:

@@ -28,6 +28,7 @@ from npslam_cli.core.graph import IncrementalGraph, L
 from npslam_cli.core.optimize.candidates import group, look
 from npslam_cli.core.optimize.closures import NEW, decide
 from npslam_cli.core.optimize.duplicates import merge_online
+from npslam_cli.core.optimize.object_index import ObjectIndex
 from npslam_cli.core.optimize.problem import Problem
 from npslam_cli.core.optimize.scores import Drift
 from npslam_cli.core.optimize.tracklets import Tracklets
@@ -50,40 +51,6 @@ class MapObject:
     last: int = 0
     bound: float = 0.0  # largest eigenvalue of its absolute marginal when last refreshed (an upper bound)
     merged_into: int = -1
-
-
-class ObjectIndex:
-    """The map's objects as arrays (one row per object id), so the candidate and duplicate searches
-    filter every object at once in numpy instead of visiting each in Python (O(K) per query, but no
-    Python loop over K). `_Replay._index` keeps it in step with `MapObject`."""
-
-    def __init__(self, d: int, n_labels: int) -> None:
-        self.d, self.n_labels, self.cap = d, n_labels, 0
-        self.fresh = False  # pos of the solved objects read since the last update
-        self.updates_since_full = 0
-        self.pos = np.zeros((0, d))
-        self.counts = np.zeros((0, n_labels))
-        self.n_members = np.zeros(0, dtype=np.int64)
-        self.n_tracklets = np.zeros(0, dtype=np.int64)
-        self.last = np.zeros(0, dtype=np.int64)
-        self.label = np.zeros(0, dtype=np.int64)
-        self.alive = np.zeros(0, dtype=bool)
-        self.kept = np.zeros(0, dtype=bool)
-        self.solved = np.zeros(0, dtype=bool)
-        self.local_var = np.zeros(0)
-        self.bound = np.zeros(0)
-
-    def grow(self, n: int) -> None:
-        if n <= self.cap:
-            return
-        cap = max(n, 2 * self.cap, 64)
-        for name in ("pos", "counts", "n_members", "n_tracklets", "last", "label", "alive", "kept", "solved",
-                     "local_var", "bound"):
-            old = getattr(self, name)
-            new = np.zeros((cap, *old.shape[1:]), dtype=old.dtype)
-            new[: len(old)] = old
-            setattr(self, name, new)
-        self.cap = cap
 
 
 @dataclass

@@ -3,6 +3,7 @@ session the timings and the speed ratios go to runs/bench/summary.md (and the te
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -10,6 +11,8 @@ from typing import Any
 import pytest
 
 SUMMARY = Path(__file__).resolve().parent.parent / "runs" / "bench" / "summary.md"
+SCALE = SUMMARY.with_name("scale.md")  # written by test_bench_scale.py (the table of cost against size)
+STARTED = time.time()
 RESULTS: dict[str, dict[str, float]] = {}
 VALUES: dict[str, tuple[float, str]] = {}  # measurements that are not timings (bench_value)
 
@@ -99,3 +102,8 @@ def pytest_terminal_summary(terminalreporter: Any, exitstatus: int, config: pyte
         for line in summary_lines():
             terminalreporter.write_line(line)
         terminalreporter.write_line(f"written {SUMMARY}")
+    if SCALE.exists() and SCALE.stat().st_mtime >= STARTED:
+        terminalreporter.section("optimize cost against the log's size")
+        for line in SCALE.read_text().splitlines():
+            terminalreporter.write_line(line)
+        terminalreporter.write_line(f"written {SCALE} and {SCALE.with_suffix('.png')}")

@@ -22,8 +22,8 @@ import cv2
 import numpy as np
 import pytest
 
-from npslam_cli.artifacts import read_tum
 from npslam_cli.config import IngestConfig, NpslamConfig
+from npslam_cli.io.artifacts import read_tum
 
 CAB = Path(__file__).resolve().parent.parent.parent / "shared" / "data" / "tum_fr3_cabinet_cubeslam"
 LONG_REPEATS = 5  # the long TUM recording: 5 x 58 = 290 frames
@@ -92,7 +92,7 @@ def write_cabinet_mcap(cabinet: Path, path: Path, repeats: int) -> Path:
     truth) per frame, zstd chunks."""
     from mcap_ros2.writer import Writer
 
-    from npslam_cli.mcap_io import msgdef
+    from npslam_cli.io.mcap import msgdef
 
     rows = _repeated_poses(cabinet, repeats)
     n = len(rows) // repeats
@@ -168,8 +168,8 @@ def mcaps(cabinet: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[int, 
 def _tum_files(folder: Path) -> list[tuple[str, int]]:
     """(file, imread flag) of every image the stage decodes: each frame's colour (the stage writes it to
     measurements.mcap) and the depth of each frame with a box (groundtruth odometry reads no other)."""
-    from npslam_cli.ingest import parse_intrinsics
-    from npslam_cli.ingest.tum import TumFolder
+    from npslam_cli.sources.ingest import parse_intrinsics
+    from npslam_cli.sources.ingest.tum import TumFolder
 
     rec = TumFolder().read(folder, IngestConfig(label="cabinet"), parse_intrinsics("tum-fr3"), None)
     pairs, _ = TumFolder()._pairs(folder, IngestConfig())
@@ -190,7 +190,7 @@ def decode_mcap(path: Path) -> int:
     from mcap.reader import make_reader
     from mcap_ros2.decoder import DecoderFactory
 
-    from npslam_cli.ingest.ros2_mcap import decode_image
+    from npslam_cli.sources.ingest.ros2_mcap import decode_image
 
     topics = ["/camera/color/image_raw", "/camera/aligned_depth_to_color/image_raw"]
     with open(path, "rb") as f, ThreadPoolExecutor(DECODE_THREADS) as pool:
@@ -273,7 +273,7 @@ def test_bench_mcap_peak_rss(benchmark, bench_record, bench_value, mcaps, tmp_pa
     def one(r: int) -> list[str]:
         if what == "ingest":
             return [sys.executable, "-c", "import sys; from pathlib import Path; from npslam_cli.config import "
-                    "IngestConfig; from npslam_cli.ingest.build import ingest; ingest(Path(sys.argv[1]), IngestConfig())",
+                    "IngestConfig; from npslam_cli.sources.ingest.build import ingest; ingest(Path(sys.argv[1]), IngestConfig())",
                     str(mcaps[r])]
         return [*_npslam(), "detect-ingest", str(mcaps[r]), str(tmp_path / f"out{r}"), "--force"]
 

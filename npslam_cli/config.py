@@ -159,7 +159,7 @@ class IngestConfig(_Section):
     odom_sigma_xy: float = Field(0.02, gt=0, description="odometry noise per frame written to dataset.json (m)")
     odom_sigma_theta: float = Field(0.02, gt=0, description="(rad)")
     rgbd_max_depth_diff: float = Field(0.07, gt=0, description="open3d RGB-D odometry: max depth difference (m)")
-    workers: int = Field(0, ge=0, description="threads over frames (0 = one per core)")
+    workers: int = Field(0, ge=0, description="workers over frames: forked processes on Linux, threads elsewhere (0 = one per core)")
     topics: dict[str, str] = Field(default_factory=dict, description="MCAP topics by role (color, depth, "
                                    "camera_info, detections, odometry); default: found by message type")
 

@@ -15,8 +15,8 @@ from mcap_ros2.decoder import DecoderFactory
 from test_ingest import CAB, _cabinet_mcap, _small_tum
 
 from npslam_cli.config import IngestConfig
-from npslam_cli.ingest import build, read_recording, ros2_mcap
-from npslam_cli.ingest.build import ingest
+from npslam_cli.sources.ingest import build, read_recording, ros2_mcap
+from npslam_cli.sources.ingest.build import ingest
 
 COLOR, DEPTH = "/camera/color/image_raw", "/camera/aligned_depth_to_color/image_raw"
 

@@ -28,11 +28,12 @@ import pandas as pd
 from npslam_cli.config import IngestConfig
 from npslam_cli.errors import InputError
 from npslam_cli.io.artifacts import MeasurementLog, read_tum, validate_table
+from npslam_cli.progress import Progress
 from npslam_cli.sources.ingest import Intrinsics, Recording, interpolate_poses, parse_intrinsics, read_recording
 from npslam_cli.sources.ingest.backproject import Centroid, frame_measurements
 
 FRAME_ID = "camera_color_optical_frame"
-Progress = Callable[[str, int, int], None]
+
 FrameResult = tuple[list[Centroid], Counter[str]]
 MIN_FORK_FRAMES = 4  # fewer frames with boxes than this: threads (forking costs more than it saves)
 

@@ -34,15 +34,20 @@ METHODS = ("oracle", "np-graph", "mu2016")
 PARTS = ("read", "prepare", "association", "class_posterior", "solve", "marginals", "moves", "tables", "write")
 ROWS: list[dict[str, Any]] = []
 
-# a whole `npslam optimize` in a child process that reports its own peak RSS (ru_maxrss, KiB on Linux)
+# a whole `npslam optimize` in a child process that reports its own peak RSS: VmHWM of its address space
+# (KiB; ru_maxrss would keep the forking parent's peak across exec), ru_maxrss where /proc is missing
 _CHILD = """
 import os, resource, sys
 from npslam_cli.cli import app
 try:
     app()
 finally:
+    try:
+        kib = next(int(l.split()[1]) for l in open("/proc/self/status") if l.startswith("VmHWM:"))
+    except (OSError, StopIteration):
+        kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     with open(os.environ["NPSLAM_BENCH_RSS"], "w") as f:
-        f.write(str(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss))
+        f.write(str(kib))
 """
 
 

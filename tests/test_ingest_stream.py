@@ -15,7 +15,7 @@ from mcap_ros2.decoder import DecoderFactory
 from test_ingest import CAB, _cabinet_mcap, _small_tum
 
 from npslam_cli.config import IngestConfig
-from npslam_cli.sources.ingest import build, read_recording, ros2_mcap
+from npslam_cli.sources.ingest import build, mcap_stream, read_recording, ros2_mcap
 from npslam_cli.sources.ingest.build import ingest
 
 COLOR, DEPTH = "/camera/color/image_raw", "/camera/aligned_depth_to_color/image_raw"
@@ -52,8 +52,8 @@ def test_mcap_images_are_decoded_when_asked(recordings, monkeypatch):
     path = recordings[12]
     want = _eager(path)
     calls = []
-    decode = ros2_mcap.decode_image
-    monkeypatch.setattr(ros2_mcap, "decode_image", lambda *a: calls.append(a[1]) or decode(*a))
+    decode = mcap_stream.decode_image
+    monkeypatch.setattr(mcap_stream, "decode_image", lambda *a: calls.append(a[1]) or decode(*a))
     rec = read_recording(path, IngestConfig())
     assert len(rec.frames) == 12 and calls == []
     for k in (7, 0, 11):

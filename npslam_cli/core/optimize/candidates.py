@@ -29,7 +29,7 @@ from npslam_cli.core.optimize.closures import Pending
 from npslam_cli.core.optimize.scores import class_join, class_new, crp_join, crp_new
 
 if TYPE_CHECKING:
-    from npslam_cli.core.optimize.incremental import _Replay
+    from npslam_cli.core.optimize.replay import _Replay
 
 # Objects are prefiltered on where they were when last read (`_Replay.positions`): this much (m) is
 # allowed for the map's corrections since then; the test itself uses their position now.

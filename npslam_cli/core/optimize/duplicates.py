@@ -19,7 +19,7 @@ from npslam_cli.core.optimize.candidates import MARGIN
 from npslam_cli.core.optimize.scores import merge_log_odds
 
 if TYPE_CHECKING:
-    from npslam_cli.core.optimize.incremental import _Replay
+    from npslam_cli.core.optimize.replay import _Replay
 
 
 def merge_online(rp: _Replay, touched: set[int]) -> set[int]:

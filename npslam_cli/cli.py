@@ -47,7 +47,7 @@ def _version(value: bool) -> None:
 
 @app.callback()
 def main(
-    version: Annotated[bool, typer.Option("--version", callback=_version, is_eager=True, help="print the version")] = False,
+    version: Annotated[bool, typer.Option("--version", "-V", callback=_version, is_eager=True, help="print the version")] = False,
 ) -> None:
     """npslam: DP data association + factor graph SLAM with objects."""
 
@@ -133,6 +133,26 @@ def _progress() -> Iterator[Progress]:
             bar.update(task, description=step, completed=done, total=total)
 
         yield update
+
+
+@app.command("config")
+def config_cmd(
+    dump: Annotated[bool, typer.Option("--dump", help="print every setting as YAML, each with its description as a comment")] = False,
+    config: ConfigOpt = None,
+    sets: SetOpt = None,
+) -> None:
+    """The settings: --dump prints the defaults (or those --config / --set give) as a commented config.yaml.
+
+    Example: [bold]npslam config --dump > my.yaml[/bold]  (edit, then [bold]npslam run --config my.yaml[/bold])
+    """
+    from npslam_cli.config import dump_config_commented
+
+    with error_boundary():
+        cfg = _config(config, sets)
+        if not dump:
+            _say("error", "nothing to do: pass --dump to print the settings")
+            raise typer.Exit(2)
+        typer.echo(dump_config_commented(cfg), nl=False)
 
 
 @app.command("simulate")

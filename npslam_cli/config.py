@@ -124,10 +124,20 @@ class ReportConfig(_Section):
     """Metrics and figures."""
 
     match_gate: float = Field(0.5, gt=0, description="object matching gate (m)")
-    rpe_delta: int = Field(10, ge=1, description="RPE step in frames")
+    rpe_delta: int | float = Field(10, gt=0, description="RPE step, in rpe_unit (an integer for frames)")
+    rpe_unit: Literal["frames", "m", "deg", "rad"] = Field(
+        "frames", description="unit of rpe_delta, as evo's --delta_unit: frames, m travelled, deg or rad turned")
     align: Literal["always", "auto", "none"] = Field(
         "always", description="align the estimate to the ground truth before ATE and object matching (Umeyama, "
                               "SE(2) planar / SE(3)): always (evo's --align), auto (only when their frames differ), none")
+
+    @model_validator(mode="after")
+    def _whole_frames(self) -> ReportConfig:
+        if self.rpe_unit == "frames" and float(self.rpe_delta) != int(self.rpe_delta):
+            raise ValueError(f"report.rpe_delta {self.rpe_delta} is not a whole number of frames")
+        if self.rpe_unit == "frames":
+            self.rpe_delta = int(self.rpe_delta)
+        return self
 
 
 class IngestConfig(_Section):
@@ -302,3 +312,39 @@ def with_methods(cfg: NpslamConfig, methods: Any) -> NpslamConfig:
 def dump_config(config: NpslamConfig) -> str:
     """The resolved config as YAML, loadable with --config."""
     return yaml.safe_dump(config.model_dump(mode="json"), sort_keys=False)
+
+
+def dump_config_commented(config: NpslamConfig | None = None) -> str:
+    """Every setting (the defaults, or `config`'s values) as YAML, each section and key under its description
+    as a comment: a starting config.yaml that --config loads back as the same config."""
+    import textwrap
+    from typing import get_origin
+
+    def comment(text: str, indent: str) -> list[str]:
+        return [f"{indent}# {line}" for line in textwrap.wrap(" ".join(text.split()), 110 - len(indent))]
+
+    def section(model: BaseModel, indent: str) -> list[str]:
+        lines: list[str] = []
+        values = model.model_dump(mode="json")
+        for name, field in type(model).model_fields.items():
+            value = getattr(model, name)
+            if isinstance(value, BaseModel):
+                lines += comment(type(value).__doc__ or "", indent)
+                lines += [f"{indent}{name}:", *section(value, indent + "  ")]
+                continue
+            text = field.description or ""
+            choices = get_args(field.annotation) if get_origin(field.annotation) is Literal else ()
+            if choices:
+                text = f"{text} (one of: {' | '.join(map(str, choices))})" if text else f"one of: {' | '.join(map(str, choices))}"
+            lines += comment(text, indent)
+            flow = yaml.safe_dump(values[name], default_flow_style=True, width=10**6)
+            lines.append(f"{indent}{name}: {flow.removesuffix(chr(10) + '...' + chr(10)).strip()}")
+        return lines
+
+    cfg = config if config is not None else NpslamConfig()
+    head = ["# npslam settings: one section per stage (pass with --config FILE; --set section.key=value overrides one)"]
+    body: list[str] = []
+    for name in type(cfg).model_fields:
+        sub = getattr(cfg, name)
+        body += ["", *comment(type(sub).__doc__ or "", ""), f"{name}:", *section(sub, "  ")]
+    return "\n".join(head + body) + "\n"

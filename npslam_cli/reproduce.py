@@ -52,7 +52,7 @@ def _one(job: tuple[str, int, NpslamConfig]) -> list[Row]:
         t0 = time.perf_counter()
         res = optimize(log, log.odometry, cfg.optimize.model_copy(update={"method": m}))
         seconds = time.perf_counter() - t0
-        met = evaluate(res, log, cfg.report.match_gate, cfg.report.rpe_delta, cfg.report.align)
+        met = evaluate(res, log, cfg.report.match_gate, cfg.report.rpe_delta, cfg.report.align, cfg.report.rpe_unit)
         rows.append({"preset": preset, "seed": seed, "method": m, "n_detections": len(log.measurements), "seconds": seconds,
                      **{k: v for k, v in met.items() if k != "skipped"}})
     return rows

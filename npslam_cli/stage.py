@@ -225,6 +225,8 @@ def write_manifest(folder: Path, stage: str, inputs: list[Path], config: NpslamC
 
 
 # what the stages read from a measurement log: the files whose content ties an output to its log
+# (ground_truth/trajectory.tum is not: it repeats ground_truth/poses.parquet for evo, and is hashed with the
+# rest of the log folder among an output's inputs)
 LOG_READ = (*LOG_FILES, "ground_truth/poses.parquet", "ground_truth/objects.parquet")
 
 

@@ -177,3 +177,52 @@ def test_report_runs_no_solver(stages, monkeypatch):
     shutil.rmtree(stages / "fbf")
     rep = build_report(cfg, rep.log, rep.results, stages / "rep2")
     assert "fbf_init.png" not in rep.figures and "fbf-init" in rep.skipped["fbf_init.png"]
+
+
+def test_figures_numbered_once_and_curves_explained(small_report):
+    """Every figure has its own number; the page says why the graph error rises over the iterations."""
+    numbers = [FIGURES[f].split(":")[0] for f in FIGURES]
+    assert all(n.startswith("Figure ") for n in numbers) and len(set(numbers)) == len(numbers)
+    rep, folder = small_report
+    assert "iteration_curves.png" in rep.figures
+    for page in ((folder / "report.md").read_text(), (folder / "report.html").read_text()):
+        assert "graph error rises over the iterations because more measurements enter the graph" in page
+
+
+def test_rpe_step_reported(small_report):
+    """The RPE's step (report.rpe_delta, report.rpe_unit) is in the table header, the pages and metrics.json."""
+    from npslam_cli.report.pages import table_rows
+
+    rep, folder = small_report
+    head, _ = table_rows(rep.metrics)
+    assert "RPE [m] (Δ = 10 frames)" in head
+    assert "10 frames apart" in (folder / "report.md").read_text()
+    assert "10 frames apart" in (folder / "report.html").read_text()
+    assert json.loads((folder / "metrics.json").read_text())["rpe"] == {"delta": 10, "unit": "frames"}
+
+
+def test_rpe_in_meters(wiggle):
+    """rpe_unit m (evo's delta_unit meters): a shifted copy has no relative error; a step longer than the
+    path leaves the RPE out; a fraction of a frame is refused."""
+    shifted = wiggle.copy()
+    shifted["x"] += 0.3
+    out = trajectory_errors(shifted, wiggle, planar=True, rpe_delta=0.5, rpe_unit="m")
+    assert out["rpe_rmse"] < 1e-9 and (out["rpe_delta"], out["rpe_unit"]) == (0.5, "m")
+    assert "rpe_rmse" not in trajectory_errors(shifted, wiggle, planar=True, rpe_delta=1000.0, rpe_unit="m")
+    with pytest.raises(ValueError, match="whole number of frames"):
+        NpslamConfig.model_validate({"report": {"rpe_delta": 2.5}})
+    assert NpslamConfig.model_validate({"report": {"rpe_delta": 2.5, "rpe_unit": "m"}}).report.rpe_delta == 2.5
+
+
+def test_metrics_json_writes_null_for_nan(small_log, tmp_path):
+    """A metric with nothing to average (no object with two measurements: NaN variance) is null in metrics.json."""
+    res = {"np-graph": optimize(small_log, small_log.odometry, OptimizeConfig())}
+    res["np-graph"] = dataclasses.replace(res["np-graph"], objects=res["np-graph"].objects.assign(n_measurements=1))
+    rep = build_report(NpslamConfig(), small_log, res, tmp_path)
+    assert rep.metrics["np-graph"]["mean_object_variance"] is None
+
+    def no_constant(name):
+        raise ValueError(name)
+
+    saved = json.loads((tmp_path / "metrics.json").read_text(), parse_constant=no_constant)
+    assert saved["methods"]["np-graph"]["mean_object_variance"] is None

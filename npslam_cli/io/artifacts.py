@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from dataclasses import dataclass, field
 from functools import cache
 from pathlib import Path
@@ -17,7 +18,19 @@ import pyarrow.parquet as pq
 from npslam_cli.errors import InputError
 
 QUAT_TOL = 0.01  # a quaternion norm this close to 1 is rounding (normalised); further off, not a rotation
-SCHEMA_DIR = Path(__file__).resolve().parents[2] / "data_schemas"
+
+
+def _schema_dir() -> Path:
+    """The artifact schemas: npslam_cli/io/schemas in an installed package (in a checkout, a symlink to
+    data_schemas/), else the checkout's data_schemas/."""
+    here = Path(__file__).resolve().parent
+    for folder in (here / "schemas", here.parents[1] / "data_schemas"):
+        if (folder / "poses.schema.json").is_file():
+            return folder
+    return here.parents[1] / "data_schemas"
+
+
+SCHEMA_DIR = _schema_dir()
 
 
 @cache
@@ -34,7 +47,12 @@ def validate_table(df: pd.DataFrame, name: str, path: Path | str) -> pd.DataFram
     missing = [c for c in sch["required"] if c not in df.columns]
     if missing:
         raise InputError(path, f"missing column(s) {', '.join(missing)} (a {name} table needs them)")
-    for col, spec in props.items():
+    specs = list(props.items())
+    for col in df.columns:  # patternProperties: a column no property names, by the first pattern it matches
+        pattern = next((v for k, v in sch.get("patternProperties", {}).items() if re.search(k, str(col))), None)
+        if col not in props and pattern is not None:
+            specs.append((str(col), pattern))
+    for col, spec in specs:
         if col not in df.columns:
             continue
         s = df[col]
@@ -172,7 +190,8 @@ def read_log(folder: Path) -> MeasurementLog:
 
 
 def write_log(log: MeasurementLog, folder: Path) -> list[Path]:
-    """Write a measurement log (Parquet + dataset.json); returns the files written."""
+    """Write a measurement log (Parquet + dataset.json, and the ground-truth poses also as
+    ground_truth/trajectory.tum for evo); returns the files written."""
     written = [folder / "measurements.parquet", folder / "odometry.parquet", folder / "dataset.json"]
     write_table(log.measurements, written[0], "measurements")
     write_table(log.odometry, written[1], "odometry")
@@ -180,6 +199,8 @@ def write_log(log: MeasurementLog, folder: Path) -> list[Path]:
     if log.gt_poses is not None:
         written.append(folder / "ground_truth" / "poses.parquet")
         write_table(log.gt_poses, written[-1], "poses")
+        written.append(folder / "ground_truth" / "trajectory.tum")
+        write_tum(log.gt_poses, written[-1])
     if log.gt_objects is not None:
         written.append(folder / "ground_truth" / "objects.parquet")
         write_table(log.gt_objects, written[-1], "gt_objects")

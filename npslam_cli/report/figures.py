@@ -159,7 +159,7 @@ def iteration_scenes(log: MeasurementLog, result: MapResult, path: Path) -> Path
 
 
 def methods_scenes(log: MeasurementLog, results: dict[str, MapResult], path: Path) -> Path:
-    """Figure 4 (left): every method's trajectory and objects on the same scene."""
+    """Figure 4: every method's trajectory and objects on the same scene."""
     classes = list(log.dataset["classes"])
     view = top_view(log)
     rows, cols = _grid(len(results), cols=2 if len(results) == 4 else 3)
@@ -186,7 +186,7 @@ ERROR_BARS = [("ate_rmse", "ATE RMSE [m]"), ("rpe_rmse", "RPE RMSE [m]"), ("mean
 
 
 def error_bars(metrics: dict[str, dict[str, Any]], path: Path) -> Path | None:
-    """Figure 4 (right): a bar chart per error, one bar per method (only the errors every run has)."""
+    """Figure 5: a bar chart per error, one bar per method (only the errors every run has)."""
     names = list(metrics)
     keys = [(k, h) for k, h in ERROR_BARS
             if any(isinstance(m.get(k), (int, float)) and not _nan(m.get(k)) for m in metrics.values())]
@@ -194,7 +194,7 @@ def error_bars(metrics: dict[str, dict[str, Any]], path: Path) -> Path | None:
         return None
     fig, axes = plt.subplots(1, len(keys), figsize=(3.3 * len(keys), 3.4), squeeze=False)
     for ax, (k, h) in zip(axes.flat, keys, strict=True):
-        vals = [float(metrics[n].get(k, np.nan)) for n in names]
+        vals = [np.nan if _nan(metrics[n].get(k)) else float(metrics[n][k]) for n in names]
         bars = ax.bar(names, vals, color=[f"C{i}" for i in range(len(names))])
         ax.bar_label(bars, labels=["-" if _nan(v) else f"{v:.3g}" for v in vals], fontsize=8)
         ax.set_title(h, fontsize=10)
@@ -211,7 +211,7 @@ def _nan(v: Any) -> bool:
 
 
 def iteration_curves(results: dict[str, MapResult], ate_by_iteration: dict[str, list[float]], path: Path) -> Path:
-    """Objects per iteration (log scale), graph error per iteration and, with ground truth, ATE per iteration."""
+    """Figure 6: objects per iteration (log scale), graph error per iteration and, with ground truth, ATE per iteration."""
     n_panels = 3 if ate_by_iteration else 2
     fig, axes = plt.subplots(1, n_panels, figsize=(4.2 * n_panels, 3.4), squeeze=False)
     ax_n, ax_e = axes[0, 0], axes[0, 1]

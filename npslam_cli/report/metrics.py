@@ -56,11 +56,17 @@ def alignment(est: pd.DataFrame, ref: pd.DataFrame, align: str = "auto",
     return kind, T
 
 
-def trajectory_errors(est: pd.DataFrame, ref: pd.DataFrame, align: str = "auto", rpe_delta: int = 10,
-                      planar: bool = False, aligned: tuple[str, np.ndarray | None] | None = None) -> dict[str, Any]:
+RPE_UNITS = {"frames": "frames", "m": "meters", "deg": "degrees", "rad": "radians"}  # report.rpe_unit: evo's Unit
+
+
+def trajectory_errors(est: pd.DataFrame, ref: pd.DataFrame, align: str = "auto", rpe_delta: float = 10,
+                      planar: bool = False, aligned: tuple[str, np.ndarray | None] | None = None,
+                      rpe_unit: str = "frames") -> dict[str, Any]:
     """ATE RMSE and RPE (translation) with evo, after `alignment` (see there for `align`; pass
-    `aligned`, alignment's result, when the caller has it already)."""
-    from evo.core import metrics, sync
+    `aligned`, alignment's result, when the caller has it already). The RPE compares pose pairs
+    `rpe_delta` apart in `rpe_unit` (frames, m travelled, deg or rad turned: evo's --delta_unit); it is
+    left out when no pair is that far apart."""
+    from evo.core import filters, metrics, sync
 
     e, r = _evo_traj(est), _evo_traj(ref)
     r, e = sync.associate_trajectories(r, e, max_diff=0.02)
@@ -72,11 +78,14 @@ def trajectory_errors(est: pd.DataFrame, ref: pd.DataFrame, align: str = "auto",
     ape.process_data((r, e))
     out: dict[str, Any] = {"ate_rmse": float(ape.get_statistic(metrics.StatisticsType.rmse)),
                            "ate_max": float(ape.get_statistic(metrics.StatisticsType.max)),
-                           "aligned": kind}
-    if r.num_poses > rpe_delta:
-        rpe = metrics.RPE(metrics.PoseRelation.translation_part, delta=rpe_delta, delta_unit=metrics.Unit.frames,
-                          all_pairs=False)
-        rpe.process_data((r, e))
+                           "aligned": kind, "rpe_delta": rpe_delta, "rpe_unit": rpe_unit}
+    if rpe_unit != "frames" or r.num_poses > rpe_delta:
+        rpe = metrics.RPE(metrics.PoseRelation.translation_part, delta=rpe_delta,
+                          delta_unit=metrics.Unit[RPE_UNITS[rpe_unit]], all_pairs=False)
+        try:
+            rpe.process_data((r, e))
+        except filters.FilterException:  # no pose pair rpe_delta apart (a short or straight trajectory)
+            return out
         out["rpe_rmse"] = float(rpe.get_statistic(metrics.StatisticsType.rmse))
     return out
 
@@ -125,8 +134,8 @@ def map_statistics(result: MapResult) -> dict[str, Any]:
             "iterations": int(result.iterations["iteration"].max()) if result.iterations is not None else 0}
 
 
-def evaluate(result: MapResult, log: MeasurementLog, gate: float = 0.5, rpe_delta: int = 10,
-             align: str = "always") -> dict[str, Any]:
+def evaluate(result: MapResult, log: MeasurementLog, gate: float = 0.5, rpe_delta: float = 10,
+             align: str = "always", rpe_unit: str = "frames") -> dict[str, Any]:
     """Every metric the log allows; `skipped` says which were left out and why. Trajectory and objects are
     compared after `alignment` (default: always, as evo's APE with --align; the gauge of a long log's
     map is not observable)."""
@@ -135,7 +144,8 @@ def evaluate(result: MapResult, log: MeasurementLog, gate: float = 0.5, rpe_delt
     objects = result.objects
     if log.gt_poses is not None:
         kind, T = alignment(result.poses, log.gt_poses, align, log.planar)
-        out.update(trajectory_errors(result.poses, log.gt_poses, rpe_delta=rpe_delta, planar=log.planar, aligned=(kind, T)))
+        out.update(trajectory_errors(result.poses, log.gt_poses, rpe_delta=rpe_delta, planar=log.planar, aligned=(kind, T),
+                                     rpe_unit=rpe_unit))
         if T is not None:  # objects live in the estimate's frame: compare them in the reference's
             objects = objects.copy()
             xyz = objects[["x", "y", "z"]].to_numpy(dtype=float)

@@ -9,6 +9,7 @@ from __future__ import annotations
 import base64
 import dataclasses
 import html
+import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -19,7 +20,7 @@ import pandas as pd
 
 from npslam_cli.config import METHOD_NAMES, NpslamConfig
 from npslam_cli.errors import InputError
-from npslam_cli.io.artifacts import MapResult, MeasurementLog, read_json, read_map, write_json
+from npslam_cli.io.artifacts import MapResult, MeasurementLog, read_json, read_map
 from npslam_cli.stage import read_manifest, resolve_recorded
 
 FIGURES = {
@@ -27,8 +28,14 @@ FIGURES = {
     "fbf_init.png": "Figure 2: the frame-by-frame initialization",
     "iterations.png": "Figure 3: np-graph after each iteration",
     "methods.png": "Figure 4: the methods on one scene",
-    "errors.png": "Figure 4: errors per method",
-    "iteration_curves.png": "objects and error per iteration",
+    "errors.png": "Figure 5: errors per method",
+    "iteration_curves.png": "Figure 6: objects, graph error and ATE per iteration",
+}
+# a sentence under a figure's caption, read with it
+FIGURE_NOTES = {
+    "iteration_curves.png": "The graph error rises over the iterations because more measurements enter the graph "
+                            "(each detection tied to an object adds its residual to the sum), not because the map "
+                            "gets worse: compare it across methods at one iteration, not across iterations.",
 }
 
 COLUMNS = [("n_objects", "objects"), ("n_inliers", "inliers"), ("iterations", "iters"),
@@ -229,10 +236,45 @@ def _fmt(v: Any) -> str:
     return str(v)
 
 
+def rpe_setting(metrics: dict[str, dict[str, Any]]) -> dict[str, Any] | None:
+    """The RPE's step, {"delta": 10, "unit": "frames"} (report.rpe_delta, report.rpe_unit), or None when no
+    method has a trajectory error."""
+    m = next((m for m in metrics.values() if "rpe_delta" in m), None)
+    return None if m is None else {"delta": m["rpe_delta"], "unit": m["rpe_unit"]}
+
+
+def rpe_text(setting: dict[str, Any]) -> str:
+    """`Δ = 10 frames`: the RPE's step for headers and captions."""
+    return f"Δ = {setting['delta']:g} {setting['unit']}"
+
+
 def table_rows(metrics: dict[str, dict[str, Any]]) -> tuple[list[str], list[list[str]]]:
-    """Header and rows of the metrics table (only the columns some method has)."""
+    """Header and rows of the metrics table (only the columns some method has; the RPE's header names its step)."""
     cols = [(k, h) for k, h in COLUMNS if any(k in m for m in metrics.values())]
-    return ["method"] + [h for _, h in cols], [[name] + [_fmt(m.get(k)) for k, _ in cols] for name, m in metrics.items()]
+    rpe = rpe_setting(metrics)
+    heads = [f"{h} ({rpe_text(rpe)})" if k == "rpe_rmse" and rpe is not None else h for k, h in cols]
+    return ["method"] + heads, [[name] + [_fmt(m.get(k)) for k, _ in cols] for name, m in metrics.items()]
+
+
+def _rpe_sentence(metrics: dict[str, dict[str, Any]]) -> str | None:
+    rpe = rpe_setting(metrics)
+    if rpe is None or not any("rpe_rmse" in m for m in metrics.values()):
+        return None
+    return (f"RPE: RMSE of the translation error between pose pairs {rpe['delta']:g} {rpe['unit']} apart "
+            f"(report.rpe_delta = {rpe['delta']:g}, report.rpe_unit = {rpe['unit']}; evo's RPE).")
+
+
+def json_safe(value: Any) -> Any:
+    """`value` with every NaN or infinite float as None (JSON has no NaN: metrics.json writes null)."""
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_safe(v) for v in value]
+    if isinstance(value, (float, np.floating)):
+        return float(value) if math.isfinite(value) else None
+    if isinstance(value, np.integer):
+        return int(value)
+    return value
 
 
 def markdown(rep: Report) -> str:
@@ -243,13 +285,19 @@ def markdown(rep: Report) -> str:
            f"{'planar' if rep.log.planar else '3D'}.", "",
            "| " + " | ".join(head) + " |", "|" + "|".join(["---"] + ["---:"] * (len(head) - 1)) + "|"]
     out += ["| " + " | ".join(r) + " |" for r in rows]
+    rpe = _rpe_sentence(rep.metrics)
+    out += ["", rpe] if rpe else []
     out += ["", "## Objects per iteration", ""]
     for name, r in rep.results.items():
         if r.iterations is not None:
             out.append(f"- {name}: " + " → ".join(str(v) for v in r.iterations["n_objects"]))
     if rep.skipped:
         out += ["", "## Left out", ""] + [f"- {what}: {why}" for what, why in rep.skipped.items()]
-    out += ["", "## Figures", ""] + [f"![{FIGURES[f]}](figures/{f})" for f in rep.figures]
+    out += ["", "## Figures", ""]
+    for f in rep.figures:
+        out += [f"![{FIGURES[f]}](figures/{f})", ""] + ([FIGURE_NOTES[f], ""] if f in FIGURE_NOTES else [])
+    while out[-1] == "":
+        out.pop()
     return "\n".join(out) + "\n"
 
 
@@ -271,6 +319,9 @@ def html_page(rep: Report, figure_dir: Path) -> str:
              "<h2>Metrics</h2><table><tr>" + "".join(f"<th>{e(h)}</th>" for h in head) + "</tr>"]
     parts += ["<tr>" + "".join(f"<td>{e(c)}</td>" for c in r) + "</tr>" for r in rows]
     parts.append("</table>")
+    rpe = _rpe_sentence(rep.metrics)
+    if rpe:
+        parts.append(f"<p>{e(rpe)}</p>")
     its = [(n, r) for n, r in rep.results.items() if r.iterations is not None]
     if its:
         parts.append("<h2>Objects per iteration</h2><ul>")
@@ -285,7 +336,8 @@ def html_page(rep: Report, figure_dir: Path) -> str:
     for f in rep.figures:
         data = base64.b64encode((figure_dir / f).read_bytes()).decode()
         parts.append(f"<figure id='{e(f)}'><img alt='{e(f)}' src='data:image/png;base64,{data}'>"
-                     f"<figcaption>{e(FIGURES[f])} (figures/{e(f)})</figcaption></figure>")
+                     f"<figcaption>{e(FIGURES[f])} (figures/{e(f)})"
+                     + (f"<br>{e(FIGURE_NOTES[f])}" if f in FIGURE_NOTES else "") + "</figcaption></figure>")
     parts.append("</body></html>")
     return "\n".join(parts) + "\n"
 
@@ -297,14 +349,19 @@ def build_report(cfg: NpslamConfig, log: MeasurementLog, results: dict[str, MapR
     from npslam_cli.io.mcap import write_report_mcap
     from npslam_cli.report.metrics import evaluate
 
-    metrics = {n: evaluate(r, log, cfg.report.match_gate, cfg.report.rpe_delta, cfg.report.align) for n, r in results.items()}
+    metrics = {n: evaluate(r, log, cfg.report.match_gate, cfg.report.rpe_delta, cfg.report.align, cfg.report.rpe_unit)
+               for n, r in results.items()}
     skipped = dict(next(iter(metrics.values()))["skipped"]) if metrics else {}
     skipped = {f"{k} metrics": v for k, v in skipped.items()}
     for m in metrics.values():
         m.pop("skipped", None)
     drawn, fig_skipped = draw_figures(log, results, metrics, folder / "figures", cfg.report.align, fbf)
+    metrics = json_safe(metrics)  # NaN (a metric with nothing to average) is None from here on: null in JSON
     rep = Report(log, results, metrics, drawn, {**skipped, **fig_skipped})
-    write_json({"methods": metrics, "skipped": rep.skipped, "figures": drawn}, folder / "metrics.json")
+    saved = {"methods": metrics, "skipped": rep.skipped, "figures": drawn,
+             "rpe": {"delta": cfg.report.rpe_delta, "unit": cfg.report.rpe_unit}}
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "metrics.json").write_text(json.dumps(json_safe(saved), indent=2, sort_keys=True, allow_nan=False) + "\n")
     (folder / "report.md").write_text(markdown(rep))
     (folder / "report.html").write_text(html_page(rep, folder / "figures"))
     write_report_mcap(results, log, folder / "map.mcap")

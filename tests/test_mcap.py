@@ -97,3 +97,35 @@ def test_fast_cdr_equals_mcap_ros2():
     tf = {"transforms": [{"header": {"stamp": {"sec": 1, "nanosec": 2}, "frame_id": "odom"}, "child_frame_id": "cam",
                           "transform": {"translation": pose["position"], "rotation": pose["orientation"]}}]}
     assert cdr.tf_message(1, 2, b"odom", b"cam", p) == enc("tf2_msgs/msg/TFMessage")(tf)
+    ps = {"header": {"stamp": {"sec": 1, "nanosec": 2}, "frame_id": "map"}, "pose": pose}
+    assert cdr.pose_stamped(b"map", 1, 2, p) == enc("geometry_msgs/msg/PoseStamped")(ps)
+
+
+def test_trajectory_topic_evo_reads(paper_log, tmp_path):
+    """map.mcap's /trajectory/pose (PoseStamped at recording time) is what `evo_traj mcap` reads; it equals poses.parquet."""
+    import os
+    import shutil
+    import subprocess
+    import sys
+
+    import numpy as np
+
+    res = optimize(paper_log, paper_log.odometry, OptimizeConfig(method="oracle"))
+    path = tmp_path / "map.mcap"
+    write_map_mcap(res, paper_log.dataset["classes"], path)
+    poses = [(t, m) for topic, t, m in _messages(path) if topic == "/trajectory/pose"]
+    assert len(poses) == len(res.poses)
+    assert [t for t, _ in poses] == sorted(t for t, _ in poses)
+    xyz = np.array([[m.pose.position.x, m.pose.position.y, m.pose.position.z] for _, m in poses])
+    np.testing.assert_allclose(xyz, res.poses[["x", "y", "z"]].to_numpy(), atol=1e-12)
+    evo = Path(sys.executable).with_name("evo_traj")
+    evo_cmd = [str(evo)] if evo.exists() else ([shutil.which("evo_traj")] if shutil.which("evo_traj") else None)
+    if evo_cmd is None:
+        return
+    (tmp_path / "home").mkdir()
+    out = subprocess.run([*evo_cmd, "mcap", str(path), "/trajectory/pose", "--save_as_tum"], cwd=tmp_path, capture_output=True,
+                         text=True, env={**os.environ, "HOME": str(tmp_path / "home")}, timeout=120)
+    assert out.returncode == 0, out.stderr[-1000:]
+    tum = np.loadtxt(next(tmp_path.glob("*.tum")))
+    assert len(tum) == len(res.poses)
+    np.testing.assert_allclose(tum[:, 1:4], res.poses[["x", "y", "z"]].to_numpy(), atol=1e-6)

@@ -124,6 +124,13 @@ def path(frame_id: bytes, stamps: np.ndarray, poses: np.ndarray) -> bytes:
     return c.bytes()
 
 
+def pose_stamped(frame_id: bytes, sec: int, nanosec: int, pose: tuple[float, ...]) -> bytes:
+    """geometry_msgs/PoseStamped (the trajectory topic evo_traj reads)."""
+    c = Cdr()
+    c.pack(("i", "I", _s(frame_id), *_POSE), sec, nanosec, *_str(frame_id), *pose)
+    return c.bytes()
+
+
 def odometry(sec: int, nanosec: int, frame_id: bytes, child: bytes, pose: tuple[float, ...]) -> bytes:
     """nav_msgs/Odometry with the pose, zero covariances and zero twist."""
     c = Cdr()

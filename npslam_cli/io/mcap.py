@@ -226,7 +226,8 @@ def write_measurement_mcap(log: MeasurementLog, path: Path, media: dict[int, Fra
 
 def _map_messages(w: Writer, result: MapResult, classes: list[str], prefix: str = "") -> None:
     """`{prefix}/objects` once per iteration (log time = iteration seconds) and after the last,
-    then `{prefix}/trajectory` (the final path)."""
+    then `{prefix}/trajectory` (the final path) and `{prefix}/trajectory/pose` (one PoseStamped per
+    pose at its recording time: the topic `evo_traj mcap` reads)."""
     its = result.iteration_objects
     last = 0
     if its is not None:
@@ -237,6 +238,11 @@ def _map_messages(w: Writer, result: MapResult, classes: list[str], prefix: str 
     final = last + 1_000_000_000
     w.raw(f"{prefix}/objects", MARKERS, object_markers(result.objects, classes, final / 1e9), final)
     w.raw(f"{prefix}/trajectory", PATH, path_message(result.poses, "map"), final)
+    stamps = result.poses["stamp"].to_numpy(dtype=float).tolist()
+    for t, row in zip(stamps, result.poses[POSE_COLUMNS].to_numpy(dtype=float).tolist(), strict=True):
+        sec, nsec = cdr.stamp(t)
+        w.raw(f"{prefix}/trajectory/pose", "geometry_msgs/msg/PoseStamped", cdr.pose_stamped(b"map", sec, nsec, tuple(row)),
+              int(round(t * 1e9)))
 
 
 def write_map_mcap(result: MapResult, classes: list[str], path: Path) -> None:

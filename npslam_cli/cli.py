@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sys
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -118,19 +119,32 @@ def _config(path: Path | None, sets: list[str] | None = None, **sections: dict[s
     return load_config(path, parse_sets(sets or [], {k: dict(v) for k, v in sections.items()}))
 
 
+PROGRESS_LINE_SECONDS = 5.0  # without a terminal: one progress line on stderr at most this often
+
+
 @contextmanager
 def _progress() -> Iterator[Progress]:
-    """The one progress bar (on stderr, only on a terminal, gone when done): each report names its step,
-    and the bar shows that step's `done` of `total`."""
+    """The one progress bar (on stderr, gone when done): each report names its step, and the bar shows
+    that step's `done` of `total`. Without a terminal (CI logs, pipes) a plain line `step: done/total`
+    goes to stderr at most every PROGRESS_LINE_SECONDS, and when a step changes, so a log shows life."""
     from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn
     from rich.progress import Progress as Bar
 
+    tty = sys.stderr.isatty()
     with Bar(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-             console=err_console, transient=True, disable=not sys.stderr.isatty()) as bar:
+             console=err_console, transient=True, disable=not tty) as bar:
         task = bar.add_task("", total=None)
+        last_t = [time.monotonic()]
+        last_step = [""]
 
         def update(step: str, done: int, total: int, /) -> None:
             bar.update(task, description=step, completed=done, total=total)
+            if tty:
+                return
+            now = time.monotonic()
+            if step != last_step[0] or now - last_t[0] >= PROGRESS_LINE_SECONDS:
+                print(f"{step}: {done}/{total}", file=sys.stderr, flush=True)
+                last_t[0], last_step[0] = now, step
 
         yield update
 

@@ -125,3 +125,18 @@ def test_run_methods_are_checked(tmp_path, cli_fails):
     out = tmp_path / "run"
     cli_fails(["run", "--out", out, "--methods", "ol,np_graph"], "run.methods", "'np_graph'", outputs=[out])
     cli_fails(["run", "--out", out, "--methods", "ol,ol"], "each method once", outputs=[out])
+
+
+def test_progress_lines_without_a_terminal(tmp_path):
+    """With stderr not a terminal (CI logs), long steps still report: plain `step: done/total` lines."""
+    import subprocess
+    import sys
+
+    exe = [sys.executable, "-c", "from npslam_cli.cli import app; app()"]
+    for args in (["simulate", str(tmp_path / "log"), "--set", "simulate.n_poses=200"],
+                 ["fbf-init", str(tmp_path / "log"), str(tmp_path / "fbf")]):
+        subprocess.run([*exe, *args], check=True, capture_output=True)
+    out = subprocess.run([*exe, "optimize", str(tmp_path / "fbf"), str(tmp_path / "opt")], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr[-1000:]
+    lines = [ln for ln in out.stderr.splitlines() if ln.startswith(("associate:", "refine:"))]
+    assert lines and all(ln.split(": ")[1].count("/") == 1 for ln in lines)

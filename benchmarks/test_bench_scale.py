@@ -26,7 +26,7 @@ import pytest
 from npslam_cli import pipeline
 from npslam_cli.config import NpslamConfig, SimulateConfig
 from npslam_cli.io.artifacts import read_map
-from npslam_cli.report.metrics import evaluate
+from npslam_cli.reporting.metrics import evaluate
 
 OUT = Path(__file__).resolve().parent.parent / "runs" / "bench"
 SIZES = {"S": 1, "M": 10, "L": 100}

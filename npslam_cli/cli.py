@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import sys
 import time
 from collections.abc import Iterator
@@ -119,32 +120,33 @@ def _config(path: Path | None, sets: list[str] | None = None, **sections: dict[s
     return load_config(path, parse_sets(sets or [], {k: dict(v) for k, v in sections.items()}))
 
 
-PROGRESS_LINE_SECONDS = 5.0  # without a terminal: one progress line on stderr at most this often
+PROGRESS_LINE_SECONDS = 5.0  # without a terminal: a progress line on stderr every this many seconds (NPSLAM_PROGRESS_SECONDS)
 
 
 @contextmanager
 def _progress() -> Iterator[Progress]:
     """The one progress bar (on stderr, gone when done): each report names its step, and the bar shows
     that step's `done` of `total`. Without a terminal (CI logs, pipes) a plain line `step: done/total`
-    goes to stderr at most every PROGRESS_LINE_SECONDS, and when a step changes, so a log shows life."""
+    goes to stderr every PROGRESS_LINE_SECONDS, the first after that long, so a long run's log shows
+    life while a quick one (or a quick error, one line) prints nothing more."""
     from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn
     from rich.progress import Progress as Bar
 
     tty = sys.stderr.isatty()
+    every = float(os.environ.get("NPSLAM_PROGRESS_SECONDS", PROGRESS_LINE_SECONDS))
     with Bar(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
              console=err_console, transient=True, disable=not tty) as bar:
         task = bar.add_task("", total=None)
         last_t = [time.monotonic()]
-        last_step = [""]
 
         def update(step: str, done: int, total: int, /) -> None:
             bar.update(task, description=step, completed=done, total=total)
             if tty:
                 return
             now = time.monotonic()
-            if step != last_step[0] or now - last_t[0] >= PROGRESS_LINE_SECONDS:
+            if now - last_t[0] >= every:
                 print(f"{step}: {done}/{total}", file=sys.stderr, flush=True)
-                last_t[0], last_step[0] = now, step
+                last_t[0] = now
 
         yield update
 
@@ -183,7 +185,7 @@ def simulate_cmd(
     Example: [bold]npslam simulate runs/sim --seed 3 --preset hard[/bold]
     """
     from npslam_cli import pipeline
-    from npslam_cli.report.tables import print_log_summary
+    from npslam_cli.reporting.tables import print_log_summary
 
     with error_boundary():
         cfg = _config(config, sets, simulate={"seed": seed, "preset": preset})
@@ -213,7 +215,7 @@ def detect_ingest_cmd(
     --label cabinet --groundtruth ../shared/data/tum_fr3_cabinet_cubeslam/truth_cam_poses.txt[/bold]
     """
     from npslam_cli import pipeline
-    from npslam_cli.report.tables import print_ingest_summary
+    from npslam_cli.reporting.tables import print_ingest_summary
 
     with error_boundary():
         cfg = _config(config, sets, ingest={"format": fmt, "detections_format": detections_format, "classes": classes,
@@ -236,7 +238,7 @@ def fbf_init_cmd(
     Example: [bold]npslam fbf-init runs/sim runs/sim-fbf[/bold]
     """
     from npslam_cli import pipeline
-    from npslam_cli.report.tables import print_map_summary
+    from npslam_cli.reporting.tables import print_map_summary
 
     with error_boundary():
         result = pipeline.fbf_init(_config(config, sets), log, out, force)
@@ -259,7 +261,7 @@ def optimize_cmd(
     Example: [bold]npslam optimize runs/sim-fbf runs/sim-np --method np-graph[/bold]
     """
     from npslam_cli import pipeline
-    from npslam_cli.report.tables import print_map_summary
+    from npslam_cli.reporting.tables import print_map_summary
 
     with error_boundary():
         cfg = _config(config, sets, optimize={"method": method})
@@ -284,7 +286,7 @@ def report_cmd(
     Example: [bold]npslam report runs/np runs/ol --out runs/report[/bold]
     """
     from npslam_cli import pipeline
-    from npslam_cli.report.tables import print_metrics
+    from npslam_cli.reporting.tables import print_metrics
 
     with error_boundary():
         rep = pipeline.report(_config(config, sets), runs, out, log_dir=log, force=force, allow_stale=allow_stale)
@@ -308,7 +310,7 @@ def run_cmd(
     Example: [bold]npslam run --out runs/demo[/bold]  (the paper's simulation, every method)
     """
     from npslam_cli import pipeline
-    from npslam_cli.report.tables import print_metrics
+    from npslam_cli.reporting.tables import print_metrics
 
     with error_boundary():
         cfg = _config(config, sets, simulate={"seed": seed, "preset": preset}, run={"methods": methods})

@@ -29,7 +29,7 @@ from npslam_cli.io.artifacts import (
 from npslam_cli.io.checks import check_log
 from npslam_cli.io.mcap import write_map_mcap, write_measurement_mcap
 from npslam_cli.progress import Progress
-from npslam_cli.report.pages import Report
+from npslam_cli.reporting.pages import Report
 from npslam_cli.stage import (
     check_provenance,
     check_same_log,
@@ -155,7 +155,7 @@ def report(cfg: NpslamConfig, runs: list[Path], out: Path, log_dir: Path | None 
     """`npslam report`: metrics, figures, report.html/md and map.mcap from one or more runs of one log
     (stops when a run's inputs changed since it was made, or `log_dir` is not the runs' log). Figure 2 is
     the fbf-init output among the runs, or the one they started from: report runs no solver."""
-    from npslam_cli.report.pages import build_report, collect_runs, fbf_init_of, map_folders, recorded_logs
+    from npslam_cli.reporting.pages import build_report, collect_runs, fbf_init_of, map_folders, recorded_logs
 
     runs = [Path(r) for r in runs]
     folders = map_folders(runs)
@@ -194,7 +194,7 @@ def run(cfg: NpslamConfig, out: Path, log_dir: Path | None = None, methods: Sequ
     """`npslam run`: [simulate] -> fbf-init -> optimize (each of `run.methods`, or `methods`) -> report, under
     one folder."""
     from npslam_cli.config import with_methods
-    from npslam_cli.report.pages import build_report
+    from npslam_cli.reporting.pages import build_report
 
     if methods is not None:
         cfg = with_methods(cfg, list(methods))

@@ -25,7 +25,7 @@ from npslam_cli.config import NpslamConfig, SimulateConfig
 from npslam_cli.core.optimize import optimize
 from npslam_cli.errors import ConfigError
 from npslam_cli.progress import Progress
-from npslam_cli.report.metrics import evaluate
+from npslam_cli.reporting.metrics import evaluate
 from npslam_cli.sources.simulate import simulate
 
 PRESETS = ("paper", "hard", "aliasing", "tiles")

@@ -129,6 +129,7 @@ def test_run_methods_are_checked(tmp_path, cli_fails):
 
 def test_progress_lines_without_a_terminal(tmp_path):
     """With stderr not a terminal (CI logs), long steps still report: plain `step: done/total` lines."""
+    import os
     import subprocess
     import sys
 
@@ -136,7 +137,9 @@ def test_progress_lines_without_a_terminal(tmp_path):
     for args in (["simulate", str(tmp_path / "log"), "--set", "simulate.n_poses=200"],
                  ["fbf-init", str(tmp_path / "log"), str(tmp_path / "fbf")]):
         subprocess.run([*exe, *args], check=True, capture_output=True)
-    out = subprocess.run([*exe, "optimize", str(tmp_path / "fbf"), str(tmp_path / "opt")], capture_output=True, text=True)
+    env = {**os.environ, "NPSLAM_PROGRESS_SECONDS": "0"}  # a line at every report (default: every 5 s)
+    out = subprocess.run([*exe, "optimize", str(tmp_path / "fbf"), str(tmp_path / "opt")], capture_output=True, text=True,
+                         env=env)
     assert out.returncode == 0, out.stderr[-1000:]
     lines = [ln for ln in out.stderr.splitlines() if ln.startswith(("associate:", "refine:"))]
     assert lines and all(ln.split(": ")[1].count("/") == 1 for ln in lines)

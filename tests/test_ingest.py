@@ -307,7 +307,7 @@ def test_ingest_output_and_mcap(cabinet, tmp_path):
 
 def test_rgbd_odometry_on_keyframes(cabinet, tmp_path):
     """RGB-D visual odometry (ORB + PnP guess, open3d refinement) over a few keyframes tracks the ground truth."""
-    from npslam_cli.report.metrics import trajectory_errors
+    from npslam_cli.reporting.metrics import trajectory_errors
 
     d = tmp_path / "rec"
     _small_tum(cabinet, d, range(0, 8))

@@ -7,7 +7,7 @@ import numpy as np
 from npslam_cli.config import OptimizeConfig
 from npslam_cli.core.optimize import optimize, prepare
 from npslam_cli.core.optimize.mu2016 import ObjectSet, sweep
-from npslam_cli.report.metrics import trajectory_errors
+from npslam_cli.reporting.metrics import trajectory_errors
 
 
 def test_paper_scene_count_and_ate(paper_log):

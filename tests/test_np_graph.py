@@ -18,7 +18,7 @@ from npslam_cli.core.optimize.problem import base_log_density, solve, solve_incr
 from npslam_cli.core.optimize.scores import Drift, merge_log_odds
 from npslam_cli.core.optimize.tracklets import build_tracklets
 from npslam_cli.io.artifacts import MapResult, MeasurementLog
-from npslam_cli.report.metrics import evaluate
+from npslam_cli.reporting.metrics import evaluate
 from npslam_cli.sources.simulate import noisy_odometry, simulate
 
 D = 2

@@ -11,7 +11,7 @@ from npslam_cli.core.geometry import to_matrices, world_to_sensor
 from npslam_cli.core.optimize import optimize
 from npslam_cli.errors import MethodError
 from npslam_cli.io.artifacts import MeasurementLog
-from npslam_cli.report.metrics import object_errors, trajectory_errors
+from npslam_cli.reporting.metrics import object_errors, trajectory_errors
 from npslam_cli.sources.simulate import simulate
 
 

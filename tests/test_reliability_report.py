@@ -77,7 +77,7 @@ def test_report_with_zero_measurements(stages, opt, cli_fails):
 
 def test_output_exists_checked_before_the_work(stages, opt, monkeypatch):
     """An existing report folder is refused before the runs are read or any figure is drawn."""
-    import npslam_cli.report.pages as rep
+    import npslam_cli.reporting.pages as rep
 
     (stages / "rep").mkdir()
     called = []

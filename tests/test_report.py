@@ -17,8 +17,8 @@ from npslam_cli.cli import app
 from npslam_cli.config import NpslamConfig, OptimizeConfig
 from npslam_cli.core.geometry import planar
 from npslam_cli.core.optimize import optimize
-from npslam_cli.report.metrics import association_scores, object_errors, trajectory_errors
-from npslam_cli.report.pages import FIGURES, build_report
+from npslam_cli.reporting.metrics import association_scores, object_errors, trajectory_errors
+from npslam_cli.reporting.pages import FIGURES, build_report
 
 
 def _poses(xy: np.ndarray, yaw: np.ndarray) -> pd.DataFrame:
@@ -191,7 +191,7 @@ def test_figures_numbered_once_and_curves_explained(small_report):
 
 def test_rpe_step_reported(small_report):
     """The RPE's step (report.rpe_delta, report.rpe_unit) is in the table header, the pages and metrics.json."""
-    from npslam_cli.report.pages import table_rows
+    from npslam_cli.reporting.pages import table_rows
 
     rep, folder = small_report
     head, _ = table_rows(rep.metrics)

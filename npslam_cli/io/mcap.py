@@ -21,7 +21,7 @@ from mcap.writer import Writer as McapWriter
 from npslam_cli.core.geometry import POSE_COLUMNS
 from npslam_cli.io import cdr
 from npslam_cli.io.artifacts import MapResult, MeasurementLog
-from npslam_cli.report.palette import class_color
+from npslam_cli.reporting.palette import class_color
 
 _SEP = "=" * 80
 

@@ -39,7 +39,7 @@ def print_metrics(console: Console, metrics: dict[str, dict[str, Any]], out: Pat
     """The report's metrics table, one row per method, and what was left out and why."""
     from rich.markup import escape
 
-    from npslam_cli.report.pages import table_rows
+    from npslam_cli.reporting.pages import table_rows
 
     head, rows = table_rows(metrics)
     t = Table(title=f"npslam → {out}")

@@ -19,7 +19,7 @@ from matplotlib.axes import Axes  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
 
 from npslam_cli.io.artifacts import MapResult, MeasurementLog  # noqa: E402
-from npslam_cli.report.palette import class_color  # noqa: E402
+from npslam_cli.reporting.palette import class_color  # noqa: E402
 
 DPI = 110
 

@@ -139,7 +139,7 @@ def fbf_init_of(folders: list[Path]) -> Path | None:
 
 
 def _ate_by_iteration(result: MapResult, log: MeasurementLog) -> list[float]:
-    from npslam_cli.report.metrics import trajectory_errors
+    from npslam_cli.reporting.metrics import trajectory_errors
 
     assert result.iteration_poses is not None and log.gt_poses is not None
     return [float(trajectory_errors(poses, log.gt_poses, planar=log.planar)["ate_rmse"])
@@ -162,7 +162,7 @@ def _transform_points(df: pd.DataFrame, T: np.ndarray) -> pd.DataFrame:
 
 def aligned(result: MapResult, log: MeasurementLog, align: str = "always") -> tuple[MapResult, str]:
     """The result in the ground truth's frame (evo's alignment, as for the ATE; see metrics.alignment)."""
-    from npslam_cli.report.metrics import alignment
+    from npslam_cli.reporting.metrics import alignment
 
     if log.gt_poses is None:
         return result, "none"
@@ -185,7 +185,7 @@ def draw_figures(log: MeasurementLog, results: dict[str, MapResult], metrics: di
                  folder: Path, align: str = "always", fbf: MapResult | None = None) -> tuple[list[str], dict[str, str]]:
     """Every figure the runs allow, into `folder`; the names drawn and, for the rest, why not (`fbf`: the
     fbf-init output the runs started from, see `fbf_map`)."""
-    from npslam_cli.report import figures
+    from npslam_cli.reporting import figures
 
     folder.mkdir(parents=True, exist_ok=True)
     drawn: list[str] = []
@@ -347,7 +347,7 @@ def build_report(cfg: NpslamConfig, log: MeasurementLog, results: dict[str, MapR
     """Metrics, figures, pages and map.mcap for `results` (all on `log`), written into `folder` (`fbf`: the
     fbf-init output for Figure 2, when it is not among the results)."""
     from npslam_cli.io.mcap import write_report_mcap
-    from npslam_cli.report.metrics import evaluate
+    from npslam_cli.reporting.metrics import evaluate
 
     metrics = {n: evaluate(r, log, cfg.report.match_gate, cfg.report.rpe_delta, cfg.report.align, cfg.report.rpe_unit)
                for n, r in results.items()}

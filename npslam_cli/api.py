@@ -1,0 +1,93 @@
+"""The Python API for notebooks: the stages on in-memory artifacts, writing only when asked.
+
+    import npslam_cli as npslam
+    log = npslam.simulate(preset="aliasing", seed=1)
+    init = npslam.fbf_init(log)
+    maps = {m: npslam.optimize(log, init, method=m) for m in ("np-graph", "oracle")}
+    print(npslam.report(log, maps)["np-graph"]["ate_rmse"])
+
+Settings are the config's (`npslam config --dump`): keyword arguments of the stage's own section
+(`simulate.*` for simulate, `optimize.*` for fbf_init and optimize, `report.*` for report), or a
+whole `config=NpslamConfig(...)`. The CLI's stages are `npslam_cli.pipeline`; these functions
+are the same computations without the folders.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from npslam_cli.config import NpslamConfig
+from npslam_cli.io.artifacts import MapResult, MeasurementLog
+
+
+def _cfg(config: NpslamConfig | None, section: str, settings: dict[str, Any]) -> NpslamConfig:
+    cfg = config or NpslamConfig()
+    if not settings:
+        return cfg
+    data = cfg.model_dump(exclude_unset=True)  # unset keys stay unset, so a preset's own defaults apply
+    data[section] = {**data.get(section, {}), **settings}
+    return NpslamConfig.model_validate(data)
+
+
+def simulate(config: NpslamConfig | None = None, **settings: Any) -> MeasurementLog:
+    """A simulated measurement log (`settings`: simulate.*, e.g. preset="tiles", tiles=10, seed=3)."""
+    from npslam_cli.sources.simulate import simulate as run
+
+    return run(_cfg(config, "simulate", settings).simulate)
+
+
+def load(folder: Path | str) -> MeasurementLog:
+    """A measurement log folder or a dataset npslam reads (as `npslam fbf-init` takes it)."""
+    from npslam_cli.pipeline import load_log
+
+    return load_log(Path(folder))
+
+
+def fbf_init(log: MeasurementLog, config: NpslamConfig | None = None, **settings: Any) -> MapResult:
+    """Frame-by-frame initialization: dead-reckoned poses, one object per detection."""
+    from npslam_cli.core.optimize import prepare, run_ol
+
+    cfg = _cfg(config, "optimize", settings)
+    p = prepare(log, cfg.optimize)
+    return run_ol(p, p.odometry, cfg.optimize)
+
+
+def optimize(log: MeasurementLog, init: MapResult | None = None, method: str = "np-graph",
+             config: NpslamConfig | None = None, **settings: Any) -> MapResult:
+    """One method (np-graph or a baseline) from an initialization (default: fbf_init's dead reckoning)."""
+    from npslam_cli.core.optimize import optimize as run
+
+    cfg = _cfg(config, "optimize", {**settings, "method": method})
+    poses = init.poses if init is not None else log.odometry
+    return run(log, poses, cfg.optimize)
+
+
+def report(log: MeasurementLog, results: dict[str, MapResult], out: Path | str | None = None,
+           config: NpslamConfig | None = None, **settings: Any) -> dict[str, dict[str, Any]]:
+    """Every metric per method; with `out`, also the report folder (figures, report.html, map.mcap)."""
+    cfg = _cfg(config, "report", settings)
+    if out is None:
+        from npslam_cli.reporting.metrics import evaluate
+
+        r = cfg.report
+        return {name: evaluate(res, log, r.match_gate, r.rpe_delta, r.align, r.rpe_unit) for name, res in results.items()}
+    from npslam_cli.reporting.pages import build_report
+    from npslam_cli.stage import output_folder
+
+    with output_folder(Path(out), False) as tmp:
+        rep = build_report(cfg, log, results, tmp)
+    return rep.metrics
+
+
+def save(artifact: MeasurementLog | MapResult, folder: Path | str, force: bool = False) -> Path:
+    """Write a log or a map as the CLI's stages do (atomically; an existing folder needs `force`)."""
+    from npslam_cli.io.artifacts import write_log, write_map
+    from npslam_cli.stage import output_folder
+
+    with output_folder(Path(folder), force) as tmp:
+        if isinstance(artifact, MeasurementLog):
+            write_log(artifact, tmp)
+        else:
+            write_map(artifact, tmp)
+    return Path(folder)

@@ -93,7 +93,7 @@ class OptimizeConfig(_Section):
     )
     pass_gap: int = Field(10, ge=1, description="frames without a detection that end a pass over an object (a tracklet)")
     chunk_frames: int = Field(20, ge=1, description="frames added to the incremental graph (ISAM2) per update")
-    decide_every: int = Field(2, ge=1, description="decide the ready tracklets every this many updates (each decision "
+    decide_every: int = Field(1, ge=1, description="decide the ready tracklets every this many updates (each decision "
                               "round reads joint marginals from ISAM2; on long logs that is the main cost)")
     closure_log_odds: float = Field(4.6, gt=0, description="a tracklet-to-object choice is taken only when every "
                                     "hypothesis within this log posterior ratio of the best agrees with it (4.6 = 100:1)")

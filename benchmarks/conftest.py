@@ -3,12 +3,16 @@ session the timings and the speed ratios go to runs/bench/summary.md (and the te
 
 from __future__ import annotations
 
+import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import pytest
+
+# tests/helpers.py (the shared-data path, the npslam command, the recording fabricators) for the benchmarks too
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
 
 SUMMARY = Path(__file__).resolve().parent.parent / "runs" / "bench" / "summary.md"
 SCALE = SUMMARY.with_name("scale.md")  # written by test_bench_scale.py (the table of cost against size)

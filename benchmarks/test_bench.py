@@ -4,13 +4,12 @@ oracle). benchmarks/conftest.py writes the timings and ratios to runs/bench/summ
 
 from __future__ import annotations
 
-import shutil
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import SHARED_DATA, npslam_command  # tests/helpers.py
 from pydantic import ValidationError
 
 from npslam_cli.config import NpslamConfig, OptimizeConfig, SimulateConfig
@@ -55,12 +54,10 @@ def test_bench_np_graph(benchmark, bench_record, log):
 
 def test_bench_ingest_cabinet(benchmark, bench_record):
     """detect-ingest's back-projection of the 51 cabinet boxes (58 real TUM keyframes, threads over frames)."""
-    from pathlib import Path
-
     from npslam_cli.config import IngestConfig
     from npslam_cli.sources.ingest.build import ingest
 
-    cab = Path(__file__).resolve().parent.parent.parent / "shared" / "data" / "tum_fr3_cabinet_cubeslam"
+    cab = SHARED_DATA / "tum_fr3_cabinet_cubeslam"
     if not cab.is_dir():
         pytest.skip("../shared/data is not beside the checkout")
     cfg = IngestConfig(label="cabinet", odometry="groundtruth")
@@ -68,15 +65,6 @@ def test_bench_ingest_cabinet(benchmark, bench_record):
                              "groundtruth": cab / "truth_cam_poses.txt"}, rounds=3, iterations=1)
     bench_record("detect-ingest back-projection, TUM cabinet")
     assert res.summary["measurements_out"] == 51
-
-
-def _npslam() -> list[str]:
-    """The installed `npslam` beside this interpreter (the venv's), else the one on PATH, else the app via -c."""
-    exe = Path(sys.executable).with_name("npslam")
-    if exe.exists():
-        return [str(exe)]
-    found = shutil.which("npslam")
-    return [found] if found else [sys.executable, "-c", "from npslam_cli.cli import app; app()"]
 
 
 @pytest.fixture(scope="module")
@@ -95,7 +83,7 @@ def paper_fbf(tmp_path_factory) -> Path:
 def test_bench_optimize_process(benchmark, bench_record, paper_fbf, method):
     """A whole `npslam optimize` process (start-up, reading the log, the method, writing the map), paper seed 0."""
     out = paper_fbf / f"optimize-{method}"
-    cmd = [*_npslam(), "optimize", str(paper_fbf / "fbf"), str(out), "--method", method, "--force"]
+    cmd = [*npslam_command(), "optimize", str(paper_fbf / "fbf"), str(out), "--method", method, "--force"]
     # one warm-up run each (the first process after the log was written pays the page cache), then 5 timed
     proc = benchmark.pedantic(subprocess.run, args=(cmd,), kwargs={"capture_output": True, "text": True},
                               rounds=5, iterations=1, warmup_rounds=1)

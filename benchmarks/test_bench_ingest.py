@@ -21,11 +21,12 @@ from typing import Any
 import cv2
 import numpy as np
 import pytest
+from helpers import SHARED_DATA, npslam_command, write_cabinet_mcap  # tests/helpers.py (benchmarks/conftest.py puts tests/ on the path)
 
 from npslam_cli.config import IngestConfig, NpslamConfig
 from npslam_cli.io.artifacts import read_tum
 
-CAB = Path(__file__).resolve().parent.parent.parent / "shared" / "data" / "tum_fr3_cabinet_cubeslam"
+CAB = SHARED_DATA / "tum_fr3_cabinet_cubeslam"
 LONG_REPEATS = 5  # the long TUM recording: 5 x 58 = 290 frames
 MCAP_REPEATS = (1, 4)  # the MCAP recordings whose peak RSS is compared: 58 and 232 frames
 DECODE_THREADS = 2  # the decode-only pass uses both cores, as the ingest does
@@ -37,15 +38,6 @@ def cabinet() -> Path:
     if not CAB.is_dir():
         pytest.skip("../shared/data is not beside the checkout")
     return CAB
-
-
-def _npslam() -> list[str]:
-    """The installed `npslam` beside this interpreter (the venv's), else the one on PATH, else the app via -c."""
-    exe = Path(sys.executable).with_name("npslam")
-    if exe.exists():
-        return [str(exe)]
-    found = shutil.which("npslam")
-    return [found] if found else [sys.executable, "-c", "from npslam_cli.cli import app; app()"]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -86,68 +78,12 @@ def write_long_tum(cabinet: Path, folder: Path, repeats: int) -> Path:
     return folder
 
 
-def write_cabinet_mcap(cabinet: Path, path: Path, repeats: int) -> Path:
-    """The keyframes repeated `repeats` times as a ROS 2 recording, as a driver writes one: colour
-    sensor_msgs/Image rgb8, depth 16UC1, CameraInfo, Detection2DArray and Odometry (the moved ground
-    truth) per frame, zstd chunks."""
-    from mcap_ros2.writer import Writer
-
-    from npslam_cli.io.mcap import msgdef
-
+def cabinet_mcap(cabinet: Path, path: Path, repeats: int) -> Path:
+    """The keyframes repeated `repeats` times as a ROS 2 recording (helpers.write_cabinet_mcap: Image
+    rgb8, depth 16UC1, CameraInfo, Detection2DArray, Odometry of the moved ground truth), zstd chunks."""
     rows = _repeated_poses(cabinet, repeats)
     n = len(rows) // repeats
-    cam = "camera_color_optical_frame"
-    images: dict[int, tuple[bytes, bytes]] = {}
-    with open(path, "wb") as f:
-        w = Writer(f)
-        sch = {t: w.register_msgdef(t, msgdef(t)) for t in (
-            "sensor_msgs/msg/Image", "sensor_msgs/msg/CameraInfo", "vision_msgs/msg/Detection2DArray",
-            "nav_msgs/msg/Odometry")}
-        for j, row in enumerate(rows):
-            k = j % n
-            if k not in images:
-                rgb = cv2.cvtColor(cv2.imread(str(cabinet / "rgb" / f"{k:04d}_rgb_raw.jpg")), cv2.COLOR_BGR2RGB)
-                depth = cv2.imread(str(cabinet / "depth" / f"{k:04d}_depth_raw.png"), cv2.IMREAD_UNCHANGED)
-                images[k] = (rgb.tobytes(), np.ascontiguousarray(depth, dtype="<u2").tobytes())
-            rgb_b, depth_b = images[k]
-            ns = int(round(row[0] * 1e9))
-            st = {"sec": ns // 10**9, "nanosec": ns % 10**9}
-            hdr = {"stamp": st, "frame_id": cam}
-            for topic, enc, data, step in (("/camera/color/image_raw", "rgb8", rgb_b, 640 * 3),
-                                           ("/camera/aligned_depth_to_color/image_raw", "16UC1", depth_b, 640 * 2)):
-                w.write_message(topic, sch["sensor_msgs/msg/Image"], {
-                    "header": hdr, "height": 480, "width": 640, "encoding": enc, "is_bigendian": 0, "step": step,
-                    "data": data}, log_time=ns, publish_time=ns)
-            w.write_message("/camera/color/camera_info", sch["sensor_msgs/msg/CameraInfo"], {
-                "header": hdr, "height": 480, "width": 640, "distortion_model": "plumb_bob", "d": [0.0] * 5,
-                "k": [535.4, 0, 320.1, 0, 539.2, 247.6, 0, 0, 1], "r": [1, 0, 0, 0, 1, 0, 0, 0, 1],
-                "p": [535.4, 0, 320.1, 0, 0, 539.2, 247.6, 0, 0, 0, 1, 0], "binning_x": 0, "binning_y": 0,
-                "roi": {"x_offset": 0, "y_offset": 0, "height": 0, "width": 0, "do_rectify": False}},
-                log_time=ns, publish_time=ns)
-            dets = []
-            det = cabinet / "detections_yolov2" / f"{k:04d}_yolo2_0.15.txt"
-            for line in (det.read_text().splitlines() if det.exists() else []):
-                x, y, bw, bh, score = (float(v) for v in line.split())
-                x, y = x - 1, y - 1  # CubeSLAM's boxes are 1-based
-                dets.append({"header": hdr, "id": "",
-                             "results": [{"hypothesis": {"class_id": "cabinet", "score": score},
-                                          "pose": {"pose": {"position": {"x": 0.0, "y": 0.0, "z": 0.0},
-                                                            "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}},
-                                                   "covariance": [0.0] * 36}}],
-                             "bbox": {"center": {"position": {"x": x + bw / 2, "y": y + bh / 2}, "theta": 0.0},
-                                      "size_x": bw, "size_y": bh}})
-            w.write_message("/detections", sch["vision_msgs/msg/Detection2DArray"],
-                            {"header": hdr, "detections": dets}, log_time=ns, publish_time=ns)
-            zero = {"x": 0.0, "y": 0.0, "z": 0.0}
-            w.write_message("/odom", sch["nav_msgs/msg/Odometry"], {
-                "header": {"stamp": st, "frame_id": "odom"}, "child_frame_id": cam,
-                "pose": {"pose": {"position": {"x": row[1], "y": row[2], "z": row[3]},
-                                  "orientation": {"x": row[4], "y": row[5], "z": row[6], "w": row[7]}},
-                         "covariance": [0.0] * 36},
-                "twist": {"twist": {"linear": zero, "angular": zero}, "covariance": [0.0] * 36}},
-                log_time=ns, publish_time=ns)
-        w.finish()
-    return path
+    return write_cabinet_mcap(cabinet, path, [(j % n, row) for j, row in enumerate(rows)])
 
 
 @pytest.fixture(scope="module")
@@ -158,7 +94,7 @@ def long_tum(cabinet: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.fixture(scope="module")
 def mcaps(cabinet: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[int, Path]:
     root = tmp_path_factory.mktemp("mcap")
-    return {r: write_cabinet_mcap(cabinet, root / f"cabinet-x{r}.mcap", r) for r in MCAP_REPEATS}
+    return {r: cabinet_mcap(cabinet, root / f"cabinet-x{r}.mcap", r) for r in MCAP_REPEATS}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -275,7 +211,7 @@ def test_bench_mcap_peak_rss(benchmark, bench_record, bench_value, mcaps, tmp_pa
             return [sys.executable, "-c", "import sys; from pathlib import Path; from npslam_cli.config import "
                     "IngestConfig; from npslam_cli.sources.ingest.build import ingest; ingest(Path(sys.argv[1]), IngestConfig())",
                     str(mcaps[r])]
-        return [*_npslam(), "detect-ingest", str(mcaps[r]), str(tmp_path / f"out{r}"), "--force"]
+        return [*npslam_command(), "detect-ingest", str(mcaps[r]), str(tmp_path / f"out{r}"), "--force"]
 
     def measure() -> dict[int, float]:
         return {r: peak_rss_mb(one(r)) for r in MCAP_REPEATS}
@@ -298,7 +234,7 @@ def test_bench_mcap_peak_rss(benchmark, bench_record, bench_value, mcaps, tmp_pa
 
 @pytest.mark.parametrize("args", [["--help"], ["optimize", "--help"]], ids=["help", "optimize-help"])
 def test_bench_startup(benchmark, bench_record, args):
-    cmd = [*_npslam(), *args]
+    cmd = [*npslam_command(), *args]
     proc = benchmark.pedantic(subprocess.run, args=(cmd,), kwargs={"capture_output": True, "text": True},
                               rounds=7, iterations=1, warmup_rounds=1)
     assert proc.returncode == 0, proc.stderr[-2000:]

@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import pandas as pd
 import pytest
-from mcap_ros2.writer import Writer
+from helpers import write_cabinet_mcap
 from rosbags.highlevel import AnyReader
 from typer.testing import CliRunner
 
@@ -19,7 +19,7 @@ from npslam_cli.cli import app
 from npslam_cli.config import IngestConfig, NpslamConfig
 from npslam_cli.core.geometry import POSE_COLUMNS, sensor_to_world, to_matrices
 from npslam_cli.io.artifacts import read_log, read_tum
-from npslam_cli.io.mcap import msgdef, typestore
+from npslam_cli.io.mcap import typestore
 from npslam_cli.sources.ingest import Frame, constant
 from npslam_cli.sources.ingest.build import ingest
 from npslam_cli.sources.ingest.detections import COCO80, COCO91, read_detections
@@ -195,68 +195,10 @@ def test_bad_recordings_one_line_error(cabinet, tmp_path, case):
     assert not (tmp_path / "out").exists()
 
 
-def _image_msg(stamp: dict, frame_id: str, arr: np.ndarray, enc: str) -> dict:
-    h, w = arr.shape[:2]
-    return {"header": {"stamp": stamp, "frame_id": frame_id}, "height": h, "width": w, "encoding": enc,
-            "is_bigendian": 0, "step": arr.strides[0], "data": arr.tobytes()}
-
-
 def _cabinet_mcap(cabinet: Path, path: Path, frames: range, color: str = "rgb8", depth_enc: str = "16UC1") -> None:
-    """The cabinet keyframes as a ROS 2 recording: Image rgb8 (or CompressedImage JPEG) + depth
-    16UC1 (or 32FC1 meters), CameraInfo, Detection2DArray, Odometry."""
-    gt = read_tum(cabinet / "truth_cam_poses.txt")
-    with open(path, "wb") as f:
-        w = Writer(f)
-        sch = {n: w.register_msgdef(n, msgdef(n)) for n in (
-            "sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage", "sensor_msgs/msg/CameraInfo",
-            "vision_msgs/msg/Detection2DArray", "nav_msgs/msg/Odometry")}
-        cam = "camera_color_optical_frame"
-        for k in frames:
-            t = float(gt["stamp"].iloc[k])
-            ns = int(round(t * 1e9))
-            st = {"sec": ns // 10**9, "nanosec": ns % 10**9}
-            rgb = cv2.cvtColor(cv2.imread(str(cabinet / "rgb" / f"{k:04d}_rgb_raw.jpg")), cv2.COLOR_BGR2RGB)
-            depth = cv2.imread(str(cabinet / "depth" / f"{k:04d}_depth_raw.png"), cv2.IMREAD_UNCHANGED)
-            if color == "jpeg":
-                jpg = (cabinet / "rgb" / f"{k:04d}_rgb_raw.jpg").read_bytes()
-                w.write_message("/camera/color/image_raw/compressed", sch["sensor_msgs/msg/CompressedImage"],
-                                {"header": {"stamp": st, "frame_id": cam}, "format": "jpeg", "data": jpg},
-                                log_time=ns, publish_time=ns)
-            else:
-                w.write_message("/camera/color/image_raw", sch["sensor_msgs/msg/Image"], _image_msg(st, cam, rgb, "rgb8"),
-                                log_time=ns, publish_time=ns)
-            if depth_enc == "32FC1":
-                depth = np.ascontiguousarray(depth.astype(np.float32) / 5000.0)
-            w.write_message("/camera/aligned_depth_to_color/image_raw", sch["sensor_msgs/msg/Image"],
-                            _image_msg(st, cam, depth, depth_enc), log_time=ns, publish_time=ns)
-            w.write_message("/camera/color/camera_info", sch["sensor_msgs/msg/CameraInfo"], {
-                "header": {"stamp": st, "frame_id": cam}, "height": 480, "width": 640, "distortion_model": "plumb_bob",
-                "d": [0.0] * 5, "k": [535.4, 0, 320.1, 0, 539.2, 247.6, 0, 0, 1], "r": [1, 0, 0, 0, 1, 0, 0, 0, 1],
-                "p": [535.4, 0, 320.1, 0, 0, 539.2, 247.6, 0, 0, 0, 1, 0], "binning_x": 0, "binning_y": 0,
-                "roi": {"x_offset": 0, "y_offset": 0, "height": 0, "width": 0, "do_rectify": False}},
-                log_time=ns, publish_time=ns)
-            dets = []
-            for line in (cabinet / "detections_yolov2" / f"{k:04d}_yolo2_0.15.txt").read_text().splitlines():
-                x, y, bw, bh, score = (float(v) for v in line.split())
-                x, y = x - 1, y - 1
-                dets.append({"header": {"stamp": st, "frame_id": cam}, "id": "",
-                             "results": [{"hypothesis": {"class_id": "cabinet", "score": score},
-                                          "pose": {"pose": {"position": {"x": 0.0, "y": 0.0, "z": 0.0},
-                                                            "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}},
-                                                   "covariance": [0.0] * 36}}],
-                             "bbox": {"center": {"position": {"x": x + bw / 2, "y": y + bh / 2}, "theta": 0.0},
-                                      "size_x": bw, "size_y": bh}})
-            w.write_message("/detections", sch["vision_msgs/msg/Detection2DArray"],
-                            {"header": {"stamp": st, "frame_id": cam}, "detections": dets}, log_time=ns, publish_time=ns)
-            p = gt.iloc[k]
-            zero = {"x": 0.0, "y": 0.0, "z": 0.0}
-            w.write_message("/odom", sch["nav_msgs/msg/Odometry"], {
-                "header": {"stamp": st, "frame_id": "odom"}, "child_frame_id": cam,
-                "pose": {"pose": {"position": {"x": p.x, "y": p.y, "z": p.z},
-                                  "orientation": {"x": p.qx, "y": p.qy, "z": p.qz, "w": p.qw}}, "covariance": [0.0] * 36},
-                "twist": {"twist": {"linear": zero, "angular": zero}, "covariance": [0.0] * 36}},
-                log_time=ns, publish_time=ns)
-        w.finish()
+    """The cabinet keyframes `frames` as a ROS 2 recording (helpers.write_cabinet_mcap), timed and posed by their ground truth."""
+    gt = read_tum(cabinet / "truth_cam_poses.txt")[["stamp", "x", "y", "z", "qx", "qy", "qz", "qw"]].to_numpy(dtype=float)
+    write_cabinet_mcap(cabinet, path, [(k, gt[k]) for k in frames], color, depth_enc)
 
 
 @pytest.mark.parametrize(("color", "depth_enc"), [("rgb8", "16UC1"), ("jpeg", "32FC1")])

@@ -34,16 +34,18 @@ lint: $(STAMP)
 bench: $(STAMP)
 	$(PY) -m pytest -q benchmarks --benchmark-only
 
-# seed 0 through every stage (report under runs/reproduce-sim/seed0/report), then the 10-seed tables and
-# acceptance summaries of the presets paper, hard, aliasing and tiles (K=10), every method
+# seed 0 through every stage (report under runs/reproduce-sim/seed0/report), then the sweep of every method over
+# 10 seeds of the presets paper, hard, aliasing and tiles (K=10) on Dask (examples/reproduce-sim.yaml): tables,
+# acceptance summaries, runs/reproduce-sim/sweep/{cells.parquet,report/index.html}; a rerun reuses finished cells
 reproduce-sim: $(STAMP)
 	$(VENV)/bin/npslam run --out runs/reproduce-sim/seed0 --methods ol,r-slam,nn,mu2016,np-graph,oracle --force
-	$(VENV)/bin/npslam reproduce sim --out runs/reproduce-sim
+	$(VENV)/bin/npslam sweep examples/reproduce-sim.yaml --out runs/reproduce-sim/sweep
 
-# the authors' simulation (../shared/data/mu2016_simulation, preset mu2016): seeds 0-9 in the table and
-# summary, and a full run with report.html for seeds 0-2 (runs/reproduce-paper/seedN/report)
+# the authors' simulation (../shared/data/mu2016_simulation, preset mu2016): the sweep of seeds 0-9
+# (examples/reproduce-paper.yaml), and a full run with report.html for seeds 0-2 (runs/reproduce-paper/seedN/report)
 reproduce-paper: $(STAMP)
-	$(VENV)/bin/npslam reproduce paper --out runs/reproduce-paper --seeds 0-9 --reports 0-2
+	$(VENV)/bin/npslam sweep examples/reproduce-paper.yaml --out runs/reproduce-paper/sweep
+	for s in 0 1 2; do $(VENV)/bin/npslam run --out runs/reproduce-paper/seed$$s --preset mu2016 --seed $$s --force || exit 1; done
 
 # the authors' Stata office log (no ground truth: the metrics that need none); report under runs/reproduce-office/report
 reproduce-office: $(STAMP)

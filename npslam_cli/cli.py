@@ -8,7 +8,7 @@ import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Any, Literal
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 from rich.console import Console
@@ -320,33 +320,52 @@ def run_cmd(
         out_console.print(f"report: {out / 'report' / 'report.html'}")
 
 
-@app.command("reproduce")
-def reproduce_cmd(
-    what: Annotated[Literal["sim", "paper"], typer.Argument(help="sim: the presets; paper: the authors' simulation")],
-    out: Annotated[Path | None, typer.Option("--out", "-o", help="output folder (default: runs/reproduce-WHAT)")] = None,
-    seeds: Annotated[str, typer.Option(help="0-9, 3 or 0,2,5")] = "0-9",
-    presets: Annotated[str, typer.Option(help="sim: comma-separated presets")] = "paper,hard,aliasing,tiles",
-    methods: Annotated[str | None, typer.Option(help=f"comma-separated, of {METHODS_HELP} (default: all)")] = None,
-    reports: Annotated[str, typer.Option(help="paper: seeds that also get a full run with report.html")] = "",
-    workers: Annotated[int | None, typer.Option(min=1, help="processes (default: one per core)")] = None,
+@app.command("sweep")
+def sweep_cmd(
+    spec: Annotated[Path, typer.Argument(help="SPEC.yaml: inputs x methods x grid (see examples/)")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="sweep folder: cells/, cells.parquet, report/")],
+    scheduler: Annotated[str | None, typer.Option(help="a running Dask scheduler, tcp://HOST:8786 (default: a "
+                                                  "LocalCluster on this machine)")] = None,
+    workers: Annotated[int | None, typer.Option(min=1, help="LocalCluster worker processes (default: one per core)")] = None,
+    recompute: Annotated[bool, typer.Option("--recompute", help="compute every cell again (replacing cached ones)")] = False,
     config: ConfigOpt = None,
     sets: SetOpt = None,
 ) -> None:
-    """Every method over seeds of the simulations: per-preset tables and the acceptance summaries.
+    """Every input x method x grid point as Dask tasks; finished cells are reused by later sweeps.
 
-    Example: [bold]npslam reproduce paper --seeds 0-9 --reports 0-2[/bold]  (what make reproduce-paper runs)
+    Example: [bold]npslam sweep examples/sweep-tau.yaml --out runs/sweep-tau[/bold]
     """
-    from npslam_cli import reproduce
+    from npslam_cli import sweep
 
     with error_boundary():
-        cfg = _config(config, sets, run={"methods": methods})
+        if scheduler and workers:
+            from npslam_cli.errors import ConfigError
+
+            raise ConfigError("--workers sets up a LocalCluster: with --scheduler, the cluster's own workers run the cells")
+        base = _raw_config(config, sets)
+        plan = sweep.load_spec(spec)
+        sweep.check_heatmap(plan, str(spec))
         with _progress() as progress:
-            result, names, path = reproduce.run_reproduction(cfg, what, out or Path(f"runs/reproduce-{what}"), seeds,
-                                                             presets, reports, workers, progress)
-        reproduce.print_tables(out_console, result, names, cfg.run.methods)
-        for report in result["reports"]:
-            out_console.print(f"report {report}")
-        out_console.print(f"written {path}")
+            result = sweep.run_sweep(plan, out, base, scheduler, workers, recompute, progress,
+                                     lambda text: err_console.print(text, markup=False, highlight=False), str(spec))
+        sweep.print_sweep(out_console, result)
+        if result.failed:
+            first = result.table.loc[result.table["status"] == "failed", "error"].iloc[0]
+            _say("error", f"{result.failed} of {len(result.table)} cells failed (first: {first}); the others are in "
+                 f"{out / 'cells.parquet'}")
+            raise typer.Exit(1)
+
+
+def _raw_config(path: Path | None, sets: list[str] | None) -> dict[str, Any]:
+    """The config file and --set items as plain sections (validated as a whole first): a sweep resolves each
+    cell's config from them, so a simulate preset's own defaults still apply to what they leave unset."""
+    import yaml
+
+    from npslam_cli.config import parse_sets
+
+    _config(path, sets)
+    data = (yaml.safe_load(Path(path).read_text(encoding="utf-8")) or {}) if path is not None else {}
+    return parse_sets(sets or [], {k: dict(v or {}) for k, v in data.items()})
 
 
 if __name__ == "__main__":

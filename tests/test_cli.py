@@ -20,7 +20,7 @@ def test_version():
     assert r.exit_code == 0 and __version__ in r.stdout
 
 
-@pytest.mark.parametrize("cmd", ["simulate", "fbf-init", "optimize", "report", "run", "reproduce"])
+@pytest.mark.parametrize("cmd", ["simulate", "fbf-init", "optimize", "report", "run", "sweep"])
 def test_help_has_example(cmd):
     """Every command's help shows an example."""
     r = runner.invoke(app, [cmd, "--help"])
@@ -103,21 +103,6 @@ def test_run_default_simulation(tmp_path):
     out.rename(moved)
     r = runner.invoke(app, ["report", str(moved), "--out", str(tmp_path / "rep")])
     assert r.exit_code == 0, r.output
-
-
-def test_reproduce_command(tmp_path, cli_fails):
-    """`npslam reproduce` (what make reproduce-sim / reproduce-paper run): the table and the JSON with a row per
-    method and seed; bad seeds, methods or presets are one line and exit 1."""
-    out = tmp_path / "rep"
-    r = runner.invoke(app, ["reproduce", "sim", "--seeds", "0", "--presets", "paper", "--methods", "ol",
-                            "--workers", "1", "--out", str(out)])
-    assert r.exit_code == 0, r.output
-    saved = json.loads((out / "reproduce-sim.json").read_text())
-    assert [(row["preset"], row["seed"], row["method"]) for row in saved["rows"]] == [("paper", 0, "ol")]
-    assert "summary_paper" in saved and "preset paper" in r.stdout
-    cli_fails(["reproduce", "sim", "--seeds", "0-x", "--out", tmp_path / "a"], "--seeds 0-x")
-    cli_fails(["reproduce", "sim", "--seeds", "0", "--methods", "ol,foo", "--out", tmp_path / "b"], "run.methods", "'foo'")
-    cli_fails(["reproduce", "sim", "--seeds", "0", "--presets", "nope", "--out", tmp_path / "c"], "preset 'nope'")
 
 
 def test_run_methods_are_checked(tmp_path, cli_fails):

@@ -1,0 +1,183 @@
+"""`npslam sweep`: cells over inputs x methods x grid as Dask tasks on a LocalCluster of 2 worker processes,
+cached by their inputs' hash and config, atomic under a worker killed mid-cell."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import threading
+import time
+from pathlib import Path
+
+import pandas as pd
+import pytest
+import yaml
+from helpers import npslam_command
+
+from npslam_cli import pipeline
+from npslam_cli.config import NpslamConfig, SimulateConfig
+from npslam_cli.errors import ConfigError
+from npslam_cli.sweep import load_spec, plan, read_cell, run_sweep
+
+# small simulated logs: 300 poses of the paper's scene (a cell takes well under a second)
+SMALL = {"n_poses": 300}
+
+
+def _spec(tmp_path: Path, data: dict, name: str = "spec.yaml") -> Path:
+    path = tmp_path / name
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    """A LocalCluster of 2 worker processes, shared by the tests of this module (the kill test has its own)."""
+    from distributed import LocalCluster
+
+    c = LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0", silence_logs=50)
+    yield c
+    c.close()
+
+
+def test_sweep_table_has_every_cell_and_a_rerun_reuses_them(tmp_path, cluster):
+    spec = load_spec(_spec(tmp_path, {"inputs": [{"simulate": {"preset": "paper", "seeds": [0, 1], **SMALL}}],
+                                      "methods": ["np-graph", "ol"], "grid": {"optimize.tau": [0.5, 0.6]}}))
+    out = tmp_path / "sweep"
+    first = run_sweep(spec, out, scheduler=cluster.scheduler_address)
+    table = pd.read_parquet(out / "cells.parquet")
+    assert (first.computed, first.reused, first.failed) == (8, 0, 0)
+    assert len(table) == 8 and set(table["status"]) == {"ok"}
+    assert sorted(zip(table["seed"], table["method"], table["optimize.tau"], strict=True)) == sorted(
+        (s, m, t) for s in (0, 1) for m in ("np-graph", "ol") for t in (0.5, 0.6))
+    assert table["cell"].is_unique
+    for row in table.to_dict("records"):
+        cell = json.loads((out / row["folder"] / "cell.json").read_text())
+        assert cell["cell"] == row["cell"] and cell["ate_rmse"] == pytest.approx(row["ate_rmse"])
+        assert (out / row["folder"] / "optimize" / "objects.parquet").exists()
+        manifest = json.loads((out / row["folder"] / "manifest.json").read_text())
+        assert manifest["config"]["optimize"]["tau"] == row["optimize.tau"]
+    # ol keeps every detection as an object; np-graph merges them into the few objects that 300 poses see
+    by = table.groupby("method")["n_objects"].max()
+    assert by["ol"] == table["n_detections"].min() or by["ol"] > 10 * by["np-graph"]
+    npg = table[table["method"] == "np-graph"]
+    assert (npg["matched"] >= npg["n_objects"] - 1).all()
+    assert (out / "report" / "index.html").read_text().count("<h2>") >= 2
+    assert sorted(p.name for p in (out / "report" / "figures").iterdir()) == ["heatmap_np-graph.png", "heatmap_ol.png"]
+    before = (out / "cells.parquet").read_bytes()
+    again = run_sweep(spec, out, scheduler=cluster.scheduler_address)
+    assert (again.computed, again.reused) == (0, 8)
+    assert (out / "cells.parquet").read_bytes() == before
+    # one more grid value: only its cells run
+    wider = spec.model_copy(update={"grid": {"optimize.tau": [0.5, 0.6, 0.7]}})
+    third = run_sweep(wider, out, scheduler=cluster.scheduler_address)
+    assert (third.computed, third.reused) == (4, 8)
+
+
+def test_log_inputs_are_keyed_by_content_and_failures_stay_in_their_row(tmp_path, cluster):
+    cfg = NpslamConfig(simulate=SimulateConfig(seed=3, **SMALL))
+    log = tmp_path / "log"
+    pipeline.simulate(cfg, log)
+    broken = tmp_path / "broken"
+    broken.mkdir()
+    (broken / "measurements.parquet").write_bytes(b"not parquet")
+    spec = load_spec(_spec(tmp_path, {"inputs": [{"log": str(log)}, {"log": str(broken), "name": "broken"}],
+                                      "methods": ["ol", "oracle"]}))
+    out = tmp_path / "sweep"
+    res = run_sweep(spec, out, scheduler=cluster.scheduler_address)
+    table = res.table.set_index(["input", "method"])
+    assert table.loc[("log", "ol"), "status"] == "ok" and table.loc[("log", "oracle"), "status"] == "ok"
+    assert table.loc[("broken", "ol"), "status"] == "failed"
+    assert "measurements.parquet" in table.loc[("broken", "ol"), "error"]
+    assert res.failed == 2 and not any(p.name.startswith("broken") for p in (out / "cells").iterdir())
+    # the same log again: reused; a changed log file: its cells run again
+    assert run_sweep(spec, out, scheduler=cluster.scheduler_address).reused == 2
+    (log / "dataset.json").write_text((log / "dataset.json").read_text() + "\n")
+    assert run_sweep(spec, out, scheduler=cluster.scheduler_address).reused == 0
+
+
+def test_a_worker_killed_mid_cell_loses_no_cell(tmp_path):
+    """SIGKILL the worker process writing a cell (its pid is in the cell's temporary folder name): Dask runs the
+    task again on a worker that lives, every cell ends complete, and no temporary folder stays behind."""
+    from distributed import LocalCluster
+
+    spec = load_spec(_spec(tmp_path, {"inputs": [{"simulate": {"preset": "paper", "seeds": [0, 1, 2]}}],
+                                      "methods": ["np-graph"]}))
+    out = tmp_path / "sweep"
+    killed: list[tuple[str, bool]] = []
+    stop = threading.Event()
+
+    def killer() -> None:
+        cells = out / "cells"
+        while not stop.is_set() and not killed:
+            for p in cells.glob(".*.partial-*") if cells.is_dir() else []:
+                pid = int(p.name.split(".partial-")[1].split("-")[0])
+                if pid != os.getpid():
+                    os.kill(pid, signal.SIGKILL)
+                    time.sleep(0.2)
+                    killed.append((p.name, p.exists()))  # still there: the worker died in the middle of the cell
+                    return
+            time.sleep(0.005)
+
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0", silence_logs=50) as c:
+        t = threading.Thread(target=killer, daemon=True)
+        t.start()
+        try:
+            res = run_sweep(spec, out, scheduler=c.scheduler_address)
+        finally:
+            stop.set()
+            t.join()
+    assert killed and killed[0][1], "the worker was not killed in the middle of a cell"
+    assert res.failed == 0 and set(res.table["status"]) == {"ok"} and len(res.table) == 3
+    for row in res.table.itertuples():
+        assert read_cell(out / row.folder, row.cell) is not None
+        assert (out / row.folder / "optimize" / "poses.parquet").exists()
+    assert not list((out / "cells").glob(".*")) or all(p.name.endswith(".lock") for p in (out / "cells").glob(".*"))
+
+
+def test_spec_errors_are_one_line(tmp_path):
+    cases = [
+        ({"methods": ["ol"]}, "inputs: Field required"),
+        ({"inputs": [{"simulate": {"preset": "paper"}}], "methods": ["foo"]}, "methods.0"),
+        ({"inputs": [{"simulate": {}, "log": "x"}]}, "exactly one of simulate or log"),
+        ({"inputs": [{"simulate": {}}], "grid": {"tau": [0.5]}}, "expected section.key"),
+        ({"inputs": [{"simulate": {}}], "grid": {"optimize.tau": []}}, "at least one value"),
+    ]
+    for n, (data, msg) in enumerate(cases):
+        with pytest.raises(ConfigError, match=msg):
+            load_spec(_spec(tmp_path, data, f"s{n}.yaml"))
+    with pytest.raises(ConfigError, match="optimize.taux: unknown setting"):
+        plan(load_spec(_spec(tmp_path, {"inputs": [{"simulate": {}}], "grid": {"optimize.taux": [1]}}, "t.yaml")), tmp_path)
+    with pytest.raises(ConfigError, match="simulate.n_poses"):
+        plan(load_spec(_spec(tmp_path, {"inputs": [{"simulate": {"n_poses": 1}}]}, "u.yaml")), tmp_path)
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("inputs: [\n")
+    r = subprocess.run([*npslam_command(), "sweep", str(bad), "--out", str(tmp_path / "o")], capture_output=True, text=True)
+    assert r.returncode == 1 and r.stderr.count("\n") == 1 and "not valid YAML" in r.stderr
+    assert not (tmp_path / "o").exists()
+
+
+def test_cli_sweep_on_its_own_local_cluster(tmp_path):
+    """The command as a user runs it: a LocalCluster of 2 worker processes, the dashboard link, the tables."""
+    spec = _spec(tmp_path, {"inputs": [{"simulate": {"preset": "paper", "seeds": "0-1", **SMALL}}], "methods": ["ol"],
+                            "grid": {"optimize.tau": [0.5, 0.7]}, "heatmap": {"x": "optimize.tau", "y": "seed"}})
+    r = subprocess.run([*npslam_command(), "sweep", str(spec), "--out", str(tmp_path / "o"), "--workers", "2"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert "Dask dashboard: http" in r.stderr
+    assert "4 cells: 4 computed, 0 reused, 0 failed" in r.stdout
+    assert len(pd.read_parquet(tmp_path / "o" / "cells.parquet")) == 4
+    r = subprocess.run([*npslam_command(), "sweep", str(spec), "--out", str(tmp_path / "o")], capture_output=True, text=True)
+    assert r.returncode == 0 and "4 cells: 0 computed, 4 reused" in r.stdout and "dashboard" not in r.stderr
+
+
+def test_example_specs_plan(monkeypatch):
+    """Every spec in examples/ (the Makefile's reproductions among them) loads and plans, paths from the repo."""
+    root = Path(__file__).resolve().parent.parent
+    monkeypatch.chdir(root)
+    specs = sorted((root / "examples").glob("*.yaml"))
+    assert {"reproduce-sim.yaml", "reproduce-paper.yaml"} <= {p.name for p in specs}
+    sizes = {p.name: len(plan(load_spec(p), root / "runs" / "plan-only")) for p in specs}
+    assert sizes["reproduce-sim.yaml"] == 4 * 10 * 6 and sizes["reproduce-paper.yaml"] == 10 * 6
+    assert not (root / "runs" / "plan-only").exists()  # planning writes nothing

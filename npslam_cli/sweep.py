@@ -222,7 +222,7 @@ def plan(spec: SweepSpec, out: Path, base: dict[str, Any] | None = None, source:
         seeds: list[int | None] = list(inp.simulate.seeds) if inp.simulate is not None else [None]
         for seed in seeds:
             for point in points:
-                layers = [base or {}, spec.config, *(_dotted(k, v) for k, v in point.items())]
+                layers = [spec.config, base or {}, *(_dotted(k, v) for k, v in point.items())]  # the grid last
                 data = _overlay(*layers)
                 if inp.simulate is not None:
                     sim = _overlay(data.get("simulate", {}), inp.simulate.settings(), {"seed": seed})
@@ -466,6 +466,12 @@ def check_heatmap(spec: SweepSpec, source: str) -> None:
                               f"(grid: {', '.join(spec.grid) or 'none'})")
 
 
+def _cell_text(v: Any) -> str:
+    if isinstance(v, float):
+        return str(int(v)) if v.is_integer() and abs(v) < 1e9 else f"{v:.3f}"
+    return str(v)
+
+
 def print_sweep(console: Any, result: SweepResult) -> None:
     """A table per method over the grid (the presets' acceptance tables for a sweep without a grid), then
     the counts and where everything is."""
@@ -478,7 +484,7 @@ def print_sweep(console: Any, result: SweepResult) -> None:
         for col in t.columns:
             rt.add_column(str(col), justify="right")
         for row in t.itertuples(index=False):
-            rt.add_row(*[f"{v:.3f}" if isinstance(v, float) else str(v) for v in row])
+            rt.add_row(*[_cell_text(v) for v in row])
         console.print(rt)
     if not result.params and "preset" in result.table.columns:
         from npslam_cli.reproduce import print_tables
@@ -487,9 +493,12 @@ def print_sweep(console: Any, result: SweepResult) -> None:
         presets = tuple(dict.fromkeys(str(p) for p in result.table["preset"].dropna()))
         if presets:
             print_tables(console, {"rows": rows}, presets, tuple(dict.fromkeys(result.table["method"])))
-    elif acceptance(result.table, result.params):
+    else:
         for label, summ in acceptance(result.table, result.params):
-            console.print(f"acceptance {label}: " + ", ".join(f"{k}={v}" for k, v in summ.items()))
+            judged = {m: summ[m] for m in ("np-graph", "mu2016") if m in summ}
+            verdict = "" if "accepted" not in summ else (" (np-graph accepted)" if summ["accepted"] else " (np-graph NOT accepted)")
+            console.print(f"acceptance {label}, seeds passing of {summ['seeds']}{verdict}: " + "; ".join(
+                f"{m} " + ", ".join(f"{k} {v}" for k, v in crit.items()) for m, crit in judged.items()))
     skipped = int((result.table["status"] == "skipped").sum())
     console.print(f"{len(result.table)} cells: {result.computed} computed, {result.reused} reused, {result.failed} failed"
                   + (f", {skipped} skipped (the oracle needs ground-truth associations)" if skipped else ""))

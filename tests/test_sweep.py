@@ -181,3 +181,19 @@ def test_example_specs_plan(monkeypatch):
     sizes = {p.name: len(plan(load_spec(p), root / "runs" / "plan-only")) for p in specs}
     assert sizes["reproduce-sim.yaml"] == 4 * 10 * 6 and sizes["reproduce-paper.yaml"] == 10 * 6
     assert not (root / "runs" / "plan-only").exists()  # planning writes nothing
+
+
+def test_plan_layers_and_keys(tmp_path):
+    """spec config < --config/--set < grid; a preset's own defaults fill what no layer sets; the cell key
+    follows the settings a cell reads, and not the name it is shown under."""
+    spec = load_spec(_spec(tmp_path, {"inputs": [{"simulate": {"preset": "aliasing", "seeds": [0]}}], "methods": ["ol"],
+                                      "config": {"optimize": {"tau": 0.3, "max_iters": 4}},
+                                      "grid": {"optimize.tau": [0.6], "simulate.meas_sigma": [0.1, 0.2]}}))
+    cells = plan(spec, tmp_path / "o", {"optimize": {"tau": 0.4, "max_iters": 6}})
+    assert [c.config["optimize"]["tau"] for c in cells] == [0.6, 0.6]
+    assert {c.config["optimize"]["max_iters"] for c in cells} == {6}
+    assert [c.log_job.simulate["meas_sigma"] for c in cells] == [0.1, 0.2]
+    assert {c.config["simulate"]["n_poses"] for c in cells} == {SimulateConfig.PRESET_DEFAULTS["aliasing"]["n_poses"]}
+    assert cells[0].key != cells[1].key and cells[0].log_job.key != cells[1].log_job.key
+    renamed = spec.model_copy(update={"inputs": [spec.inputs[0].model_copy(update={"name": "office"})]})
+    assert [c.key for c in plan(renamed, tmp_path / "o", {"optimize": {"tau": 0.4, "max_iters": 6}})] == [c.key for c in cells]

@@ -56,19 +56,17 @@ def method_tables(table: pd.DataFrame, params: list[str]) -> dict[str, pd.DataFr
     return out
 
 
-def _heat(ax: Any, grid: pd.DataFrame, title: str) -> None:
+def _heat(ax: Any, grid: pd.DataFrame, title: str, vmin: float | None = None) -> None:
     vals = grid.to_numpy(dtype=float)
-    im = ax.imshow(vals, cmap="viridis_r", aspect="auto", origin="lower")
+    im = ax.imshow(vals, cmap="viridis_r", aspect="auto", origin="lower", vmin=vmin)
     ax.set_xticks(range(grid.shape[1]), [str(c) for c in grid.columns], rotation=30, ha="right", fontsize=8)
     ax.set_yticks(range(grid.shape[0]), [str(i) for i in grid.index], fontsize=8)
     ax.set_xlabel(str(grid.columns.name))
     ax.set_ylabel(str(grid.index.name))
     ax.set_title(title, fontsize=10)
-    finite = vals[np.isfinite(vals)]
-    mid = float(np.nanmean(finite)) if finite.size else 0.0
     for (i, j), v in np.ndenumerate(vals):
-        if np.isfinite(v):
-            ax.text(j, i, f"{v:.3g}", ha="center", va="center", fontsize=7, color="white" if v > mid else "black")
+        if np.isfinite(v):  # white on the dark end of the colour map
+            ax.text(j, i, f"{v:.3g}", ha="center", va="center", fontsize=7, color="white" if im.norm(v) > 0.6 else "black")
     plt.colorbar(im, ax=ax, fraction=0.046, pad=0.04)
 
 
@@ -87,7 +85,7 @@ def heatmaps(table: pd.DataFrame, params: list[str], folder: Path, x: str | None
         fig, axs = plt.subplots(1, len(shown), figsize=(5.2 * len(shown), 4.0), squeeze=False)
         for ax, (col, title) in zip(axs[0], shown, strict=True):
             grid = rows.pivot_table(index=y, columns=x, values=col, aggfunc="mean", sort=True)
-            _heat(ax, grid, f"{method}: mean {title}")
+            _heat(ax, grid, f"{method}: mean {title}", 0.0 if col == "count_abs" else None)  # a count error of 0 is best
         fig.tight_layout()
         name = f"heatmap_{str(method).replace(' ', '_')}.png"
         fig.savefig(folder / name, dpi=DPI, metadata={"Software": None})
@@ -109,7 +107,8 @@ def acceptance(table: pd.DataFrame, params: list[str]) -> list[tuple[str, dict[s
             continue
         points = [((), rows)] if not keys else list(rows.groupby(keys, sort=True, dropna=False))
         for point, sub in points:
-            label = str(preset) + "".join(f", {k}={v}" for k, v in zip(keys, np.atleast_1d(point), strict=False))
+            values = point if isinstance(point, tuple) else (point,)
+            label = str(preset) + "".join(f", {k}={v}" for k, v in zip(keys, values, strict=False))
             summ = summary(sub.to_dict("records"), str(preset))
             if any(m in summ for m in ("np-graph", "mu2016")):
                 out.append((label, summ))

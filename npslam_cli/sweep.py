@@ -182,7 +182,6 @@ class LogJob:
 class Cell:
     """One input x method x grid point: its config, log and folder."""
 
-    index: int
     input: str
     kind: str
     preset: str | None
@@ -206,10 +205,6 @@ def cell_key(log_key: str, cfg: NpslamConfig) -> str:
     """The cache key of a cell: its log's content (or simulation) hash, the resolved sections a cell reads, the
     npslam version."""
     return _digest({"log": log_key, "version": __version__, **{s: getattr(cfg, s).model_dump(mode="json") for s in CELL_SECTIONS}})
-
-
-def _slug(text: str) -> str:
-    return "".join(c if c.isalnum() or c in "-_." else "_" for c in text)[:40]
 
 
 def plan(spec: SweepSpec, out: Path, base: dict[str, Any] | None = None, source: str = "spec") -> list[Cell]:
@@ -236,7 +231,7 @@ def plan(spec: SweepSpec, out: Path, base: dict[str, Any] | None = None, source:
                     sources = [folder_hash(p) for p in _sources(cfg)]
                     lkey = _digest({"simulate": resolved, "sources": sources, "version": __version__})
                     name = inp.name or f"{cfg.simulate.preset}-s{seed}"
-                    log_dir = str(out / "logs" / f"{_slug(name)}-{lkey[:12]}")
+                    log_dir = str(out / "logs" / f"{cfg.simulate.preset}-s{seed}-{lkey[:12]}")
                     log_job = LogJob(lkey, log_dir, sim)
                     kind, preset = "simulate", cfg.simulate.preset
                 else:
@@ -250,9 +245,9 @@ def plan(spec: SweepSpec, out: Path, base: dict[str, Any] | None = None, source:
                 for method in spec.methods:
                     mcfg = cfg.model_copy(update={"optimize": cfg.optimize.model_copy(update={"method": method})})
                     key = cell_key(lkey, mcfg)
-                    folder = str(out / "cells" / f"{_slug(name)}-{method}-{key[:12]}")
-                    cells.append(Cell(len(cells), name, kind, preset, seed, method, point, mcfg.model_dump(mode="json"), key,
-                                      folder, log_dir, log_job))
+                    folder = str(out / "cells" / f"{method}-{key[:16]}")  # by key alone: a renamed input reuses it
+                    cells.append(Cell(name, kind, preset, seed, method, point, mcfg.model_dump(mode="json"), key, folder,
+                                      log_dir, log_job))
     return cells
 
 

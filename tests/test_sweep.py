@@ -90,7 +90,7 @@ def test_log_inputs_are_keyed_by_content_and_failures_stay_in_their_row(tmp_path
     assert table.loc[("log", "ol"), "status"] == "ok" and table.loc[("log", "oracle"), "status"] == "ok"
     assert table.loc[("broken", "ol"), "status"] == "failed"
     assert "measurements.parquet" in table.loc[("broken", "ol"), "error"]
-    assert res.failed == 2 and not any(p.name.startswith("broken") for p in (out / "cells").iterdir())
+    assert res.failed == 2 and len(list((out / "cells").iterdir())) == 2  # the failed cells leave no folder
     # the same log again: reused; a changed log file: its cells run again
     assert run_sweep(spec, out, scheduler=cluster.scheduler_address).reused == 2
     (log / "dataset.json").write_text((log / "dataset.json").read_text() + "\n")
@@ -196,4 +196,5 @@ def test_plan_layers_and_keys(tmp_path):
     assert {c.config["simulate"]["n_poses"] for c in cells} == {SimulateConfig.PRESET_DEFAULTS["aliasing"]["n_poses"]}
     assert cells[0].key != cells[1].key and cells[0].log_job.key != cells[1].log_job.key
     renamed = spec.model_copy(update={"inputs": [spec.inputs[0].model_copy(update={"name": "office"})]})
-    assert [c.key for c in plan(renamed, tmp_path / "o", {"optimize": {"tau": 0.4, "max_iters": 6}})] == [c.key for c in cells]
+    again = plan(renamed, tmp_path / "o", {"optimize": {"tau": 0.4, "max_iters": 6}})
+    assert [(c.key, c.folder) for c in again] == [(c.key, c.folder) for c in cells] and again[0].input == "office"

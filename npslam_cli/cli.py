@@ -294,6 +294,25 @@ def report_cmd(
         out_console.print(f"report: {out / 'report.html'}  ({len(rep.figures)} figures, map.mcap for Foxglove)")
 
 
+@app.command("export")
+def export_cmd(
+    run: Annotated[Path, typer.Argument(help="optimize / fbf-init output folder")],
+    fmt: Annotated[str | None, typer.Option("--format", "-f", help="csv | json | ply | mcap (default: --out's extension)")] = None,
+    out: Annotated[Path | None, typer.Option("--out", "-o", help="output file (default: RUN/objects.<format>)")] = None,
+    force: Annotated[bool, typer.Option("--force", help="replace an existing file", rich_help_panel="Output")] = False,
+) -> None:
+    """The object map (class, position, covariance, posterior) for other tools: CSV, JSON, PLY, or MCAP
+    (vision_msgs/Detection3DArray).
+
+    Example: [bold]npslam export runs/np --format ply[/bold]  (writes runs/np/objects.ply)
+    """
+    from npslam_cli import export
+
+    with error_boundary():
+        path, m = export.export(run, fmt, out, force)
+        out_console.print(f"exported {len(m.objects)} objects ({m.method}, frame {m.frame_id}) to {path}")
+
+
 @app.command("run")
 def run_cmd(
     log: Annotated[Path | None, typer.Argument(help="measurement log or dataset (default: simulate the paper preset)")] = None,

@@ -7,9 +7,14 @@ import pandas as pd
 
 from npslam_cli.core.class_model import class_posterior
 from npslam_cli.core.geometry import POSE_COLUMNS
-from npslam_cli.core.optimize.problem import Problem
+from npslam_cli.core.optimize.problem import GraphNoise, Problem, object_covariances, solved_object_covariances
 from npslam_cli.io.artifacts import MapResult
 from npslam_cli.timing import current_parts, timed
+
+# the marginal covariance of each object's position in the map frame (m^2), upper triangle: objects.parquet's
+# columns (map.mcap draws the ellipses from them, `npslam export` carries them)
+COV_COLUMNS = ("cov_xx", "cov_xy", "cov_xz", "cov_yy", "cov_yz", "cov_zz")
+_COV_INDEX = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
 
 
 @timed("tables")
@@ -53,6 +58,38 @@ def tables(p: Problem, poses: np.ndarray, assign: np.ndarray, locations: dict[in
     return pose_df, obj_df, assoc
 
 
+def final_covariances(p: Problem, poses: np.ndarray, rows: np.ndarray, locations: np.ndarray, method: str) -> np.ndarray:
+    """(K, 3, 3) marginal covariance of each final object (z-terms 0 on planar logs), from the factor graph of
+    the final association at the final estimate: the last solve's graph (and its Marginals, which np-graph's
+    merge step may already hold) when the map is that solve's, else that graph rebuilt with the method's noise
+    (fbf-init and ol: dead reckoning, one object per detection; mu2016: its published constants)."""
+    K, d = len(locations), p.dim
+    cov = solved_object_covariances(p, poses, rows, K)
+    if cov is None:
+        cov = object_covariances(p, poses, rows, locations, _method_noise(method))
+    out = np.zeros((K, 3, 3))
+    out[:, :d, :d] = 0.5 * (cov + np.transpose(cov, (0, 2, 1)))  # gtsam's inverse is symmetric to rounding
+    return out
+
+
+def _method_noise(method: str) -> GraphNoise | None:
+    """The noise of a method's graph where it is not the problem's."""
+    if method == "mu2016":
+        from npslam_cli.core.optimize.mu2016 import MEAS_SIGMA, ODOM_SIGMA  # mu2016 imports this module
+
+        return GraphNoise(float(ODOM_SIGMA), float(ODOM_SIGMA), float(MEAS_SIGMA))
+    return None
+
+
+def with_covariances(objects: pd.DataFrame, cov: np.ndarray) -> pd.DataFrame:
+    """The objects table with the COV_COLUMNS of (K, 3, 3) covariances, after `var`."""
+    out = objects.copy()
+    at = list(out.columns).index("var") + 1
+    for n, (name, (i, j)) in enumerate(zip(COV_COLUMNS, _COV_INDEX, strict=True)):
+        out.insert(at + n, name, cov[:, i, j].astype("float64"))
+    return out
+
+
 def iteration_frames(it: int, assoc: pd.DataFrame, objs: pd.DataFrame,
                       poses: pd.DataFrame) -> tuple[pd.DataFrame, pd.DataFrame, pd.DataFrame]:
     """The association, objects and trajectory after iteration `it`, tagged with it."""
@@ -68,6 +105,8 @@ def finish(p: Problem, poses: np.ndarray, assign: np.ndarray, locations: dict[in
             keep: dict[int, bool], alpha: np.ndarray, evidence: np.ndarray, method: str,
             history: list[dict[str, float]], it_tables: list[tuple[pd.DataFrame, pd.DataFrame, pd.DataFrame]]) -> MapResult:
     pose_df, obj_df, assoc = tables(p, poses, assign, locations, keep, alpha, evidence)
+    obj_df = with_covariances(obj_df, final_covariances(p, poses, assoc["object"].to_numpy(),
+                                                        obj_df[["x", "y", "z"]].to_numpy(dtype=float), method))
     # wall times leave the tables (they would make reruns differ): to MapResult.timing / timing.json
     seconds = [float(row.pop("seconds", 0.0)) for row in history]
     iters = pd.DataFrame(history).astype({"iteration": "int64", "n_objects": "int64", "n_inliers": "int64",

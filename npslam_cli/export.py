@@ -1,0 +1,287 @@
+"""`npslam export`: a run's object map (class, position, covariance, posterior) in the formats other tools read.
+
+- csv: one row per object (`object, label, x, y, z, cov_xx .. cov_zz, n_measurements, p_false, p_<class>`);
+- json: strict JSON (no NaN) with the frame, the run's method and provenance, one record per object;
+- ply: an ASCII PLY point per object (open3d, CloudCompare, MeshLab read it): the label as an index into
+  the classes, which the header's comments list;
+- mcap: one ROS 2 `vision_msgs/msg/Detection3DArray` (Humble) at the recording's final stamp, frame `map`.
+
+The positions and covariances are in the map frame (m, m^2), as objects.parquet has them. Library code:
+it raises the project's errors and prints nothing. The file is written beside its target under a temporary
+name and renamed into place at the end; an existing file is kept unless `force`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import uuid
+from collections.abc import Callable
+from contextlib import suppress
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from npslam_cli.errors import ConfigError, InputError, OutputError, OutputExistsError
+from npslam_cli.io.artifacts import read_map
+from npslam_cli.stage import check_output, read_manifest, sha256
+
+FORMATS = ("csv", "json", "ply", "mcap")
+COV_COLUMNS = ("cov_xx", "cov_xy", "cov_xz", "cov_yy", "cov_yz", "cov_zz")
+FRAME_ID = "map"
+TOPIC = "/objects"
+DETECTIONS = "vision_msgs/msg/Detection3DArray"
+MAP_STAGES = ("fbf-init", "optimize")
+# what read_map reads from a run folder (an output may be none of these)
+_RUN_FILES = ("poses.parquet", "objects.parquet", "associations.parquet", "iterations.parquet",
+              "iteration_associations.parquet", "iteration_objects.parquet", "iteration_poses.parquet", "manifest.json")
+_PSD_TOL = 1e-9  # relative: eigenvalues above -tol * the largest are rounding
+
+# vision_msgs 4.x (ROS 2 Humble) 3D messages, which npslam_cli.io.mcap does not register (its VISION_MSGS are 2D)
+VISION_MSGS_3D = {
+    "vision_msgs/msg/BoundingBox3D": "geometry_msgs/Pose center\ngeometry_msgs/Vector3 size\n",
+    "vision_msgs/msg/Detection3D": "std_msgs/Header header\nvision_msgs/ObjectHypothesisWithPose[] results\n"
+                                   "vision_msgs/BoundingBox3D bbox\nstring id\n",
+    "vision_msgs/msg/Detection3DArray": "std_msgs/Header header\nvision_msgs/Detection3D[] detections\n",
+}
+
+
+@dataclass
+class ObjectMap:
+    """A run's objects as export writes them: `objects` has the CSV's columns, in its order."""
+
+    objects: pd.DataFrame
+    classes: list[str]
+    method: str
+    stamp: float  # the recording's final stamp (s): the map after the whole log
+    provenance: dict[str, Any] = field(default_factory=dict)
+    frame_id: str = FRAME_ID
+
+    def covariances(self) -> np.ndarray:
+        """(K, 3, 3) covariance matrices from the cov_* columns."""
+        return _matrices(self.objects[list(COV_COLUMNS)].to_numpy(dtype=float))
+
+
+def _matrices(c: np.ndarray) -> np.ndarray:
+    xx, xy, xz, yy, yz, zz = c.T
+    return np.stack([np.stack([xx, xy, xz], -1), np.stack([xy, yy, yz], -1), np.stack([xz, yz, zz], -1)], -2)
+
+
+def read_object_map(run: Path) -> ObjectMap:
+    """The object map of an fbf-init or optimize output folder (read and validated by io.artifacts.read_map)."""
+    run = Path(run)
+    if not run.is_dir():
+        raise InputError(run, "not a folder (expected an fbf-init or optimize output)")
+    manifest = read_manifest(run)
+    if manifest is not None and manifest["stage"] not in MAP_STAGES:
+        raise InputError(run / "manifest.json", f"a {manifest['stage']} output, not an fbf-init or optimize output "
+                         "(export one of the optimize-* or fbf folders)")
+    result = read_map(run)
+    objs = result.objects
+    path = run / "objects.parquet"
+    missing = [c for c in COV_COLUMNS if c not in objs.columns]
+    if missing:
+        raise InputError(path, f"no column(s) {', '.join(missing)}: a map written before npslam kept object "
+                         "covariances (rerun optimize or fbf-init)")
+    classes = [str(c)[2:] for c in objs.columns if str(c).startswith("p_") and c != "p_false"]
+    unknown = ~objs["label"].isin(classes)
+    if unknown.any():
+        row = int(np.flatnonzero(unknown.to_numpy())[0])
+        raise InputError(path, f"row {row}, column label: {objs['label'].iloc[row]!r} has no p_<class> column")
+    cov = _matrices(objs[list(COV_COLUMNS)].to_numpy(dtype=float))
+    if len(cov):
+        eig = np.linalg.eigvalsh(cov)
+        bad = eig[:, 0] < -_PSD_TOL * np.maximum(np.abs(eig).max(axis=1), 1e-300)
+        if bad.any():
+            row = int(np.flatnonzero(bad)[0])
+            raise InputError(path, f"row {row} (object {int(objs['object'].iloc[row])}): cov_xx .. cov_zz is not a "
+                             f"positive semi-definite covariance (eigenvalue {eig[row, 0]:.3g} m^2)")
+    cols = ["object", "label", "x", "y", "z", *COV_COLUMNS, "n_measurements", "p_false", *(f"p_{c}" for c in classes)]
+    stamps = result.poses["stamp"].to_numpy(dtype=float)
+    prov: dict[str, Any] = {"objects_sha256": sha256(path)}
+    if manifest is not None:
+        prov.update({k: manifest[k] for k in ("stage", "npslam_version", "log") if k in manifest})
+        prov["config"] = manifest.get("config", {})
+    return ObjectMap(objs[cols].reset_index(drop=True), classes, result.method, float(stamps.max()), prov)
+
+
+# --- the formats ------------------------------------------------------------------------------------------
+
+def to_csv(m: ObjectMap, path: Path) -> None:
+    """One row per object, floats written to round-trip exactly."""
+    m.objects.to_csv(path, index=False, lineterminator="\n")
+
+
+def _finite(v: Any) -> float | None:
+    return float(v) if math.isfinite(float(v)) else None
+
+
+def json_document(m: ObjectMap, run: Path | None = None) -> dict[str, Any]:
+    """The JSON export as a dict (no NaN: a missing number is None)."""
+    cov = m.covariances()
+    objects = []
+    for n, r in enumerate(m.objects.to_dict("records")):
+        objects.append({
+            "object": int(r["object"]), "label": str(r["label"]),
+            "position": [_finite(r["x"]), _finite(r["y"]), _finite(r["z"])],
+            "covariance": [[_finite(v) for v in line] for line in cov[n].tolist()],
+            "n_measurements": int(r["n_measurements"]), "p_false": _finite(r["p_false"]),
+            "p_class": {c: _finite(r[f"p_{c}"]) for c in m.classes},
+        })
+    doc: dict[str, Any] = {"frame_id": m.frame_id, "stamp": m.stamp, "method": m.method, "classes": m.classes,
+                           "units": {"position": "m", "covariance": "m^2"}, "provenance": dict(m.provenance),
+                           "objects": objects}
+    if run is not None:
+        doc["provenance"]["run"] = str(run)
+    return doc
+
+
+def to_json(m: ObjectMap, path: Path, run: Path | None = None) -> None:
+    """Strict JSON (allow_nan=False): frame, stamp, method, classes, provenance and one record per object."""
+    path.write_text(json.dumps(json_document(m, run), indent=2, allow_nan=False) + "\n")
+
+
+def ply_properties(m: ObjectMap) -> list[tuple[str, str]]:
+    """(PLY type, name) of each vertex property, in order; p_class_<i> is the posterior of classes[i]."""
+    props = [("double", "x"), ("double", "y"), ("double", "z"), ("int", "object"), ("int", "label")]
+    props += [("double", c) for c in COV_COLUMNS]
+    props += [("int", "n_measurements"), ("double", "p_false")]
+    return props + [("double", f"p_class_{i}") for i in range(len(m.classes))]
+
+
+def to_ply(m: ObjectMap, path: Path) -> None:
+    """ASCII PLY: one vertex per object; `label` indexes the `comment class <i> <name>` lines."""
+    props = ply_properties(m)
+    head = ["ply", "format ascii 1.0", f"comment npslam object map, frame_id {m.frame_id}, method {m.method}, "
+            f"stamp {m.stamp!r}", "comment label is an index into the classes below; p_class_<i> is p(classes[i])"]
+    head += [f"comment class {i} {c}" for i, c in enumerate(m.classes)]
+    head += [f"element vertex {len(m.objects)}"] + [f"property {t} {n}" for t, n in props] + ["end_header"]
+    o = m.objects
+    index = {c: i for i, c in enumerate(m.classes)}
+    cols: list[list[str]] = [
+        [repr(float(v)) for v in o["x"]], [repr(float(v)) for v in o["y"]], [repr(float(v)) for v in o["z"]],
+        [str(int(v)) for v in o["object"]], [str(index[str(v)]) for v in o["label"]],
+    ]
+    cols += [[repr(float(v)) for v in o[c]] for c in COV_COLUMNS]
+    cols += [[str(int(v)) for v in o["n_measurements"]], [repr(float(v)) for v in o["p_false"]]]
+    cols += [[repr(float(v)) for v in o[f"p_{c}"]] for c in m.classes]
+    lines = [" ".join(vals) for vals in zip(*cols, strict=True)] if len(o) else []
+    path.write_text("\n".join(head + lines) + "\n")
+
+
+def _register_detection3d() -> None:
+    """Add the vision_msgs 3D definitions to npslam's typestore (once; io.mcap.msgdef reads them from there)."""
+    from rosbags.typesys import get_types_from_msg
+
+    from npslam_cli.io.mcap import typestore
+
+    ts = typestore()
+    types: dict[str, Any] = {}
+    for name, text in VISION_MSGS_3D.items():
+        if name not in ts.fielddefs:
+            types.update(get_types_from_msg(text, name))
+    if types:
+        ts.register(types)
+
+
+def detection_array(m: ObjectMap) -> dict[str, Any]:
+    """The map as a vision_msgs/Detection3DArray message (a dict for the encoder): per object a Detection3D
+    whose bbox centre is its position (identity orientation, size 0: npslam estimates no extent), results[0] its
+    class (class_id = label, score = 1 - p_false) with the position's covariance in the pose's 6x6 (x, y, z
+    block; the rotation, which is not estimated, 0), and id the object id."""
+    from npslam_cli.io import cdr
+
+    sec, nsec = cdr.stamp(m.stamp)
+    header = {"stamp": {"sec": sec, "nanosec": nsec}, "frame_id": m.frame_id}
+    ident = {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}
+    cov6 = np.zeros((len(m.objects), 6, 6))
+    cov6[:, :3, :3] = m.covariances()
+    dets = []
+    for n, r in enumerate(m.objects.to_dict("records")):
+        pose = {"position": {"x": float(r["x"]), "y": float(r["y"]), "z": float(r["z"])}, "orientation": ident}
+        dets.append({"header": header, "id": str(int(r["object"])),
+                     "results": [{"hypothesis": {"class_id": str(r["label"]), "score": 1.0 - float(r["p_false"])},
+                                  "pose": {"pose": pose, "covariance": cov6[n].ravel().tolist()}}],
+                     "bbox": {"center": pose, "size": {"x": 0.0, "y": 0.0, "z": 0.0}}})
+    return {"header": header, "detections": dets}
+
+
+def to_mcap(m: ObjectMap, path: Path) -> None:
+    """One Detection3DArray on TOPIC at the recording's final stamp (log time = header stamp)."""
+    from npslam_cli.io import cdr
+    from npslam_cli.io.mcap import Writer
+
+    _register_detection3d()
+    sec, nsec = cdr.stamp(m.stamp)
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.write(TOPIC, DETECTIONS, detection_array(m), sec * 1_000_000_000 + nsec)
+        w.finish()
+
+
+# --- the command ------------------------------------------------------------------------------------------
+
+def resolve_format(fmt: str | None, out: Path | None) -> str:
+    """The format asked for, else the one `out`'s extension names."""
+    if fmt is None:
+        ext = out.suffix.lstrip(".").lower() if out is not None else ""
+        if ext not in FORMATS:
+            raise ConfigError(f"--format: give one of {', '.join(FORMATS)} (or an --out file ending in one)")
+        return ext
+    if fmt.lower() not in FORMATS:
+        raise ConfigError(f"--format: {fmt!r} is not one of {', '.join(FORMATS)}")
+    return fmt.lower()
+
+
+def write_atomic(out: Path, inputs: list[Path], force: bool, write: Callable[[Path], None]) -> None:
+    """`write(tmp)` a temporary file beside `out`, then move it to `out`: never over an input, never over an
+    existing file without `force` (checked before any work and again at the rename, which a hard link makes
+    refuse an existing file), nothing left behind on an error or Ctrl-C."""
+    check_output(out, inputs, force)
+    if out.is_dir():
+        raise OutputError(out, "is a folder: give a file name with --out")
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise OutputError(out, f"cannot create its folder ({exc.strerror})") from exc
+    tmp = out.parent / f".{out.name}.partial-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+    try:
+        write(tmp)
+        if force:
+            os.replace(tmp, out)
+            return
+        try:
+            os.link(tmp, out)  # atomic, and fails when out appeared meanwhile
+        except FileExistsError:
+            raise OutputExistsError(out) from None
+        except OSError:  # a file system without hard links
+            if out.exists():
+                raise OutputExistsError(out) from None
+            os.replace(tmp, out)
+    finally:
+        with suppress(FileNotFoundError):
+            tmp.unlink()
+
+
+WRITERS: dict[str, Callable[[ObjectMap, Path], None]] = {"csv": to_csv, "ply": to_ply, "mcap": to_mcap}
+
+
+def export(run: Path, fmt: str | None = None, out: Path | None = None, force: bool = False) -> tuple[Path, ObjectMap]:
+    """`npslam export`: the object map of `run` as `fmt` (csv | json | ply | mcap; default: from `out`'s
+    extension) in `out` (default RUN/objects.<fmt>). Returns the file written and the map."""
+    run = Path(run)
+    kind = resolve_format(fmt, out)
+    target = Path(out) if out is not None else run / f"objects.{kind}"
+    inputs = [run / f for f in _RUN_FILES if (run / f).exists()]
+    check_output(target, inputs, force)  # before reading anything: a mistake costs nothing
+    m = read_object_map(run)
+    if kind == "json":
+        rel = Path(os.path.relpath(os.path.abspath(run), os.path.abspath(target.parent)))
+        write_atomic(target, inputs, force, lambda p: to_json(m, p, rel))
+    else:
+        write_atomic(target, inputs, force, lambda p: WRITERS[kind](m, p))
+    return target, m

@@ -51,14 +51,16 @@ reproduce-paper: $(STAMP)
 reproduce-office: $(STAMP)
 	$(VENV)/bin/npslam run $(SHARED)/mu2016_stata_objects --out runs/reproduce-office --methods ol,r-slam,mu2016,np-graph --force
 
-# TUM fr3/cabinet keyframes: detect-ingest (RGB-D odometry) -> fbf-init -> optimize (each method) -> report.
+# TUM fr3/cabinet keyframes: detect-ingest (RGB-D odometry, the surveyed cuboid as the true object) -> fbf-init ->
+# optimize (each method) -> report.
 # Hard label counts: YOLOv2's scores at its 0.15 threshold are not probabilities (see the README).
 CAB := $(SHARED)/tum_fr3_cabinet_cubeslam
 CAB_OUT := runs/reproduce-cabinet
 CAB_SET := --set optimize.soft_counts=false
 reproduce-cabinet: $(STAMP)
 	$(VENV)/bin/npslam detect-ingest $(CAB) $(CAB_OUT)/log --intrinsics tum-fr3 --label cabinet \
-	  --groundtruth $(CAB)/truth_cam_poses.txt --odometry rgbd --force
+	  --groundtruth $(CAB)/truth_cam_poses.txt --groundtruth-objects $(CAB)/truth_objects_benchun123.txt \
+	  --odometry rgbd --force
 	$(VENV)/bin/npslam fbf-init $(CAB_OUT)/log $(CAB_OUT)/fbf $(CAB_SET) --force
 	for m in ol r-slam nn np-graph; do \
 	  $(VENV)/bin/npslam optimize $(CAB_OUT)/fbf $(CAB_OUT)/optimize-$$m --method $$m $(CAB_SET) --force || exit 1; done

@@ -204,6 +204,9 @@ def detect_ingest_cmd(
     label: Annotated[str | None, typer.Option(help="label for detections without a class column")] = None,
     odometry: Annotated[str | None, typer.Option(help="TUM file | rgbd | groundtruth | recording")] = None,
     groundtruth: Annotated[Path | None, typer.Option(help="TUM ground-truth trajectory")] = None,
+    groundtruth_objects: Annotated[Path | None, typer.Option(
+        "--groundtruth-objects", help="ground-truth objects in the ground truth's frame: cuboid rows 'x y z yaw sx sy sz' "
+        "or a CSV/Parquet table object,label,x,y,z")] = None,
     fmt: Annotated[str | None, typer.Option("--format", help="tum | ros2-mcap (default: detected)")] = None,
     config: ConfigOpt = None,
     sets: SetOpt = None,
@@ -213,16 +216,25 @@ def detect_ingest_cmd(
 
     Example: [bold]npslam detect-ingest ../shared/data/tum_fr3_cabinet_cubeslam runs/cabinet --intrinsics tum-fr3
     --label cabinet --groundtruth ../shared/data/tum_fr3_cabinet_cubeslam/truth_cam_poses.txt[/bold]
+
+    Again, the same: [bold]npslam detect-ingest ../shared/data/tum_fr3_cabinet_cubeslam runs/cabinet2 -c runs/cabinet/config.yaml[/bold]
+    (config.yaml records every option; options given now replace its settings)
     """
     from npslam_cli import pipeline
     from npslam_cli.reporting.tables import print_ingest_summary
 
     with error_boundary():
+        files = {"detections": detections, "intrinsics": intrinsics, "groundtruth": groundtruth,
+                 "groundtruth_objects": groundtruth_objects}
         cfg = _config(config, sets, ingest={"format": fmt, "detections_format": detections_format, "classes": classes,
-                                      "label": label, "odometry": odometry})
+                                            "label": label, "odometry": odometry,
+                                            **{k: str(v) for k, v in files.items() if v is not None}})
         with _progress() as progress:
-            res = pipeline.detect_ingest(cfg, dataset, out, detections, intrinsics, groundtruth, force, progress)
+            res = pipeline.detect_ingest(cfg, dataset, out, force=force, progress=progress)
         print_ingest_summary(out_console, res.summary, out)
+        if "ground_truth_objects" in res.summary:
+            out_console.print(f"ground truth: {res.summary['ground_truth_objects']} object(s); gt_object "
+                              f"{res.summary['gt_object']}")
 
 
 @app.command("fbf-init")

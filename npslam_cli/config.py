@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import difflib
+import os
 import re
 from collections.abc import Iterable
 from pathlib import Path
@@ -140,10 +141,31 @@ class ReportConfig(_Section):
         return self
 
 
+# the keywords of ingest settings that otherwise name a file (see IngestConfig.FILE_SETTINGS)
+ODOMETRY_SOURCES = ("rgbd", "groundtruth", "recording")
+INTRINSICS_PRESETS = ("tum-fr1", "tum-fr2", "tum-fr3")
+CLASS_MAPS = ("coco80", "coco91")
+_NUMBERS = re.compile(r"\s*[-+0-9.eE]+(\s*,\s*[-+0-9.eE]+)+\s*")  # fx,fy,cx,cy
+
+
 class IngestConfig(_Section):
     """detect-ingest: RGB-D boxes to centroid measurements (docs/method.md, 'The real-world experiment')."""
 
+    # settings that name a file unless they hold one of these keywords (or numbers): in a config file they are
+    # relative to the file's folder, and a stage's config.yaml writes them relative to its own folder
+    FILE_SETTINGS: ClassVar[dict[str, tuple[str, ...]]] = {
+        "detections": (), "intrinsics": INTRINSICS_PRESETS, "groundtruth": (), "groundtruth_objects": (),
+        "odometry": ODOMETRY_SOURCES, "classes": CLASS_MAPS}
+
     format: str | None = Field(None, description="recording format (default: detected): tum | ros2-mcap")
+    detections: str | None = Field(None, description="detection log: a folder of per-frame .txt, COCO .json or "
+                                   ".csv/.parquet (default: found in the recording's folder)")
+    intrinsics: str | None = Field(None, description="fx,fy,cx,cy | tum-fr1/2/3 | a YAML/JSON file (default: the "
+                                   "recording's CameraInfo, or intrinsics.yaml in its folder)")
+    groundtruth: str | None = Field(None, description="TUM ground-truth trajectory (T_world_cam)")
+    groundtruth_objects: str | None = Field(
+        None, description="ground-truth objects, in the ground-truth trajectory's frame: cuboid rows "
+                          "'x y z yaw sx sy sz' (label: ingest.label) or a CSV/Parquet table object,label,x,y,z")
     detections_format: str | None = Field(
         None, description="yolo-txt | cubeslam-txt | coco-json | table (default: detected)")
     classes: str = Field("coco80", description="class-id names: coco80 (darknet order), coco91 (COCO ids) or a file")
@@ -286,8 +308,55 @@ def load_config(path: Path | None, overrides: dict[str, dict[str, Any]] | None =
                 raise ConfigError(f"{path}: {section}: expected a mapping of settings (e.g. {section}: {{key: value}}), "
                                   f"found {values!r}")
         data = {k: (v if v is not None else {}) for k, v in data.items()}
+        _files_from(data, path.parent)
     _merge(data, overrides or {}, str(path or "config"))
     return validate_config(data, str(path or "config"))
+
+
+def names_file(value: str, keywords: tuple[str, ...]) -> bool:
+    """Whether a setting of IngestConfig.FILE_SETTINGS names a file (not one of its keywords, nor numbers)."""
+    return value not in keywords and _NUMBERS.fullmatch(value) is None
+
+
+def _files_from(data: dict[str, Any], folder: Path) -> None:
+    """A config file's relative file settings (relative to its folder, as config.yaml writes them) as paths
+    from the current folder."""
+    section = data.get("ingest")
+    if not isinstance(section, dict):
+        return
+    for key, keywords in IngestConfig.FILE_SETTINGS.items():
+        value = section.get(key)
+        if isinstance(value, str) and value and names_file(value, keywords) and not os.path.isabs(value):
+            section[key] = os.path.normpath(folder / value)
+
+
+def relative_to(path: str, folder: Path) -> str:
+    """`path` as written into a config.yaml in `folder`: relative to it when the two share a folder other than
+    the file system's root, else absolute."""
+    p, f = os.path.abspath(path), os.path.abspath(folder)
+    try:
+        common = os.path.commonpath([p, f])
+    except ValueError:  # another drive
+        return p
+    return p if os.path.dirname(common) == common else os.path.relpath(p, f)
+
+
+def config_data(config: NpslamConfig, sections: Iterable[str] | None = None, folder: Path | None = None) -> dict[str, Any]:
+    """The resolved config as plain data: only `sections` (default: every section), and with `folder` (where
+    the config.yaml goes) its file settings relative to that folder, so `--config` finds them from anywhere."""
+    data = config.model_dump(mode="json")
+    if sections is not None:
+        wanted = set(sections)
+        unknown = wanted - set(data)
+        if unknown:
+            raise ValueError(f"not config sections: {', '.join(sorted(unknown))}")
+        data = {k: v for k, v in data.items() if k in wanted}
+    if folder is not None and "ingest" in data:
+        for key, keywords in IngestConfig.FILE_SETTINGS.items():
+            value = data["ingest"].get(key)
+            if isinstance(value, str) and value and names_file(value, keywords):
+                data["ingest"][key] = relative_to(value, folder)
+    return data
 
 
 def validate_config(data: dict[str, Any], source: str = "config") -> NpslamConfig:
@@ -309,9 +378,9 @@ def with_methods(cfg: NpslamConfig, methods: Any) -> NpslamConfig:
     return validate_config({**cfg.model_dump(mode="json"), "run": {"methods": methods}}, "methods")
 
 
-def dump_config(config: NpslamConfig) -> str:
-    """The resolved config as YAML, loadable with --config."""
-    return yaml.safe_dump(config.model_dump(mode="json"), sort_keys=False)
+def dump_config(config: NpslamConfig, sections: Iterable[str] | None = None, folder: Path | None = None) -> str:
+    """The resolved config as YAML, loadable with --config (`sections`, `folder`: see `config_data`)."""
+    return yaml.safe_dump(config_data(config, sections, folder), sort_keys=False)
 
 
 def dump_config_commented(config: NpslamConfig | None = None) -> str:

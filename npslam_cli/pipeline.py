@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from npslam_cli.config import NpslamConfig, OptimizeConfig
+from npslam_cli.config import IngestConfig, NpslamConfig, OptimizeConfig
 from npslam_cli.core.optimize import optimize, prepare, run_ol
 from npslam_cli.errors import ConfigError, InputError, SolverError
 from npslam_cli.io.artifacts import (
@@ -44,6 +44,12 @@ if TYPE_CHECKING:
 # Every stage enters `output_folder` before its work: a bad or existing output, or one another process is
 # writing, is refused before anything is computed, and nothing is left behind on an error.
 
+# The config sections each stage reads: its config.yaml and manifest.json hold these and no others (run
+# reads simulate only when it simulates its log).
+SECTIONS: dict[str, tuple[str, ...]] = {
+    "simulate": ("simulate",), "detect-ingest": ("ingest",), "fbf-init": ("optimize",), "optimize": ("optimize",),
+    "report": ("report",), "run": ("simulate", "optimize", "report", "run")}
+
 
 def _sources(cfg: NpslamConfig) -> list[Path]:
     """The files a simulation reads (the authors' simulation.mat for the mu2016 preset)."""
@@ -52,6 +58,23 @@ def _sources(cfg: NpslamConfig) -> list[Path]:
     from npslam_cli.sources.simulate import mu2016_source
 
     return [mu2016_source(cfg.simulate)]
+
+
+def gt_alignment(poses: Any, log: MeasurementLog) -> Any:
+    """The 4x4 taking `poses`' frame to the ground truth's, as the report aligns by default (`report.align`
+    always, which these stages do not read): the MCAPs tie their ground_truth frame to map by it. None
+    without ground truth or when nothing can be aligned (no stamps in common)."""
+    if log.gt_poses is None:
+        return None
+    from evo import EvoException
+
+    from npslam_cli.config import ReportConfig
+    from npslam_cli.reporting.metrics import alignment
+
+    try:
+        return alignment(poses, log.gt_poses, ReportConfig().align, log.planar)[1]
+    except EvoException:
+        return None
 
 
 def simulate(cfg: NpslamConfig, out: Path, force: bool = False) -> MeasurementLog:
@@ -65,34 +88,48 @@ def simulate(cfg: NpslamConfig, out: Path, force: bool = False) -> MeasurementLo
             raise ConfigError("simulate: the scene gives no measurements (raise simulate.max_range, fov_deg or p_detect)")
         log = check_log(log, inputs[0] if inputs else Path(out))
         write_log(log, tmp)
-        write_measurement_mcap(log, tmp / "measurements.mcap")
-        write_manifest(tmp, "simulate", inputs, cfg)
+        write_measurement_mcap(log, tmp / "measurements.mcap", gt_alignment=gt_alignment(log.odometry, log))
+        write_manifest(tmp, "simulate", inputs, cfg, sections=SECTIONS["simulate"])
     return log
 
 
 def detect_ingest(cfg: NpslamConfig, dataset: Path, out: Path, detections: Path | None = None,
                   intrinsics: str | None = None, groundtruth: Path | None = None, force: bool = False,
-                  progress: Progress | None = None) -> IngestResult:
+                  progress: Progress | None = None, groundtruth_objects: Path | None = None) -> IngestResult:
     """`npslam detect-ingest`: an RGB-D recording and its 2D detections to a measurement log, with
-    measurements.mcap (each frame's image, boxes and point clouds)."""
+    measurements.mcap (each frame's image, boxes and point clouds). The files given here replace the
+    `ingest` settings of those names; config.yaml records every one (relative to the output folder), so
+    `npslam detect-ingest DATASET OUT2 -c OUT/config.yaml` repeats the ingest."""
     from npslam_cli.sources.ingest.build import ingest
     from npslam_cli.sources.ingest.media import frame_media
 
-    files = [cfg.ingest.odometry if cfg.ingest.odometry not in ODOMETRY_SOURCES else None, intrinsics, cfg.ingest.classes]
-    inputs = [Path(dataset)] + [Path(p) for p in (detections, groundtruth) if p is not None]
-    inputs += [Path(f) for f in files if f is not None and Path(f).is_file()]
+    given = {"detections": detections, "intrinsics": intrinsics, "groundtruth": groundtruth,
+             "groundtruth_objects": groundtruth_objects}
+    cfg = cfg.model_copy(update={"ingest": cfg.ingest.model_copy(
+        update={k: str(v) for k, v in given.items() if v is not None})})
+    inputs = [Path(dataset)] + ingest_files(cfg.ingest)
     with output_folder(out, force, inputs) as tmp:
-        res = ingest(dataset, cfg.ingest, detections, intrinsics, groundtruth, progress)
+        res = ingest(dataset, cfg.ingest, progress=progress)
         res.log = check_log(res.log, Path(dataset))
         media = frame_media(res)
         write_log(res.log, tmp)
-        write_measurement_mcap(res.log, tmp / "measurements.mcap", media)
+        write_measurement_mcap(res.log, tmp / "measurements.mcap", media, gt_alignment(res.log.odometry, res.log))
         write_json(res.summary, tmp / "ingest_summary.json")
-        write_manifest(tmp, "detect-ingest", inputs, cfg)
+        write_manifest(tmp, "detect-ingest", inputs, cfg, sections=SECTIONS["detect-ingest"])
     return res
 
 
-ODOMETRY_SOURCES = ("rgbd", "groundtruth", "recording")
+def ingest_files(cfg: IngestConfig) -> list[Path]:
+    """The files the ingest settings name (detections, intrinsics, ground truth, its objects, an odometry
+    trajectory, class names) that exist: inputs of the stage, hashed in its manifest."""
+    from npslam_cli.config import names_file
+
+    out = []
+    for key, keywords in IngestConfig.FILE_SETTINGS.items():
+        value = getattr(cfg, key)
+        if value is not None and names_file(value, keywords) and Path(value).exists():
+            out.append(Path(value))
+    return out
 
 
 def load_log(folder: Path) -> MeasurementLog:
@@ -112,8 +149,8 @@ def fbf_init(cfg: NpslamConfig, log_dir: Path, out: Path, force: bool = False) -
         p = prepare(log, cfg.optimize)
         result = run_ol(p, p.odometry, cfg.optimize)
         write_map(result, tmp)
-        write_map_mcap(result, list(log.dataset["classes"]), tmp / "map.mcap")
-        write_manifest(tmp, "fbf-init", [Path(log_dir)], cfg, log=Path(log_dir))
+        write_map_mcap(result, log, tmp / "map.mcap", gt_alignment(result.poses, log))
+        write_manifest(tmp, "fbf-init", [Path(log_dir)], cfg, log=Path(log_dir), sections=SECTIONS["fbf-init"])
     return result
 
 
@@ -141,11 +178,11 @@ def optimize_run(cfg: NpslamConfig, init_dir: Path, out: Path, log_dir: Path | N
         result = solve_or_explain(log, init.poses, cfg.optimize, progress)
         t0 = time.perf_counter()
         write_map(result, tmp)
-        write_map_mcap(result, list(log.dataset["classes"]), tmp / "map.mcap")
+        write_map_mcap(result, log, tmp / "map.mcap", gt_alignment(result.poses, log))
         timing = dict(result.timing or {})
         timing["parts"] = {"read": round(t_read, 6), **timing.get("parts", {}), "write": round(time.perf_counter() - t0, 6)}
         write_json(timing, tmp / "timing.json")  # wall times: beside the result, never hashed
-        write_manifest(tmp, "optimize", [log_dir, Path(init_dir)], cfg, log=log_dir)
+        write_manifest(tmp, "optimize", [log_dir, Path(init_dir)], cfg, log=log_dir, sections=SECTIONS["optimize"])
     result.timing = timing
     return result
 
@@ -177,7 +214,7 @@ def report(cfg: NpslamConfig, runs: list[Path], out: Path, log_dir: Path | None 
         log = load_log(src)
         fbf = read_map(init_dir) if init_dir is not None and "fbf" not in results else None
         rep = build_report(cfg, log, results, tmp, fbf)
-        write_manifest(tmp, "report", runs + fbf_dirs, cfg, log=Path(src))
+        write_manifest(tmp, "report", runs + fbf_dirs, cfg, log=Path(src), sections=SECTIONS["report"])
     return rep
 
 
@@ -214,9 +251,11 @@ def run(cfg: NpslamConfig, out: Path, log_dir: Path | None = None, methods: Sequ
             results[m] = optimize_run(mcfg, tmp / "fbf", tmp / f"optimize-{m}", log_dir=src, progress=progress)
         (tmp / "report").mkdir()
         rep = build_report(cfg, log, results, tmp / "report", init)
-        write_manifest(tmp / "report", "report", [tmp / f"optimize-{m}" for m in results] + [tmp / "fbf"], cfg, log=src)
+        write_manifest(tmp / "report", "report", [tmp / f"optimize-{m}" for m in results] + [tmp / "fbf"], cfg, log=src,
+                       sections=SECTIONS["report"])
         write_json({"methods": rep.metrics, "skipped": rep.skipped}, tmp / "metrics.json")
-        write_manifest(tmp, "run", [] if log_dir is None else [Path(log_dir)], cfg)
+        used = [s for s in SECTIONS["run"] if s != "simulate" or log_dir is None]
+        write_manifest(tmp, "run", [] if log_dir is None else [Path(log_dir)], cfg, sections=used)
     return RunSummary(log, results, rep.metrics, rep)
 
 

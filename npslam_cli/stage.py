@@ -18,8 +18,10 @@ from contextlib import contextmanager, suppress
 from pathlib import Path
 from typing import Any
 
+import yaml
+
 from npslam_cli import __version__
-from npslam_cli.config import NpslamConfig, dump_config
+from npslam_cli.config import NpslamConfig, config_data
 from npslam_cli.errors import InputError, OutputBusyError, OutputError, OutputExistsError, StaleInputError, StaleInputWarning
 from npslam_cli.io.artifacts import LOG_FILES, read_json, write_json
 
@@ -208,20 +210,23 @@ def output_folder(out: Path, force: bool = False, inputs: Iterable[Path] = ()) -
 
 
 def write_manifest(folder: Path, stage: str, inputs: list[Path], config: NpslamConfig,
-                   log: Path | None = None) -> None:
-    """manifest.json (stage, version, inputs with sha256, resolved config) and config.yaml."""
+                   log: Path | None = None, sections: Iterable[str] | None = None) -> None:
+    """manifest.json (stage, version, inputs with sha256, resolved config) and config.yaml: both hold the
+    config's `sections` (the ones the stage reads; default: every section), file settings relative to `folder`
+    (`config.config_data`; the temporary folder lies beside the output, so they hold after its rename)."""
     outputs = sorted(str(p.relative_to(folder)) for p in folder.rglob("*") if p.is_file())
+    data = config_data(config, sections, folder)
     manifest = {
         "stage": stage,
         "npslam_version": __version__,
         "inputs": input_hashes(inputs, folder),
-        "config": config.model_dump(mode="json"),
+        "config": data,
         "outputs": outputs,
     }
     if log is not None:
         manifest["log"] = recorded_path(log, folder)
     write_json(manifest, folder / "manifest.json", "manifest")
-    (folder / "config.yaml").write_text(dump_config(config))
+    (folder / "config.yaml").write_text(yaml.safe_dump(data, sort_keys=False))
 
 
 # what the stages read from a measurement log: the files whose content ties an output to its log

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 
 from npslam_cli.config import METHOD_NAMES, NpslamConfig, dump_config, load_config, parse_sets, with_methods
@@ -87,3 +89,53 @@ def test_method_names_once():
     for bad, needle in (("ol,foo", "(got 'foo')"), ("ol,ol", "each method once"), ("", "at least 1 item")):
         with pytest.raises(ConfigError, match=needle.replace("(", r"\(").replace(")", r"\)")):
             with_methods(NpslamConfig(), bad)
+
+
+def test_file_settings_are_relative_to_the_config_file(tmp_path, monkeypatch):
+    """In a config file, ingest settings that name files are relative to the file's folder (keywords and numbers
+    stay as they are); the command's own options and --set stay relative to the current folder."""
+    (tmp_path / "a" / "b").mkdir(parents=True)
+    f = tmp_path / "a" / "b" / "c.yaml"
+    f.write_text("ingest: {groundtruth: ../gt.txt, groundtruth_objects: /abs/o.csv, detections: boxes, "
+                 "intrinsics: '535.4, 539.2, 320.1, 247.6', odometry: rgbd, classes: names.txt}\n")
+    monkeypatch.chdir(tmp_path)
+    ing = load_config(Path("a/b/c.yaml")).ingest
+    assert (ing.groundtruth, ing.groundtruth_objects, ing.detections, ing.classes) == \
+        ("a/gt.txt", "/abs/o.csv", "a/b/boxes", "a/b/names.txt")
+    assert ing.intrinsics == "535.4, 539.2, 320.1, 247.6" and ing.odometry == "rgbd"
+    f.write_text("ingest: {intrinsics: tum-fr3, odometry: traj.tum, classes: coco91}\n")
+    ing = load_config(f, parse_sets(["ingest.detections=d.csv"], {"ingest": {"groundtruth": "gt.txt"}})).ingest
+    assert (ing.intrinsics, ing.odometry, ing.classes) == ("tum-fr3", str(tmp_path / "a" / "b" / "traj.tum"), "coco91")
+    assert (ing.detections, ing.groundtruth) == ("d.csv", "gt.txt")
+
+
+def test_config_data_sections_and_paths(tmp_path):
+    """config_data keeps the sections asked for, in the model's order, and writes file settings relative to the
+    config's folder where the two share a folder below the root (absolute otherwise); read back from that
+    folder they name the same files."""
+    from npslam_cli.config import config_data, relative_to
+
+    cfg = load_config(None, parse_sets([f"ingest.groundtruth={tmp_path / 'data' / 'gt.txt'}", "ingest.odometry=rgbd",
+                                        "optimize.tau=0.6"]))
+    out = tmp_path / "runs" / "log"
+    data = config_data(cfg, ["ingest", "optimize"], out)
+    assert list(data) == ["optimize", "ingest"] and data["optimize"]["tau"] == 0.6
+    assert data["ingest"]["groundtruth"] == "../../data/gt.txt" and data["ingest"]["odometry"] == "rgbd"
+    assert config_data(cfg) == cfg.model_dump(mode="json")
+    out.mkdir(parents=True)
+    (out / "config.yaml").write_text(dump_config(cfg, ["ingest"], out))
+    assert Path(load_config(out / "config.yaml").ingest.groundtruth) == tmp_path / "data" / "gt.txt"
+    assert relative_to("/proc/x", tmp_path) == "/proc/x"  # only the root in common: absolute
+    with pytest.raises(ValueError, match="not config sections: fbf"):
+        config_data(cfg, ["fbf"])
+
+
+def test_keywords_match_the_readers():
+    """The keywords config.py keeps out of path handling are ones the ingest readers take."""
+    from npslam_cli.config import CLASS_MAPS, INTRINSICS_PRESETS
+    from npslam_cli.sources.ingest import TUM_INTRINSICS, parse_intrinsics
+    from npslam_cli.sources.ingest.detections import class_names
+
+    assert set(INTRINSICS_PRESETS) == set(TUM_INTRINSICS)
+    assert all(parse_intrinsics(p) is not None for p in INTRINSICS_PRESETS)
+    assert all(len(class_names(c, "yolo-txt")) == 80 for c in CLASS_MAPS)

@@ -69,6 +69,20 @@ def test_cabinet_run_ends_with_one_object(cabinet, cabinet_ingest, tmp_path):
     assert (tmp_path / "run" / "report" / "report.html").exists()
 
 
+def test_config_settings_are_the_arguments(cabinet, cabinet_ingest):
+    """ingest.intrinsics / groundtruth / groundtruth_objects as settings do what the arguments do; the surveyed
+    cuboid becomes ground_truth/objects and, the one cabinet being the only true object, every gt_object."""
+    cfg = IngestConfig(label="cabinet", odometry="groundtruth", intrinsics="tum-fr3",
+                       groundtruth=str(cabinet / "truth_cam_poses.txt"),
+                       groundtruth_objects=str(cabinet / "truth_objects_benchun123.txt"))
+    res = ingest(cabinet, cfg)
+    cols = list(cabinet_ingest.log.measurements.columns)
+    pd.testing.assert_frame_equal(res.log.measurements[cols], cabinet_ingest.log.measurements)
+    assert (res.log.measurements["gt_object"] == 0).all() and res.summary["ground_truth_objects"] == 1
+    assert res.log.gt_objects is not None and res.log.gt_objects["label"].tolist() == ["cabinet"]
+    assert cabinet_ingest.log.gt_objects is None and "gt_object" not in cabinet_ingest.log.measurements.columns
+
+
 @pytest.fixture(scope="module")
 def office(shared_data):
     d = shared_data / LOH

@@ -33,15 +33,17 @@ def test_measurement_mcap(small_log, tmp_path):
 
 
 def test_map_mcap_marker_count(paper_log, tmp_path):
-    """The last /objects message has one sphere per object; one message per iteration before it."""
+    """The final /objects has one ellipsoid per object; each iteration's map is a topic of its own."""
     res = optimize(paper_log, paper_log.odometry, OptimizeConfig(method="oracle"))
     path = tmp_path / "map.mcap"
-    write_map_mcap(res, paper_log.dataset["classes"], path)
-    objs = [m for topic, _, m in _messages(path) if topic == "/objects"]
+    write_map_mcap(res, paper_log, path)
+    msgs = list(_messages(path))
+    objs = [m for topic, _, m in msgs if topic == "/objects"]
     final = [mk for mk in objs[-1].markers if mk.type == 2 and mk.action == 0]
-    assert len(final) == len(res.objects) == 15
-    assert len(objs) == res.iteration_objects["iteration"].nunique() + 1
-    paths = [m for topic, _, m in _messages(path) if topic == "/trajectory"]
+    assert len(objs) == 1 and len(final) == len(res.objects) == 15
+    its = {topic for topic, _, _ in msgs if topic.startswith("/iterations/")}
+    assert its == {f"/iterations/{k}/objects" for k in res.iteration_objects["iteration"].unique()}
+    paths = [m for topic, _, m in msgs if topic == "/trajectory"]
     assert len(paths[0].poses) == len(res.poses)
 
 
@@ -99,6 +101,52 @@ def test_fast_cdr_equals_mcap_ros2():
     assert cdr.tf_message(1, 2, b"odom", b"cam", p) == enc("tf2_msgs/msg/TFMessage")(tf)
     ps = {"header": {"stamp": {"sec": 1, "nanosec": 2}, "frame_id": "map"}, "pose": pose}
     assert cdr.pose_stamped(b"map", 1, 2, p) == enc("geometry_msgs/msg/PoseStamped")(ps)
+    q = tuple(rng.random(7))
+    tf2 = {"transforms": [tf["transforms"][0], {"header": {"stamp": {"sec": 1, "nanosec": 2}, "frame_id": "map"},
+                                                "child_frame_id": "odom",
+                                                "transform": {"translation": dict(zip("xyz", q[:3], strict=True)),
+                                                              "rotation": dict(zip("xyzw", q[3:], strict=True))}}]}
+    assert cdr.transforms(1, 2, [(b"odom", b"cam", p), (b"map", b"odom", q)]) == enc("tf2_msgs/msg/TFMessage")(tf2)
+
+
+def test_fast_scene_update_equals_mcap_ros2():
+    """cdr.scene_update / scene_entity give the bytes of mcap-ros2-support's encoder for foxglove_msgs/SceneUpdate
+    (with and without the delete-all, strings of every length phase, entities with no or several primitives)."""
+    import numpy as np
+    from mcap_ros2._dynamic import serialize_dynamic
+
+    from npslam_cli.io import cdr
+    from npslam_cli.io.mcap import msgdef
+
+    name = "foxglove_msgs/msg/SceneUpdate"
+    enc = serialize_dynamic(name, msgdef(name))[name]
+    rng = np.random.default_rng(1)
+
+    def pose(v):
+        return {"position": dict(zip("xyz", v[:3], strict=True)), "orientation": dict(zip("xyzw", v[3:], strict=True))}
+
+    def rgba(v):
+        return dict(zip("rgba", v, strict=True))
+
+    for delete in (None, (3, 4)):
+        dicts, c = [], cdr.scene_update(4, delete)
+        for k in range(4):
+            meta = [(b"class" * k, b"x" * (k + 1)), (b"n", str(k).encode())][: k % 3]
+            spheres = [(tuple(rng.random(7)), tuple(rng.random(3)), tuple(rng.random(4))) for _ in range(k % 2 + (k == 3))]
+            texts = [(tuple(rng.random(7)), 0.15, tuple(rng.random(4)), f"chair #{k}\np".encode()[: 3 + k])
+                     for _ in range((k + 1) % 3)]
+            fid, eid = b"map"[: k + 1] or b"m", str(10 ** k).encode()
+            cdr.scene_entity(c, 5, 7, fid, eid, meta, spheres, texts)
+            dicts.append({"timestamp": {"sec": 5, "nanosec": 7}, "frame_id": fid.decode(), "id": eid.decode(),
+                          "lifetime": {"sec": 0, "nanosec": 0}, "frame_locked": False,
+                          "metadata": [{"key": a.decode(), "value": b.decode()} for a, b in meta],
+                          "arrows": [], "cubes": [], "cylinders": [], "lines": [], "triangles": [], "models": [],
+                          "spheres": [{"pose": pose(p), "size": dict(zip("xyz", s, strict=True)), "color": rgba(col)}
+                                      for p, s, col in spheres],
+                          "texts": [{"pose": pose(p), "billboard": True, "font_size": f, "scale_invariant": False,
+                                     "color": rgba(col), "text": t.decode()} for p, f, col, t in texts]})
+        deletions = [] if delete is None else [{"timestamp": {"sec": 3, "nanosec": 4}, "type": 1, "id": ""}]
+        assert c.bytes() == enc({"deletions": deletions, "entities": dicts})
 
 
 def test_trajectory_topic_evo_reads(paper_log, tmp_path):
@@ -112,7 +160,7 @@ def test_trajectory_topic_evo_reads(paper_log, tmp_path):
 
     res = optimize(paper_log, paper_log.odometry, OptimizeConfig(method="oracle"))
     path = tmp_path / "map.mcap"
-    write_map_mcap(res, paper_log.dataset["classes"], path)
+    write_map_mcap(res, paper_log, path)
     poses = [(t, m) for topic, t, m in _messages(path) if topic == "/trajectory/pose"]
     assert len(poses) == len(res.poses)
     assert [t for t, _ in poses] == sorted(t for t, _ in poses)

@@ -120,7 +120,8 @@ def test_report_mcap_markers_match_objects(small_report):
     for name, res in rep.results.items():
         spheres = [m for m in last[f"/{name}/objects"].markers if m.type == 2 and m.action == 0]
         assert len(spheres) == len(res.objects)
-    assert len([m for m in last["/ground_truth/objects"].markers if m.type == 2 and m.action == 0]) == len(rep.log.gt_objects)
+        gt = last[f"/{name}/ground_truth/objects"].markers  # the ground truth as the report aligned it to each method
+        assert len([m for m in gt if m.type == 2 and m.action == 0]) == len(rep.log.gt_objects)
 
 
 def test_report_without_ground_truth(small_log, tmp_path):

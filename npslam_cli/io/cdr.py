@@ -1,5 +1,6 @@
 """Fast CDR (little-endian, XCDR1 as ROS 2 writes it) encoding of the few ROS 2 messages npslam writes
-in bulk: visualization_msgs/MarkerArray, nav_msgs/Path, nav_msgs/Odometry, tf2_msgs/TFMessage.
+in bulk: visualization_msgs/MarkerArray, nav_msgs/Path, nav_msgs/Odometry, tf2_msgs/TFMessage and
+foxglove_msgs/SceneUpdate (Foxglove's scene entities, as its ROS 2 schema has them).
 
 mcap-ros2-support's dynamic encoder walks the message definition field by field in Python (about
 40 us per Marker); a long log has hundreds of thousands of markers. Here a message's fixed-layout
@@ -141,6 +142,70 @@ def odometry(sec: int, nanosec: int, frame_id: bytes, child: bytes, pose: tuple[
 
 def tf_message(sec: int, nanosec: int, frame_id: bytes, child: bytes, pose: tuple[float, ...]) -> bytes:
     """tf2_msgs/TFMessage with one TransformStamped (translation and rotation from an x y z qx qy qz qw row)."""
+    return transforms(sec, nanosec, [(frame_id, child, pose)])
+
+
+def transforms(sec: int, nanosec: int, edges: list[tuple[bytes, bytes, tuple[float, ...]]]) -> bytes:
+    """tf2_msgs/TFMessage: one TransformStamped per (parent, child, x y z qx qy qz qw), all at one stamp."""
     c = Cdr()
-    c.pack(("I", "i", "I", _s(frame_id), _s(child), *_POSE), 1, sec, nanosec, *_str(frame_id), *_str(child), *pose)
+    c.pack(("I",), len(edges))
+    for parent, child, pose in edges:
+        c.pack(("i", "I", _s(parent), _s(child), *_POSE), sec, nanosec, *_str(parent), *_str(child), *pose)
     return c.bytes()
+
+
+# foxglove_msgs/SceneEntity, the parts npslam fills: stamp, frame_id, id, lifetime 0, not frame-locked,
+# metadata, spheres and texts (arrows, cubes, cylinders, lines, triangles and models stay empty)
+Sphere = tuple[tuple[float, ...], tuple[float, float, float], tuple[float, float, float, float]]  # pose, size, rgba
+Text = tuple[tuple[float, ...], float, tuple[float, float, float, float], bytes]  # pose, font size (m), rgba, text
+_SPHERE = (*_POSE, "d", "d", "d", "d", "d", "d", "d")
+_TEXT_HEAD = (*_POSE, "B", "d", "B", "d", "d", "d", "d")
+
+
+def scene_update(count: int, delete_all: tuple[int, int] | None = None) -> Cdr:
+    """A SceneUpdate payload with `count` entities to follow (add each with `scene_entity`); with
+    `delete_all` = (sec, nanosec), first one deletion of every earlier entity on the topic."""
+    c = Cdr()
+    if delete_all is None:
+        c.pack(("I", "I"), 0, count)
+    else:
+        c.pack(("I", "i", "I", "B", ("s", 0), "I"), 1, *delete_all, 1, 1, b"", count)
+    return c
+
+
+def scene_entity(c: Cdr, sec: int, nanosec: int, frame_id: bytes, eid: bytes, metadata: list[tuple[bytes, bytes]],
+                 spheres: list[Sphere], texts: list[Text]) -> None:
+    """One foxglove_msgs/SceneEntity, packed by one Struct (cached by the string lengths, which alone decide the
+    layout)."""
+    values: list[Any] = [sec, nanosec, *_str(frame_id), *_str(eid), 0, 0, 0, len(metadata)]
+    for key, value in metadata:
+        values += (len(key) + 1, key, len(value) + 1, value)
+    values += (0, 0, len(spheres))  # arrows, cubes, spheres
+    for pose, size, rgba in spheres:
+        values += (*pose, *size, *rgba)
+    values += (0, 0, 0, len(texts))  # cylinders, lines, triangles, texts
+    for pose, font_size, rgba, text in texts:  # billboard, not scale-invariant: the size is in meters
+        values += (*pose, 1, font_size, 0, *rgba, len(text) + 1, text)
+    values.append(0)  # models
+    shape = (c.pos, len(frame_id), len(eid), tuple(len(k) * 65536 + len(v) for k, v in metadata), len(spheres),
+             tuple(len(t[3]) for t in texts))
+    packer = _ENTITIES.get(shape)
+    if packer is None:
+        packer = _ENTITIES[shape] = _struct(_entity_layout(frame_id, eid, metadata, len(spheres), texts), c.pos)
+    st, c.pos = packer
+    c.parts.append(st.pack(*values))
+
+
+_ENTITIES: dict[tuple[Any, ...], tuple[struct.Struct, int]] = {}
+
+
+def _entity_layout(frame_id: bytes, eid: bytes, metadata: list[tuple[bytes, bytes]], n_spheres: int,
+                   texts: list[Text]) -> Layout:
+    layout: list[Any] = ["i", "I", _s(frame_id), _s(eid), "i", "I", "B", "I"]
+    for key, value in metadata:
+        layout += [_s(key), _s(value)]
+    layout += ["I", "I", "I", *(_SPHERE * n_spheres), "I", "I", "I", "I"]
+    for *_, text in texts:
+        layout += [*_TEXT_HEAD, _s(text)]
+    layout.append("I")
+    return tuple(layout)

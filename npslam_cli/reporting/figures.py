@@ -105,7 +105,8 @@ def ground_truth_scene(log: MeasurementLog, path: Path) -> Path:
     _trajectory(ax, log.gt_poses, view, color="k", lw=1.0, label="true trajectory")
     if log.gt_objects is not None:
         _objects(ax, log.gt_objects, classes, view, size=110)
-    n_obj = f"{len(log.gt_objects)} objects" if log.gt_objects is not None else "no true objects known"
+    n = len(log.gt_objects) if log.gt_objects is not None else 0
+    n_obj = f"{n} object{'s' if n != 1 else ''}" if log.gt_objects is not None else "no true objects known"
     _frame(ax, f"ground truth: {n_obj}, {len(log.gt_poses)} poses", view)
     _legend(fig, classes, [Line2D([], [], color="k", lw=1.0, label="true trajectory")])
     return _save(fig, path)
@@ -210,8 +211,16 @@ def _nan(v: Any) -> bool:
     return v is None or (isinstance(v, float) and math.isnan(v))
 
 
+def solved_iterations(iterations: pd.DataFrame) -> pd.DataFrame:
+    """The iterations that ended with a batch solve, the ones with a graph error: not FbF (0), nor the levels
+    that record 0 because they solve none (np-graph's tracklets and incremental association)."""
+    return iterations[(iterations["iteration"] > 0) & (iterations["graph_error"] > 0)]
+
+
 def iteration_curves(results: dict[str, MapResult], ate_by_iteration: dict[str, list[float]], path: Path) -> Path:
-    """Figure 6: objects per iteration (log scale), graph error per iteration and, with ground truth, ATE per iteration."""
+    """Figure 6: objects per iteration (log scale), graph error per iteration (FbF's, 0, and the batch solves', the
+    first and last labelled with their inliers: the error sums over their factors) and, with ground truth, ATE per
+    iteration."""
     n_panels = 3 if ate_by_iteration else 2
     fig, axes = plt.subplots(1, n_panels, figsize=(4.2 * n_panels, 3.4), squeeze=False)
     ax_n, ax_e = axes[0, 0], axes[0, 1]
@@ -220,15 +229,21 @@ def iteration_curves(results: dict[str, MapResult], ate_by_iteration: dict[str, 
             continue
         it = r.iterations
         ax_n.plot(it["iteration"], it["n_objects"], marker="o", color=f"C{i}", label=name)
-        solved = it[it["iteration"] > 0]
-        if len(solved):
-            ax_e.plot(solved["iteration"], np.maximum(solved["graph_error"], 1e-9), marker="o", color=f"C{i}", label=name)
+        solved = solved_iterations(it)
+        if len(solved):  # from FbF's graph, which its dead reckoning fits exactly (error 0), to each batch solve
+            shown = pd.concat([it[it["iteration"] == 0], solved])
+            ax_e.plot(shown["iteration"], shown["graph_error"], marker="o", color=f"C{i}", label=name)
+            for row in (solved.iloc[0], solved.iloc[-1]) if len(solved) > 1 else (solved.iloc[0],):
+                ax_e.annotate(f"{int(row['n_inliers'])} inliers", (float(row["iteration"]), float(row["graph_error"])),
+                              textcoords="offset points", xytext=(4, 4), fontsize=7, color=f"C{i}")
         if name in ate_by_iteration:
             axes[0, 2].plot(range(len(ate_by_iteration[name])), ate_by_iteration[name], marker="o", color=f"C{i}",
                             label=name)
     ax_n.set_yscale("log")
     ax_n.set(title="objects per iteration", xlabel="iteration (0 = FbF)", ylabel="objects")
-    ax_e.set(title="factor-graph error after the solve", xlabel="iteration", ylabel="0.5 Σ ‖r‖²")
+    ax_e.set(title="factor-graph error after the batch solve", xlabel="iteration (0 = FbF)", ylabel="0.5 Σ ‖r‖² over the factors")
+    ax_e.margins(y=0.15)  # room for the inlier labels
+    ax_e.set_xlim(ax_n.get_xlim())
     if ate_by_iteration:
         axes[0, 2].set(title="trajectory error per iteration", xlabel="iteration (0 = FbF)", ylabel="ATE RMSE [m]")
     for ax in axes.flat:

@@ -33,9 +33,15 @@ FIGURES = {
 }
 # a sentence under a figure's caption, read with it
 FIGURE_NOTES = {
-    "iteration_curves.png": "The graph error rises over the iterations because more measurements enter the graph "
-                            "(each detection tied to an object adds its residual to the sum), not because the map "
-                            "gets worse: compare it across methods at one iteration, not across iterations.",
+    "iteration_curves.png": "The graph error is 0.5 Σ‖r‖² summed over the factors in the graph after the batch solve. "
+                            "The graph error rises over the iterations because more measurements enter the graph: fewer "
+                            "are outliers, so more measurement factors add their squared residuals to the sum; and as "
+                            "objects merge, each object is a compromise between many detections instead of sitting "
+                            "exactly on one (the FbF graph, one object per detection on the dead reckoning, fits every "
+                            "factor exactly: error 0). A larger sum over more "
+                            "factors is not divergence: the trajectory error (ATE, right) is what says whether the map "
+                            "got better. Iterations without a batch solve (np-graph's tracklets, 1, and incremental "
+                            "association, 2) have no point.",
 }
 
 COLUMNS = [("n_objects", "objects"), ("n_inliers", "inliers"), ("iterations", "iters"),
@@ -277,6 +283,33 @@ def json_safe(value: Any) -> Any:
     return value
 
 
+def _span(solved: pd.DataFrame, col: str, fmt: str = "d") -> str:
+    """A column's value at the first and the last of `solved` ("15 → 15"), or at the only one."""
+    vals = [int(v) if fmt == "d" else float(v) for v in (solved[col].iloc[0], solved[col].iloc[-1])]
+    first, last = (format(v, fmt) for v in vals)
+    return first if len(solved) == 1 else f"{first} → {last}"
+
+
+def graph_error_lines(results: dict[str, MapResult]) -> list[str]:
+    """One sentence per method that iterates: its batch-solved iterations' inliers, objects and graph error, first
+    to last, so the reader sees the error grow with the factors in the graph (the text beside Figure 6)."""
+    from npslam_cli.reporting.figures import solved_iterations
+
+    lines = []
+    for name, r in results.items():
+        if r.iterations is None or len(r.iterations) <= 2:
+            continue
+        s = solved_iterations(r.iterations)
+        if not len(s):
+            continue
+        first, last = int(s["iteration"].iloc[0]), int(s["iteration"].iloc[-1])
+        its = f"iteration {first}" if len(s) == 1 else f"iterations {first}–{last}"
+        lines.append(f"{name}, {its}: inliers {_span(s, 'n_inliers')} of {len(r.associations)} measurements, "
+                     f"objects {_span(s, 'n_objects')} (FbF: {int(r.iterations['n_objects'].iloc[0])}), graph error "
+                     f"{_span(s, 'graph_error', '.4g')}.")
+    return lines
+
+
 def markdown(rep: Report) -> str:
     """report.md: the same tables as the HTML page, figures linked."""
     head, rows = table_rows(rep.metrics)
@@ -295,6 +328,8 @@ def markdown(rep: Report) -> str:
         out += ["", "## Left out", ""] + [f"- {what}: {why}" for what, why in rep.skipped.items()]
     out += ["", "## Figures", ""]
     for f in rep.figures:
+        if f == "iteration_curves.png" and graph_error_lines(rep.results):
+            out += ["Graph error over the iterations (Figure 6): " + " ".join(graph_error_lines(rep.results)), ""]
         out += [f"![{FIGURES[f]}](figures/{f})", ""] + ([FIGURE_NOTES[f], ""] if f in FIGURE_NOTES else [])
     while out[-1] == "":
         out.pop()
@@ -334,6 +369,9 @@ def html_page(rep: Report, figure_dir: Path) -> str:
         parts.append("</ul>")
     parts.append("<h2>Figures</h2>")
     for f in rep.figures:
+        if f == "iteration_curves.png" and graph_error_lines(rep.results):
+            parts.append("<p id='graph-error'>Graph error over the iterations (Figure 6): "
+                         + " ".join(e(line) for line in graph_error_lines(rep.results)) + "</p>")
         data = base64.b64encode((figure_dir / f).read_bytes()).decode()
         parts.append(f"<figure id='{e(f)}'><img alt='{e(f)}' src='data:image/png;base64,{data}'>"
                      f"<figcaption>{e(FIGURES[f])} (figures/{e(f)})"
@@ -347,7 +385,7 @@ def build_report(cfg: NpslamConfig, log: MeasurementLog, results: dict[str, MapR
     """Metrics, figures, pages and map.mcap for `results` (all on `log`), written into `folder` (`fbf`: the
     fbf-init output for Figure 2, when it is not among the results)."""
     from npslam_cli.io.mcap import write_report_mcap
-    from npslam_cli.reporting.metrics import evaluate
+    from npslam_cli.reporting.metrics import alignment, evaluate
 
     metrics = {n: evaluate(r, log, cfg.report.match_gate, cfg.report.rpe_delta, cfg.report.align, cfg.report.rpe_unit)
                for n, r in results.items()}
@@ -364,5 +402,8 @@ def build_report(cfg: NpslamConfig, log: MeasurementLog, results: dict[str, MapR
     (folder / "metrics.json").write_text(json.dumps(json_safe(saved), indent=2, sort_keys=True, allow_nan=False) + "\n")
     (folder / "report.md").write_text(markdown(rep))
     (folder / "report.html").write_text(html_page(rep, folder / "figures"))
-    write_report_mcap(results, log, folder / "map.mcap")
+    # each method's ground truth tied to map by the alignment its metrics used
+    aligned = {n: alignment(r.poses, log.gt_poses, cfg.report.align, log.planar)[1] if log.gt_poses is not None else None
+               for n, r in results.items()}
+    write_report_mcap(results, log, folder / "map.mcap", aligned)
     return rep

@@ -31,6 +31,7 @@ from npslam_cli.io.artifacts import MeasurementLog, read_tum, validate_table
 from npslam_cli.progress import Progress
 from npslam_cli.sources.ingest import Intrinsics, Recording, interpolate_poses, parse_intrinsics, read_recording
 from npslam_cli.sources.ingest.backproject import Centroid, frame_measurements
+from npslam_cli.sources.ingest.truth import assign_truth, read_truth_objects
 
 FRAME_ID = "camera_color_optical_frame"
 
@@ -205,10 +206,25 @@ def _in_processes(rec: Recording, groups: dict[int, pd.DataFrame], cfg: IngestCo
     return True
 
 
+def _given(value: str | Path | None, setting: str | None) -> Path | None:
+    chosen = value if value is not None else setting
+    return Path(chosen) if chosen is not None else None
+
+
 def ingest(dataset: Path, cfg: IngestConfig, detections: Path | None = None, intrinsics: str | None = None,
-           groundtruth: Path | None = None, progress: Progress | None = None) -> IngestResult:
-    """detect-ingest without the writing: the measurement log of a recording."""
+           groundtruth: Path | None = None, progress: Progress | None = None,
+           groundtruth_objects: Path | None = None) -> IngestResult:
+    """detect-ingest without the writing: the measurement log of a recording. The files (`detections`,
+    `intrinsics`, `groundtruth`, `groundtruth_objects`) default to the config's settings of those names."""
     dataset = Path(dataset)
+    detections = _given(detections, cfg.detections)
+    groundtruth = _given(groundtruth, cfg.groundtruth)
+    groundtruth_objects = _given(groundtruth_objects, cfg.groundtruth_objects)
+    intrinsics = intrinsics if intrinsics is not None else cfg.intrinsics
+    if groundtruth_objects is not None and groundtruth is None:
+        raise InputError(groundtruth_objects, "ground-truth objects need the ground-truth trajectory whose frame they "
+                         "are in: pass --groundtruth too")
+    truth = read_truth_objects(groundtruth_objects, cfg.label) if groundtruth_objects is not None else None
     intr: Intrinsics | None = parse_intrinsics(intrinsics, dataset if dataset.is_dir() else dataset.parent) \
         if intrinsics is not None or dataset.is_dir() else None
     rec = read_recording(dataset, cfg, intr, detections)
@@ -239,6 +255,10 @@ def ingest(dataset: Path, cfg: IngestConfig, detections: Path | None = None, int
         "x1": [c.box[0] for c in centroids], "y1": [c.box[1] for c in centroids],
         "x2": [c.box[2] for c in centroids], "y2": [c.box[3] for c in centroids],
     })
+    truth_info: dict[str, Any] = {}
+    if truth is not None:
+        meas, assigned = assign_truth(meas, truth)
+        truth_info = {"ground_truth_objects": len(truth), "gt_object": assigned}
     where = dataset / "measurements" if dataset.is_dir() else dataset
     meas = validate_table(meas, "measurements", where)
     classes = sorted(set(meas["label"]))
@@ -246,8 +266,8 @@ def ingest(dataset: Path, cfg: IngestConfig, detections: Path | None = None, int
                     "noise": {"odom_sigma_xy": cfg.odom_sigma_xy, "odom_sigma_theta": cfg.odom_sigma_theta,
                               "meas_sigma": cfg.centroid_sigma}}
     log = MeasurementLog(meas, validate_table(odom.reset_index(drop=True), "odometry", where), dataset_json,
-                         gt.reset_index(drop=True) if gt is not None else None, None)
+                         gt.reset_index(drop=True) if gt is not None else None, truth)
     summary = {"frames": n, "frames_with_detections": len(groups), "detections_in": rec.n_detections_read,
                "measurements_out": len(centroids), "dropped": {k: v for k, v in sorted(dropped.items()) if v},
-               "ground_truth_frames": 0 if gt is None else len(gt), "classes": classes, **odom_info}
+               "ground_truth_frames": 0 if gt is None else len(gt), "classes": classes, **odom_info, **truth_info}
     return IngestResult(log, summary, centroids, rec)

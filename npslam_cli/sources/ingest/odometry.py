@@ -12,8 +12,9 @@ repeats the previous step's motion; identity for the first). The first pose is t
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any, cast
 
@@ -96,6 +97,20 @@ def _step(src: object | None, dst: object | None, intr: Intrinsics, cfg: IngestC
     return bool(ok), np.asarray(T)
 
 
+@contextmanager
+def _one_open3d_thread() -> Iterator[None]:
+    """open3d's RGB-D odometry on one thread: its TBB reductions sum in an order that varies between runs on
+    several (poses 1e-13 m apart), one thread gives the same bytes every run. Afterwards open3d's automatic
+    thread count again."""
+    import open3d as o3d
+
+    o3d.utility.set_max_threads(1)
+    try:
+        yield
+    finally:
+        o3d.utility.set_max_threads(0)
+
+
 def rgbd_odometry(frames: list[Frame], intr: Intrinsics, cfg: IngestConfig,
                   progress: Callable[[int, int], None] | None = None) -> OdometryResult:
     """Chained frame-to-frame RGB-D odometry (see the module docstring for the fallback)."""
@@ -107,16 +122,17 @@ def rgbd_odometry(frames: list[Frame], intr: Intrinsics, cfg: IngestConfig,
     T = [np.eye(4)]
     failed: list[int] = []
     prev_step = np.eye(4)
-    for k in range(1, len(frames)):
-        guess = guesses[k - 1]
-        ok, step = _step(images[k], images[k - 1], intr, cfg, guess if guess is not None else prev_step)
-        if not ok:
-            failed.append(k)
-            step = guess if guess is not None else prev_step
-        T.append(T[-1] @ step)
-        prev_step = step
-        if progress:
-            progress(k, len(frames) - 1)
+    with _one_open3d_thread():
+        for k in range(1, len(frames)):
+            guess = guesses[k - 1]
+            ok, step = _step(images[k], images[k - 1], intr, cfg, guess if guess is not None else prev_step)
+            if not ok:
+                failed.append(k)
+                step = guess if guess is not None else prev_step
+            T.append(T[-1] @ step)
+            prev_step = step
+            if progress:
+                progress(k, len(frames) - 1)
     df = pd.DataFrame(from_matrices(np.stack(T)), columns=POSE_COLUMNS)
     df.insert(0, "stamp", [f.stamp for f in frames])
     df.insert(0, "frame", np.arange(len(frames), dtype=np.int64))

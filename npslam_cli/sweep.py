@@ -67,10 +67,22 @@ class SimulateInput(BaseModel):
         return {"preset": self.preset, **(self.model_extra or {})}
 
 
+class IngestInput(BaseModel):
+    """`ingest: {dataset: REC, intrinsics: tum-fr3, ...}`: detect-ingest of an RGB-D recording; the other keys
+    are ingest settings (those naming files relative to the current folder)."""
+
+    model_config = ConfigDict(extra="allow")
+    dataset: Path
+
+    def settings(self) -> dict[str, Any]:
+        return dict(self.model_extra or {})
+
+
 class InputSpec(_Strict):
-    """One entry of `inputs`: exactly one of `simulate` or `log`."""
+    """One entry of `inputs`: exactly one of `simulate`, `ingest` or `log`."""
 
     simulate: SimulateInput | None = None
+    ingest: IngestInput | None = None
     log: Path | None = Field(None, description="a measurement log folder or a dataset folder a dataloader reads")
     name: str | None = Field(None, description="the input's name in tables (default: preset-sSEED or the folder name)")
 
@@ -123,8 +135,8 @@ def load_spec(path: Path) -> SweepSpec:
     except ValidationError as exc:
         raise ConfigError(f"{path}: {_first_error(exc)}") from exc
     for n, inp in enumerate(spec.inputs):
-        if (inp.simulate is None) == (inp.log is None):
-            raise ConfigError(f"{path}: inputs.{n}: give exactly one of simulate or log")
+        if sum(x is not None for x in (inp.simulate, inp.ingest, inp.log)) != 1:
+            raise ConfigError(f"{path}: inputs.{n}: give exactly one of simulate, ingest or log")
     return spec
 
 
@@ -171,11 +183,14 @@ def folder_hash(folder: Path) -> str:
 
 @dataclass(frozen=True)
 class LogJob:
-    """A log a simulate input makes (`make_log`), keyed by its resolved simulation."""
+    """A log a simulate or ingest input makes (`make_log`), keyed by its resolved settings (and the recording's
+    and named files' content)."""
 
     key: str
     folder: str
-    simulate: dict[str, Any]
+    kind: str  # simulate | ingest
+    settings: dict[str, Any]  # the simulate or ingest section
+    dataset: str | None = None  # ingest: the recording
 
 
 @dataclass
@@ -222,6 +237,8 @@ def plan(spec: SweepSpec, out: Path, base: dict[str, Any] | None = None, source:
                 if inp.simulate is not None:
                     sim = _overlay(data.get("simulate", {}), inp.simulate.settings(), {"seed": seed})
                     data["simulate"] = sim
+                if inp.ingest is not None:
+                    data["ingest"] = _overlay(data.get("ingest", {}), inp.ingest.settings(), {"workers": 1})
                 cfg = validate_config(data, f"{source}: inputs.{n}")
                 log_job = None
                 if inp.simulate is not None:
@@ -232,8 +249,25 @@ def plan(spec: SweepSpec, out: Path, base: dict[str, Any] | None = None, source:
                     lkey = _digest({"simulate": resolved, "sources": sources, "version": __version__})
                     name = inp.name or f"{cfg.simulate.preset}-s{seed}"
                     log_dir = str(out / "logs" / f"{cfg.simulate.preset}-s{seed}-{lkey[:12]}")
-                    log_job = LogJob(lkey, log_dir, sim)
+                    log_job = LogJob(lkey, log_dir, "simulate", sim)
                     kind, preset = "simulate", cfg.simulate.preset
+                elif inp.ingest is not None:
+                    from npslam_cli.pipeline import ingest_files
+
+                    rec = inp.ingest.dataset.resolve()
+                    if not rec.exists():
+                        raise InputError(inp.ingest.dataset, f"{source}: inputs.{n}.ingest.dataset: no such recording")
+                    files = [str(rec), *(str(f.resolve()) for f in ingest_files(cfg.ingest))]
+                    for f in files:
+                        if f not in hashed:
+                            hashed[f] = folder_hash(Path(f))
+                    resolved = cfg.ingest.model_dump(mode="json")
+                    lkey = _digest({"ingest": {k: v for k, v in resolved.items() if k != "workers"},
+                                    "files": [hashed[f] for f in files], "version": __version__})
+                    name = inp.name or rec.name
+                    log_dir = str(out / "logs" / f"ingest-{lkey[:12]}")
+                    log_job = LogJob(lkey, log_dir, "ingest", resolved, str(rec))
+                    kind, preset = "ingest", None
                 else:
                     assert inp.log is not None
                     log_path = inp.log.resolve()
@@ -254,15 +288,20 @@ def plan(spec: SweepSpec, out: Path, base: dict[str, Any] | None = None, source:
 # --- the tasks (run on Dask workers: plain functions of plain data) ----------------------------------------
 
 def make_log(job: LogJob) -> str:
-    """Simulate a log into its folder (atomic; an existing one is the same simulation: its key is its name)."""
+    """Simulate or ingest a log into its folder (atomic; an existing one is the same log: its key is its name).
+    An ingest runs on one process here (a Dask worker's tasks may not fork)."""
     from npslam_cli import pipeline
 
     folder = Path(job.folder)
     if (folder / "manifest.json").exists():
         return job.folder
-    cfg = validate_config({"simulate": job.simulate}, "sweep log")
+    cfg = validate_config({job.kind: job.settings}, "sweep log")
     try:
-        pipeline.simulate(cfg, folder)
+        if job.kind == "ingest":
+            assert job.dataset is not None
+            pipeline.detect_ingest(cfg, Path(job.dataset), folder)
+        else:
+            pipeline.simulate(cfg, folder)
     except NpslamError as exc:  # another worker made it meanwhile (the same key: the same log)
         if not (folder / "manifest.json").exists():
             raise exc
@@ -322,7 +361,7 @@ def run_cell(cell: Cell, log_dir: str) -> dict[str, Any]:
             row = canonical({**head, "status": "ok", "error": None, "n_detections": len(log.measurements), **metrics,
                              "optimize_seconds": round(t_opt, 3), "seconds": round(time.perf_counter() - t0, 3)})
             write_json(row, tmp / CELL_FILE)
-            write_manifest(tmp, "sweep-cell", [Path(log_dir)], cfg, log=Path(log_dir))
+            write_manifest(tmp, "sweep-cell", [Path(log_dir)], cfg, log=Path(log_dir), sections=CELL_SECTIONS)
     except NpslamError as exc:
         return canonical({**head, "status": "failed", "error": " ".join(str(exc).split()),
                           "seconds": round(time.perf_counter() - t0, 3)})

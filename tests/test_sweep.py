@@ -140,7 +140,7 @@ def test_spec_errors_are_one_line(tmp_path):
     cases = [
         ({"methods": ["ol"]}, "inputs: Field required"),
         ({"inputs": [{"simulate": {"preset": "paper"}}], "methods": ["foo"]}, "methods.0"),
-        ({"inputs": [{"simulate": {}, "log": "x"}]}, "exactly one of simulate or log"),
+        ({"inputs": [{"simulate": {}, "log": "x"}]}, "exactly one of simulate, ingest or log"),
         ({"inputs": [{"simulate": {}}], "grid": {"tau": [0.5]}}, "expected section.key"),
         ({"inputs": [{"simulate": {}}], "grid": {"optimize.tau": []}}, "at least one value"),
     ]
@@ -192,9 +192,28 @@ def test_plan_layers_and_keys(tmp_path):
     cells = plan(spec, tmp_path / "o", {"optimize": {"tau": 0.4, "max_iters": 6}})
     assert [c.config["optimize"]["tau"] for c in cells] == [0.6, 0.6]
     assert {c.config["optimize"]["max_iters"] for c in cells} == {6}
-    assert [c.log_job.simulate["meas_sigma"] for c in cells] == [0.1, 0.2]
+    assert [c.log_job.settings["meas_sigma"] for c in cells] == [0.1, 0.2]
     assert {c.config["simulate"]["n_poses"] for c in cells} == {SimulateConfig.PRESET_DEFAULTS["aliasing"]["n_poses"]}
     assert cells[0].key != cells[1].key and cells[0].log_job.key != cells[1].log_job.key
     renamed = spec.model_copy(update={"inputs": [spec.inputs[0].model_copy(update={"name": "office"})]})
     again = plan(renamed, tmp_path / "o", {"optimize": {"tau": 0.4, "max_iters": 6}})
     assert [(c.key, c.folder) for c in again] == [(c.key, c.folder) for c in cells] and again[0].input == "office"
+
+
+def test_ingest_inputs_run_detect_ingest_per_ingest_setting(tmp_path, cluster, shared_data):
+    """An `ingest:` input (the TUM cabinet keyframes) is one detect-ingest task per distinct ingest setting of
+    the grid, and its cells carry the recording's object error (its surveyed cuboid)."""
+    cab = shared_data / "tum_fr3_cabinet_cubeslam"
+    spec = load_spec(_spec(tmp_path, {
+        "inputs": [{"ingest": {"dataset": str(cab), "intrinsics": "tum-fr3", "label": "cabinet", "odometry": "groundtruth",
+                               "groundtruth": str(cab / "truth_cam_poses.txt"),
+                               "groundtruth_objects": str(cab / "truth_objects_benchun123.txt")}, "name": "cabinet"}],
+        "methods": ["np-graph", "oracle"], "grid": {"ingest.min_score": [0.0, 0.4]},
+        "config": {"optimize": {"soft_counts": False}}}))
+    res = run_sweep(spec, tmp_path / "sweep", scheduler=cluster.scheduler_address)
+    t = res.table
+    assert res.failed == 0 and set(t["status"]) == {"ok"} and len(t) == 4
+    assert len(list((tmp_path / "sweep" / "logs").iterdir())) == 2
+    dets = t.groupby("ingest.min_score")["n_detections"].agg(["min", "max"])
+    assert dets.loc[0.4, "max"] < dets.loc[0.0, "min"]  # a stricter ingest keeps fewer measurements
+    assert (t["n_objects"] == 1).all() and (t["matched"] == 1).all()

@@ -361,10 +361,12 @@ def sweep_cmd(
     recompute: Annotated[bool, typer.Option("--recompute", help="compute every cell again (replacing cached ones)")] = False,
     config: ConfigOpt = None,
     sets: SetOpt = None,
+    force: Annotated[bool, typer.Option("--force", help="replace the table and report of a sweep of another spec in "
+                                        "--out (its cells are kept and reused)", rich_help_panel="Output")] = False,
 ) -> None:
     """Every input x method x grid point as Dask tasks; finished cells are reused by later sweeps.
 
-    Example: [bold]npslam sweep examples/sweep-tau.yaml --out runs/sweep-tau[/bold]
+    Example: [bold]npslam sweep examples/sweep-grid.yaml --out runs/sweep-grid[/bold]
     """
     from npslam_cli import sweep
 
@@ -378,7 +380,7 @@ def sweep_cmd(
         sweep.check_heatmap(plan, str(spec))
         with _progress() as progress:
             result = sweep.run_sweep(plan, out, base, scheduler, workers, recompute, progress,
-                                     lambda text: err_console.print(text, markup=False, highlight=False), str(spec))
+                                     lambda text: err_console.print(text, markup=False, highlight=False), str(spec), force)
         sweep.print_sweep(out_console, result)
         if result.failed:
             first = result.table.loc[result.table["status"] == "failed", "error"].iloc[0]
@@ -392,11 +394,14 @@ def _raw_config(path: Path | None, sets: list[str] | None) -> dict[str, Any]:
     cell's config from them, so a simulate preset's own defaults still apply to what they leave unset."""
     import yaml
 
-    from npslam_cli.config import parse_sets
+    from npslam_cli.config import _files_from, parse_sets
 
     _config(path, sets)
     data = (yaml.safe_load(Path(path).read_text(encoding="utf-8")) or {}) if path is not None else {}
-    return parse_sets(sets or [], {k: dict(v or {}) for k, v in data.items()})
+    data = {k: dict(v or {}) for k, v in data.items()}
+    if path is not None:
+        _files_from(data, Path(path).parent)  # its file settings are relative to it, as for every stage
+    return parse_sets(sets or [], data)
 
 
 if __name__ == "__main__":

@@ -14,7 +14,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from npslam_cli.errors import ConfigError
 
-# The methods, named once: `optimize.method`, `run.methods` and `npslam reproduce --methods` take these, in
+# The methods, named once: `optimize.method`, `run.methods` and a sweep spec's `methods` take these, in
 # the order tables and figures list them (baselines first, then np-graph, then the bound).
 Method = Literal["ol", "r-slam", "nn", "mu2016", "np-graph", "oracle"]
 METHOD_NAMES: tuple[Method, ...] = get_args(Method)
@@ -197,7 +197,7 @@ class IngestConfig(_Section):
 
 
 class RunConfig(_Section):
-    """`npslam run` and `npslam reproduce`: the methods compared (the oracle only where the log has the truth)."""
+    """`npslam run`: the methods compared (the oracle only where the log has the truth)."""
 
     methods: tuple[Method, ...] = Field(METHOD_NAMES, min_length=1, description="methods to run, in this order (a list, "
                                         "or comma-separated: ol,np-graph)")

@@ -22,6 +22,7 @@ import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
@@ -29,12 +30,14 @@ import pandas as pd
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
-from npslam_cli import __version__
-from npslam_cli.config import METHOD_NAMES, Method, NpslamConfig, validate_config
+from npslam_cli.config import METHOD_NAMES, Method, NpslamConfig, _merge, validate_config
 from npslam_cli.errors import ConfigError, InputError, NpslamError
 from npslam_cli.progress import Progress
 
 CELL_FILE = "cell.json"
+# the optimize settings fbf-init reads (tests/test_sweep.py checks that the others leave its output unchanged):
+# one fbf-init serves every method and grid point that agree on these
+FBF_SETTINGS = ("noise", "alpha_false", "alpha_class", "soft_counts")
 # the sections a cell's result depends on (simulate only through its log, which is hashed on its own)
 CELL_SECTIONS = ("optimize", "report")
 
@@ -147,38 +150,46 @@ def _digest(obj: Any) -> str:
 
 
 def _dotted(key: str, value: Any) -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    node = out
-    parts = key.split(".")
-    for p in parts[:-1]:
-        node = node.setdefault(p, {})
-    node[parts[-1]] = value
+    """`section.sub.key: value` as nested sections."""
+    *path, last = key.split(".")
+    out: dict[str, Any] = {last: value}
+    for part in reversed(path):
+        out = {part: out}
     return out
 
 
 def _overlay(*layers: dict[str, Any]) -> dict[str, Any]:
-    """The layers merged section by section (later ones win; nested settings such as optimize.noise too)."""
+    """The layers merged section by section, later ones winning (`config`'s own merge of overrides)."""
     data: dict[str, Any] = {}
-
-    def merge(into: dict[str, Any], over: dict[str, Any]) -> None:
-        for k, v in over.items():
-            if isinstance(v, dict) and isinstance(into.get(k), dict):
-                merge(into[k], v)
-            else:
-                into[k] = v
-
     for layer in layers:
-        merge(data, json.loads(json.dumps(layer, default=str)))
+        _merge(data, json.loads(json.dumps(layer, default=str)), "sweep")
     return data
 
 
-def folder_hash(folder: Path) -> str:
-    """sha256 over every file of a log or dataset folder (relative path and content)."""
-    from npslam_cli.stage import sha256
+def folder_hash(path: Path) -> str:
+    """sha256 over every file of a log, dataset or recording folder (relative path and content; a stage's
+    manifest.json / config.yaml / timing.json left out, as a manifest hashes inputs) or of one file."""
+    from npslam_cli.stage import input_hashes
 
-    folder = Path(folder)
-    files = sorted(f for f in folder.rglob("*") if f.is_file()) if folder.is_dir() else [folder]
-    return _digest([[str(f.relative_to(folder)) if folder.is_dir() else f.name, sha256(f)] for f in files])
+    path = Path(path)
+    return _digest(sorted(input_hashes([path], path if path.is_dir() else path.parent).items()))
+
+
+@lru_cache(maxsize=1)
+def code_digest() -> str:
+    """The code a cell's result depends on: npslam's source and schemas, and the versions of the libraries that
+    compute (a changed function gives new keys even when the version did not change)."""
+    from importlib.metadata import version
+
+    root = Path(__file__).resolve().parent
+    files = sorted(root.rglob("*.py")) + sorted((root / "io" / "schemas").glob("*.json"))
+    h = hashlib.sha256()
+    for f in files:
+        h.update(str(f.relative_to(root)).encode())
+        h.update(f.read_bytes())
+    for lib in ("gtsam", "evo", "numpy", "scipy", "open3d"):
+        h.update(f"{lib}={version(lib)}".encode())
+    return h.hexdigest()
 
 
 @dataclass(frozen=True)
@@ -193,10 +204,21 @@ class LogJob:
     dataset: str | None = None  # ingest: the recording
 
 
+@dataclass(frozen=True)
+class FbfJob:
+    """The fbf-init of a log under the optimize settings it reads (`FBF_SETTINGS`), shared by every cell that
+    agrees on them."""
+
+    key: str
+    folder: str
+    config: dict[str, Any]
+
+
 @dataclass
 class Cell:
-    """One input x method x grid point: its config, log and folder."""
+    """One input x method x grid point: its config, log, fbf-init and folder."""
 
+    entry: int  # the input's position in the spec
     input: str
     kind: str
     preset: str | None
@@ -207,8 +229,15 @@ class Cell:
     key: str
     folder: str
     log: str
+    fbf: FbfJob
     log_job: LogJob | None = None
-    row: dict[str, Any] = field(default_factory=dict)
+    stored: dict[str, Any] = field(default_factory=dict)  # cell.json: status, error, metrics, times
+
+    def head(self) -> dict[str, Any]:
+        """What the current spec says of the cell (a reused cell.json may come from a sweep that named it
+        otherwise)."""
+        return {"cell": self.key, "entry": self.entry, "input": self.input, "kind": self.kind, "preset": self.preset,
+                "seed": self.seed, "method": self.method, **self.params}
 
 
 def _grid_points(grid: dict[str, list[Any]]) -> list[dict[str, Any]]:
@@ -218,52 +247,71 @@ def _grid_points(grid: dict[str, list[Any]]) -> list[dict[str, Any]]:
 
 def cell_key(log_key: str, cfg: NpslamConfig) -> str:
     """The cache key of a cell: its log's content (or simulation) hash, the resolved sections a cell reads, the
-    npslam version."""
-    return _digest({"log": log_key, "version": __version__, **{s: getattr(cfg, s).model_dump(mode="json") for s in CELL_SECTIONS}})
+    code (`code_digest`)."""
+    return _digest({"log": log_key, "code": code_digest(),
+                    **{s: getattr(cfg, s).model_dump(mode="json") for s in CELL_SECTIONS}})
+
+
+def _absolute_files(settings: dict[str, Any]) -> dict[str, Any]:
+    """Ingest settings with the files they name absolute (workers on other machines, other folders)."""
+    from npslam_cli.config import IngestConfig, names_file
+
+    out = dict(settings)
+    for key, keywords in IngestConfig.FILE_SETTINGS.items():
+        value = out.get(key)
+        if isinstance(value, str) and value and names_file(value, keywords):
+            out[key] = os.path.abspath(value)
+    return out
 
 
 def plan(spec: SweepSpec, out: Path, base: dict[str, Any] | None = None, source: str = "spec") -> list[Cell]:
-    """Every cell of the spec, in table order (inputs, then grid points, then methods), with its log and key."""
+    """Every cell of the spec, in table order (inputs, then grid points, then methods), with its log, fbf-init
+    and key. Settings are layered: the spec's `config`, then the input's own, then --config/--set (`base`), then
+    the grid point. Two cells that would be the same run are refused."""
+    from npslam_cli.pipeline import _sources, ingest_files
+
     out = Path(out).resolve()
     cells: list[Cell] = []
     points = _grid_points(spec.grid)
     hashed: dict[str, str] = {}
+
+    def hash_of(path: Path) -> str:
+        if str(path) not in hashed:
+            hashed[str(path)] = folder_hash(path)
+        return hashed[str(path)]
+
+    code = code_digest()
     for n, inp in enumerate(spec.inputs):
         seeds: list[int | None] = list(inp.simulate.seeds) if inp.simulate is not None else [None]
+        own: dict[str, Any] = {}
+        if inp.simulate is not None:
+            own = {"simulate": inp.simulate.settings()}
+        elif inp.ingest is not None:
+            own = {"ingest": _absolute_files(inp.ingest.settings())}
         for seed in seeds:
             for point in points:
-                layers = [spec.config, base or {}, *(_dotted(k, v) for k, v in point.items())]  # the grid last
-                data = _overlay(*layers)
+                data = _overlay(spec.config, own, base or {}, *(_dotted(k, v) for k, v in point.items()))
                 if inp.simulate is not None:
-                    sim = _overlay(data.get("simulate", {}), inp.simulate.settings(), {"seed": seed})
-                    data["simulate"] = sim
+                    data["simulate"] = {**data.get("simulate", {}), "seed": seed}
                 if inp.ingest is not None:
-                    data["ingest"] = _overlay(data.get("ingest", {}), inp.ingest.settings(), {"workers": 1})
+                    data["ingest"] = {**_absolute_files(data.get("ingest", {})), "workers": 1}  # a task may not fork
                 cfg = validate_config(data, f"{source}: inputs.{n}")
                 log_job = None
                 if inp.simulate is not None:
-                    from npslam_cli.pipeline import _sources
-
                     resolved = cfg.simulate.model_dump(mode="json")
-                    sources = [folder_hash(p) for p in _sources(cfg)]
-                    lkey = _digest({"simulate": resolved, "sources": sources, "version": __version__})
+                    lkey = _digest({"simulate": resolved, "sources": [hash_of(p) for p in _sources(cfg)], "code": code})
                     name = inp.name or f"{cfg.simulate.preset}-s{seed}"
                     log_dir = str(out / "logs" / f"{cfg.simulate.preset}-s{seed}-{lkey[:12]}")
-                    log_job = LogJob(lkey, log_dir, "simulate", sim)
+                    log_job = LogJob(lkey, log_dir, "simulate", data["simulate"])
                     kind, preset = "simulate", cfg.simulate.preset
                 elif inp.ingest is not None:
-                    from npslam_cli.pipeline import ingest_files
-
                     rec = inp.ingest.dataset.resolve()
                     if not rec.exists():
                         raise InputError(inp.ingest.dataset, f"{source}: inputs.{n}.ingest.dataset: no such recording")
-                    files = [str(rec), *(str(f.resolve()) for f in ingest_files(cfg.ingest))]
-                    for f in files:
-                        if f not in hashed:
-                            hashed[f] = folder_hash(Path(f))
+                    files = [rec, *(f.resolve() for f in ingest_files(cfg.ingest))]
                     resolved = cfg.ingest.model_dump(mode="json")
                     lkey = _digest({"ingest": {k: v for k, v in resolved.items() if k != "workers"},
-                                    "files": [hashed[f] for f in files], "version": __version__})
+                                    "files": [hash_of(f) for f in files], "code": code})
                     name = inp.name or rec.name
                     log_dir = str(out / "logs" / f"ingest-{lkey[:12]}")
                     log_job = LogJob(lkey, log_dir, "ingest", resolved, str(rec))
@@ -273,23 +321,32 @@ def plan(spec: SweepSpec, out: Path, base: dict[str, Any] | None = None, source:
                     log_path = inp.log.resolve()
                     if not log_path.exists():
                         raise InputError(inp.log, f"{source}: inputs.{n}.log: no such log or dataset folder")
-                    if str(log_path) not in hashed:
-                        hashed[str(log_path)] = folder_hash(log_path)
-                    lkey, log_dir, name, kind, preset = hashed[str(log_path)], str(log_path), inp.name or log_path.name, "log", None
+                    lkey, log_dir, name, kind, preset = hash_of(log_path), str(log_path), inp.name or log_path.name, "log", None
+                opt = cfg.optimize.model_dump(mode="json")
+                fbf_cfg = {"optimize": {k: opt[k] for k in FBF_SETTINGS}}
+                fkey = _digest({"log": lkey, "code": code, **fbf_cfg})
+                fbf = FbfJob(fkey, str(out / "fbf" / fkey[:16]), fbf_cfg)
                 for method in spec.methods:
                     mcfg = cfg.model_copy(update={"optimize": cfg.optimize.model_copy(update={"method": method})})
                     key = cell_key(lkey, mcfg)
                     folder = str(out / "cells" / f"{method}-{key[:16]}")  # by key alone: a renamed input reuses it
-                    cells.append(Cell(name, kind, preset, seed, method, point, mcfg.model_dump(mode="json"), key, folder,
-                                      log_dir, log_job))
+                    cells.append(Cell(n, name, kind, preset, seed, method, point, mcfg.model_dump(mode="json"), key, folder,
+                                      log_dir, fbf, log_job))
+    seen: dict[str, Cell] = {}
+    for c in cells:
+        if c.key in seen:
+            o = seen[c.key]
+            raise ConfigError(f"{source}: the cells {o.input} {o.method} {o.params or ''} and {c.input} {c.method} "
+                              f"{c.params or ''} are the same run (the same log and settings): a grid key or input "
+                              "setting is overridden by another layer, or an input is listed twice")
+        seen[c.key] = c
     return cells
 
 
 # --- the tasks (run on Dask workers: plain functions of plain data) ----------------------------------------
 
 def make_log(job: LogJob) -> str:
-    """Simulate or ingest a log into its folder (atomic; an existing one is the same log: its key is its name).
-    An ingest runs on one process here (a Dask worker's tasks may not fork)."""
+    """Simulate or ingest a log into its folder (atomic; an existing one is the same log: its key is its name)."""
     from npslam_cli import pipeline
 
     folder = Path(job.folder)
@@ -302,70 +359,76 @@ def make_log(job: LogJob) -> str:
             pipeline.detect_ingest(cfg, Path(job.dataset), folder)
         else:
             pipeline.simulate(cfg, folder)
-    except NpslamError as exc:  # another worker made it meanwhile (the same key: the same log)
+    except NpslamError:  # another worker made it meanwhile (the same key: the same log)
         if not (folder / "manifest.json").exists():
-            raise exc
+            raise
+    return job.folder
+
+
+def make_fbf(job: FbfJob, log_dir: str) -> str:
+    """fbf-init of a log into its folder (atomic; an existing one is the same initialization)."""
+    from npslam_cli import pipeline
+
+    folder = Path(job.folder)
+    if (folder / "manifest.json").exists():
+        return job.folder
+    try:
+        pipeline.fbf_init(NpslamConfig.model_validate(job.config), Path(log_dir), folder)
+    except NpslamError:
+        if not (folder / "manifest.json").exists():
+            raise
     return job.folder
 
 
 def read_cell(folder: Path, key: str) -> dict[str, Any] | None:
-    """The row a finished cell folder holds, or None when there is none for this key."""
+    """What a finished cell folder holds (cell.json), or None when there is none for this key."""
     try:
-        row = json.loads((Path(folder) / CELL_FILE).read_text())
+        stored = json.loads((Path(folder) / CELL_FILE).read_text())
     except (OSError, ValueError):
         return None
-    return row if isinstance(row, dict) and row.get("cell") == key else None
-
-
-def _flat(prefix: str, value: Any, out: dict[str, Any]) -> None:
-    if isinstance(value, dict):
-        for k, v in value.items():
-            _flat(f"{prefix}.{k}" if prefix else str(k), v, out)
-    else:
-        out[prefix] = value
+    return stored if isinstance(stored, dict) and stored.get("cell") == key and "status" in stored else None
 
 
 def canonical(row: dict[str, Any]) -> dict[str, Any]:
-    """A row as cell.json holds it (keys sorted, NaN as null), so a computed cell and a reused one give the same
-    cells.parquet."""
+    """A record as cell.json holds it (keys sorted, NaN as null), so a computed cell and a reused one give the
+    same cells.parquet."""
     from npslam_cli.reporting.pages import json_safe
 
     return dict(json.loads(json.dumps(json_safe(row), sort_keys=True)))
 
 
-def run_cell(cell: Cell, log_dir: str) -> dict[str, Any]:
-    """fbf-init -> optimize -> metrics of one cell into its folder (atomic, as every stage); returns its row.
-    A project error (bad input, solver failure) is the row's `error`, not an exception: the sweep goes on."""
+def run_cell(cell: Cell, log_dir: str, fbf_dir: str) -> dict[str, Any]:
+    """optimize -> metrics of one cell into its folder (atomic, as every stage); returns what cell.json holds.
+    A project error (bad input, solver failure) is the cell's `error`, not an exception: the sweep goes on. A
+    cell the method cannot run (the oracle without gt_object) is `skipped`, and kept like a finished one."""
     from npslam_cli import pipeline
     from npslam_cli.io.artifacts import write_json
     from npslam_cli.reporting.metrics import evaluate
     from npslam_cli.stage import output_folder, write_manifest
 
     cfg = NpslamConfig.model_validate(cell.config)
-    head = {"cell": cell.key, "input": cell.input, "kind": cell.kind, "preset": cell.preset, "seed": cell.seed,
-            "method": cell.method, **cell.params}
     t0 = time.perf_counter()
     try:
-        log = pipeline.load_log(Path(log_dir))
-        if cell.method == "oracle" and "gt_object" not in log.measurements.columns:
-            return canonical({**head, "status": "skipped", "error": "the oracle needs gt_object in the log's measurements"})
-        with output_folder(Path(cell.folder), True, [Path(log_dir)]) as tmp:
-            pipeline.fbf_init(cfg, Path(log_dir), tmp / "fbf")
-            t1 = time.perf_counter()
-            result = pipeline.optimize_run(cfg, tmp / "fbf", tmp / "optimize", log_dir=Path(log_dir))
-            t_opt = time.perf_counter() - t1
-            rep = cfg.report
-            met = evaluate(result, log, rep.match_gate, rep.rpe_delta, rep.align, rep.rpe_unit)
-            metrics: dict[str, Any] = {}
-            _flat("", {k: v for k, v in met.items() if k not in ("skipped", "method")}, metrics)
-            row = canonical({**head, "status": "ok", "error": None, "n_detections": len(log.measurements), **metrics,
-                             "optimize_seconds": round(t_opt, 3), "seconds": round(time.perf_counter() - t0, 3)})
-            write_json(row, tmp / CELL_FILE)
-            write_manifest(tmp, "sweep-cell", [Path(log_dir)], cfg, log=Path(log_dir), sections=CELL_SECTIONS)
+        with output_folder(Path(cell.folder), True, [Path(log_dir), Path(fbf_dir)]) as tmp:
+            log = pipeline.load_log(Path(log_dir))
+            if cell.method == "oracle" and "gt_object" not in log.measurements.columns:
+                stored = canonical({"cell": cell.key, "status": "skipped",
+                                    "error": "the oracle needs gt_object in the log's measurements"})
+            else:
+                result = pipeline.optimize_run(cfg, Path(fbf_dir), tmp / "optimize", log_dir=Path(log_dir))
+                t_opt = time.perf_counter() - t0
+                rep = cfg.report
+                met = evaluate(result, log, rep.match_gate, rep.rpe_delta, rep.align, rep.rpe_unit)
+                metrics = pd.json_normalize({k: v for k, v in met.items() if k not in ("skipped", "method")}, sep=".")
+                stored = canonical({"cell": cell.key, "status": "ok", "error": None,
+                                    "metrics": {"n_detections": len(log.measurements), **metrics.iloc[0].to_dict()},
+                                    "optimize_seconds": round(t_opt, 3), "seconds": round(time.perf_counter() - t0, 3)})
+            write_json(stored, tmp / CELL_FILE)
+            write_manifest(tmp, "sweep-cell", [Path(log_dir), Path(fbf_dir)], cfg, log=Path(log_dir), sections=CELL_SECTIONS)
     except NpslamError as exc:
-        return canonical({**head, "status": "failed", "error": " ".join(str(exc).split()),
+        return canonical({"cell": cell.key, "status": "failed", "error": " ".join(str(exc).split()),
                           "seconds": round(time.perf_counter() - t0, 3)})
-    return row
+    return stored
 
 
 # --- the sweep ---------------------------------------------------------------------------------------------
@@ -389,27 +452,49 @@ def _client(scheduler: str | None, workers: int | None) -> tuple[Any, Any]:
     if scheduler:
         try:
             return Client(scheduler, timeout="10s"), None
-        except (OSError, TimeoutError) as exc:
-            raise ConfigError(f"--scheduler {scheduler}: cannot reach the Dask scheduler ({exc})") from exc
-    cluster = LocalCluster(n_workers=workers or os.cpu_count() or 1, threads_per_worker=1, processes=True,
-                           dashboard_address=":8787", silence_logs=logging.CRITICAL)
+        except Exception as exc:  # unreachable, refused, a malformed address: Dask raises several kinds
+            raise ConfigError(f"--scheduler {scheduler}: cannot reach the Dask scheduler ({' '.join(str(exc).split())})") from exc
+    try:
+        cluster = LocalCluster(n_workers=workers or os.cpu_count() or 1, threads_per_worker=1, processes=True,
+                               dashboard_address=":8787", silence_logs=logging.CRITICAL)
+    except Exception as exc:
+        raise ConfigError(f"cannot start a Dask LocalCluster here ({type(exc).__name__}: {' '.join(str(exc).split())})") from exc
     return Client(cluster), cluster
+
+
+SPEC_FILE = "spec.yaml"
+
+
+def check_sweep_folder(out: Path, spec: SweepSpec, force: bool) -> None:
+    """The output is a new folder, or a sweep's (it has spec.yaml): with the same spec, a rerun; with another,
+    only with `force` (its table and report are replaced; its cells stay and are reused)."""
+    from npslam_cli.errors import OutputError
+
+    if out.exists() and not out.is_dir():
+        raise OutputError(out, "is a file: the sweep output is a folder")
+    if not out.is_dir() or not any(out.iterdir()):
+        return
+    old = out / SPEC_FILE
+    if not old.exists():
+        raise OutputError(out, "exists and is not a sweep's folder (no spec.yaml): choose another --out")
+    if not force and yaml.safe_load(old.read_text()) != spec.model_dump(mode="json"):
+        raise OutputError(out, "holds the sweep of another spec: pass --force to replace its cells.parquet and report "
+                          "(its cells are kept and reused), or choose another --out")
 
 
 def run_sweep(spec: SweepSpec, out: Path, base: dict[str, Any] | None = None, scheduler: str | None = None,
               workers: int | None = None, recompute: bool = False, progress: Progress | None = None,
-              announce: Callable[[str], None] | None = None, source: str = "spec") -> SweepResult:
+              announce: Callable[[str], None] | None = None, source: str = "spec", force: bool = False) -> SweepResult:
     """Plan the cells, reuse the finished ones (unless `recompute`), run the others as Dask tasks, then write
     DIR/cells.parquet, DIR/spec.yaml and DIR/report/."""
     out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise InputError(out, "is a file: the sweep output is a folder")
+    check_sweep_folder(out, spec, force)
     cells = plan(spec, out, base, source)
     todo = []
     for c in cells:
-        row = None if recompute else read_cell(Path(c.folder), c.key)
-        if row is not None:
-            c.row = row
+        stored = None if recompute else read_cell(Path(c.folder), c.key)
+        if stored is not None:
+            c.stored = stored
         else:
             todo.append(c)
     reused = len(cells) - len(todo)
@@ -434,9 +519,11 @@ def run_sweep(spec: SweepSpec, out: Path, base: dict[str, Any] | None = None, sc
 
 
 def _compute(client: Any, todo: list[Cell], progress: Progress | None, total: int, reused: int) -> None:
+    """Submit every log, fbf-init and cell task (each once, dependencies as futures) and collect the cells."""
     from distributed import as_completed
 
     logs: dict[str, Any] = {}
+    fbfs: dict[str, Any] = {}
     futures = {}
     for c in todo:
         log_arg: Any = c.log
@@ -444,48 +531,45 @@ def _compute(client: Any, todo: list[Cell], progress: Progress | None, total: in
             if c.log_job.key not in logs:
                 logs[c.log_job.key] = client.submit(make_log, c.log_job, key=f"log-{c.log_job.key[:16]}", pure=False)
             log_arg = logs[c.log_job.key]
-        futures[client.submit(run_cell, c, log_arg, key=f"cell-{c.key[:16]}", pure=False)] = c
+        if c.fbf.key not in fbfs:
+            fbfs[c.fbf.key] = client.submit(make_fbf, c.fbf, log_arg, key=f"fbf-{c.fbf.key[:16]}", pure=False)
+        futures[client.submit(run_cell, c, log_arg, fbfs[c.fbf.key], key=f"cell-{c.key[:16]}", pure=False)] = c
     done = reused
     if progress:
         progress("cells", done, total)
     for fut in as_completed(list(futures)):
         c = futures[fut]
         try:
-            c.row = fut.result()
-        except Exception as exc:  # a task Dask gave up on (a worker died too often, an unexpected error)
-            c.row = canonical({"cell": c.key, "input": c.input, "kind": c.kind, "preset": c.preset, "seed": c.seed,
-                               "method": c.method, **c.params, "status": "failed",
-                               "error": " ".join(f"{type(exc).__name__}: {exc}".split())})
+            c.stored = fut.result()
+        except Exception as exc:  # a task Dask gave up on (a worker died too often, a log or fbf-init that failed)
+            c.stored = canonical({"cell": c.key, "status": "failed", "error": " ".join(f"{type(exc).__name__}: {exc}".split())})
         done += 1
         if progress:
             progress("cells", done, total)
 
 
 def cell_table(cells: list[Cell], params: list[str]) -> pd.DataFrame:
-    """cells.parquet: one row per cell in plan order, the cell's folder relative to the sweep folder."""
+    """cells.parquet: one row per cell in plan order: what the spec says of it, then what cell.json holds, and
+    its folder relative to the sweep folder."""
     rows = []
     for c in cells:
-        row = dict(c.row)
-        row["folder"] = os.path.relpath(c.folder, Path(c.folder).parent.parent)
-        rows.append(row)
-    table = pd.DataFrame(rows)
-    front = ["cell", "input", "kind", "preset", "seed", "method", *params, "status", "error"]
-    cols = [c for c in front if c in table.columns] + [c for c in table.columns if c not in front]
-    return table[cols]
+        st = c.stored
+        rows.append({**c.head(), "status": st.get("status"), "error": st.get("error"), **st.get("metrics", {}),
+                     "optimize_seconds": st.get("optimize_seconds"), "seconds": st.get("seconds"),
+                     "folder": os.path.relpath(c.folder, Path(c.folder).parent.parent)})
+    return pd.DataFrame(rows)
 
 
 def _write_outputs(out: Path, spec: SweepSpec, table: pd.DataFrame, params: list[str]) -> None:
     """cells.parquet, spec.yaml and report/ of this spec (each replaced atomically; the cells stay)."""
+    from npslam_cli.export import write_atomic
     from npslam_cli.reporting.sweep import build_sweep_report
     from npslam_cli.stage import output_folder
 
     out.mkdir(parents=True, exist_ok=True)
-    tmp = out / f".cells.parquet.partial-{os.getpid()}"
-    table.to_parquet(tmp, index=False)
-    os.replace(tmp, out / "cells.parquet")
-    tmp = out / f".spec.yaml.partial-{os.getpid()}"
-    tmp.write_text(yaml.safe_dump(spec.model_dump(mode="json"), sort_keys=False))
-    os.replace(tmp, out / "spec.yaml")
+    write_atomic(out / "cells.parquet", [], True, lambda p: table.to_parquet(p, index=False))
+    text = yaml.safe_dump(spec.model_dump(mode="json"), sort_keys=False)
+    write_atomic(out / SPEC_FILE, [], True, lambda p: None if p.write_text(text) else None)
     with output_folder(out / "report", True) as rep:
         build_sweep_report(table, params, rep, spec.heatmap.x, spec.heatmap.y)
 
@@ -520,15 +604,15 @@ def print_sweep(console: Any, result: SweepResult) -> None:
         for row in t.itertuples(index=False):
             rt.add_row(*[_cell_text(v) for v in row])
         console.print(rt)
-    if not result.params and "preset" in result.table.columns:
+    if not result.params:
         from npslam_cli.reproduce import print_tables
 
-        rows = result.table[result.table["status"] == "ok"].to_dict("records")
-        presets = tuple(dict.fromkeys(str(p) for p in result.table["preset"].dropna()))
-        if presets:
-            print_tables(console, {"rows": rows}, presets, tuple(dict.fromkeys(result.table["method"])))
+        ok = result.table[result.table["status"] == "ok"]
+        methods = tuple(dict.fromkeys(result.table["method"]))
+        for _, rows in ok[ok["preset"].notna()].groupby("entry", sort=True):
+            print_tables(console, {"rows": rows.to_dict("records")}, (str(rows["preset"].iloc[0]),), methods)
     else:
-        for label, summ in acceptance(result.table, result.params):
+        for label, _, summ in acceptance(result.table, result.params):
             judged = {m: summ[m] for m in ("np-graph", "mu2016") if m in summ}
             verdict = "" if "accepted" not in summ else (" (np-graph accepted)" if summ["accepted"] else " (np-graph NOT accepted)")
             console.print(f"acceptance {label}, seeds passing of {summ['seeds']}{verdict}: " + "; ".join(

@@ -18,7 +18,7 @@ from helpers import npslam_command
 
 from npslam_cli import pipeline
 from npslam_cli.config import NpslamConfig, SimulateConfig
-from npslam_cli.errors import ConfigError
+from npslam_cli.errors import ConfigError, OutputError
 from npslam_cli.sweep import load_spec, plan, read_cell, run_sweep
 
 # small simulated logs: 300 poses of the paper's scene (a cell takes well under a second)
@@ -54,7 +54,7 @@ def test_sweep_table_has_every_cell_and_a_rerun_reuses_them(tmp_path, cluster):
     assert table["cell"].is_unique
     for row in table.to_dict("records"):
         cell = json.loads((out / row["folder"] / "cell.json").read_text())
-        assert cell["cell"] == row["cell"] and cell["ate_rmse"] == pytest.approx(row["ate_rmse"])
+        assert cell["cell"] == row["cell"] and cell["metrics"]["ate_rmse"] == pytest.approx(row["ate_rmse"])
         assert (out / row["folder"] / "optimize" / "objects.parquet").exists()
         manifest = json.loads((out / row["folder"] / "manifest.json").read_text())
         assert manifest["config"]["optimize"]["tau"] == row["optimize.tau"]
@@ -69,10 +69,35 @@ def test_sweep_table_has_every_cell_and_a_rerun_reuses_them(tmp_path, cluster):
     again = run_sweep(spec, out, scheduler=cluster.scheduler_address)
     assert (again.computed, again.reused) == (0, 8)
     assert (out / "cells.parquet").read_bytes() == before
-    # one more grid value: only its cells run
+    # fbf-init ran once per log (the methods and tau values share it: fbf-init reads neither)
+    assert len(list((out / "fbf").iterdir())) == 2
+    # another spec in the same folder needs --force (its table and report are replaced, the cells reused)
     wider = spec.model_copy(update={"grid": {"optimize.tau": [0.5, 0.6, 0.7]}})
-    third = run_sweep(wider, out, scheduler=cluster.scheduler_address)
+    with pytest.raises(OutputError, match="another spec"):
+        run_sweep(wider, out, scheduler=cluster.scheduler_address)
+    third = run_sweep(wider, out, scheduler=cluster.scheduler_address, force=True)
     assert (third.computed, third.reused) == (4, 8)
+    # a renamed input reuses its cells, and the table shows the name the spec gives now
+    renamed = wider.model_copy(update={"inputs": [wider.inputs[0].model_copy(update={"name": "office-sim"})]})
+    fourth = run_sweep(renamed, out, scheduler=cluster.scheduler_address, force=True)
+    assert fourth.reused == 12 and set(fourth.table["input"]) == {"office-sim"}
+    # a folder that is not a sweep's is refused
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "notes.txt").write_text("mine")
+    with pytest.raises(OutputError, match="not a sweep's folder"):
+        run_sweep(spec, tmp_path / "other", scheduler=cluster.scheduler_address)
+
+
+def test_a_log_without_truth_skips_the_oracle_and_keeps_that(tmp_path, cluster, shared_data):
+    """The authors' Stata office data (a dataset folder, no ground truth): the oracle's cell is `skipped`, kept
+    like a finished one, so a rerun reuses every cell without starting a cluster."""
+    spec = load_spec(_spec(tmp_path, {"inputs": [{"log": str(shared_data / "mu2016_stata_objects"), "name": "stata"}],
+                                      "methods": ["ol", "oracle"]}))
+    first = run_sweep(spec, tmp_path / "sweep", scheduler=cluster.scheduler_address)
+    assert dict(zip(first.table["method"], first.table["status"], strict=True)) == {"ol": "ok", "oracle": "skipped"}
+    assert first.failed == 0 and first.table.loc[0, "n_objects"] == 1591
+    again = run_sweep(spec, tmp_path / "sweep", scheduler="tcp://127.0.0.1:1")  # no cluster is contacted
+    assert (again.computed, again.reused) == (0, 2)
 
 
 def test_log_inputs_are_keyed_by_content_and_failures_stay_in_their_row(tmp_path, cluster):
@@ -141,6 +166,7 @@ def test_spec_errors_are_one_line(tmp_path):
         ({"methods": ["ol"]}, "inputs: Field required"),
         ({"inputs": [{"simulate": {"preset": "paper"}}], "methods": ["foo"]}, "methods.0"),
         ({"inputs": [{"simulate": {}, "log": "x"}]}, "exactly one of simulate, ingest or log"),
+        ({"inputs": [{"ingest": {"intrinsics": "tum-fr3"}}]}, "inputs.0.ingest.dataset: Field required"),
         ({"inputs": [{"simulate": {}}], "grid": {"tau": [0.5]}}, "expected section.key"),
         ({"inputs": [{"simulate": {}}], "grid": {"optimize.tau": []}}, "at least one value"),
     ]
@@ -149,6 +175,8 @@ def test_spec_errors_are_one_line(tmp_path):
             load_spec(_spec(tmp_path, data, f"s{n}.yaml"))
     with pytest.raises(ConfigError, match="optimize.taux: unknown setting"):
         plan(load_spec(_spec(tmp_path, {"inputs": [{"simulate": {}}], "grid": {"optimize.taux": [1]}}, "t.yaml")), tmp_path)
+    with pytest.raises(ConfigError, match="are the same run"):
+        plan(load_spec(_spec(tmp_path, {"inputs": [{"simulate": {}}, {"simulate": {}}]}, "v.yaml")), tmp_path)
     with pytest.raises(ConfigError, match="simulate.n_poses"):
         plan(load_spec(_spec(tmp_path, {"inputs": [{"simulate": {"n_poses": 1}}]}, "u.yaml")), tmp_path)
     bad = tmp_path / "bad.yaml"
@@ -217,3 +245,30 @@ def test_ingest_inputs_run_detect_ingest_per_ingest_setting(tmp_path, cluster, s
     dets = t.groupby("ingest.min_score")["n_detections"].agg(["min", "max"])
     assert dets.loc[0.4, "max"] < dets.loc[0.0, "min"]  # a stricter ingest keeps fewer measurements
     assert (t["n_objects"] == 1).all() and (t["matched"] == 1).all()
+
+
+def test_input_settings_sit_between_the_spec_config_and_the_grid(tmp_path):
+    spec = load_spec(_spec(tmp_path, {"inputs": [{"simulate": {"preset": "paper", "n_poses": 500}}], "methods": ["ol"],
+                                      "config": {"simulate": {"n_poses": 300, "p_detect": 0.8}},
+                                      "grid": {"simulate.preset": ["paper", "hard"]}}))
+    cells = plan(spec, tmp_path / "o")
+    assert [c.preset for c in cells] == ["paper", "hard"] and cells[0].key != cells[1].key
+    assert {c.config["simulate"]["n_poses"] for c in cells} == {500}
+    assert {c.config["simulate"]["p_detect"] for c in cells} == {0.8}
+
+
+def test_fbf_init_reads_only_the_settings_its_sweep_key_holds(tmp_path, small_log):
+    """The sweep shares one fbf-init among cells that agree on FBF_SETTINGS: every other optimize setting must
+    leave fbf-init's tables unchanged."""
+    from npslam_cli.config import OptimizeConfig
+    from npslam_cli.io.artifacts import write_log
+    from npslam_cli.sweep import FBF_SETTINGS
+
+    write_log(small_log, tmp_path / "log")
+    changed = {"method": "np-graph", "tau": 0.9, "min_measurements": 1, "dp_concentration": 3.0, "gate_chi2": 0.9,
+               "max_iters": 2, "robust_kernel": "huber", "merge_gate": 0.99, "chunk_frames": 5}
+    assert not set(changed) & set(FBF_SETTINGS) and set(changed) <= set(OptimizeConfig.model_fields)
+    a = pipeline.fbf_init(NpslamConfig(), tmp_path / "log", tmp_path / "a")
+    b = pipeline.fbf_init(NpslamConfig(optimize=OptimizeConfig(**changed)), tmp_path / "log", tmp_path / "b")
+    for name in ("poses", "objects", "associations", "iterations"):
+        pd.testing.assert_frame_equal(getattr(a, name), getattr(b, name))

@@ -94,24 +94,25 @@ def heatmaps(table: pd.DataFrame, params: list[str], folder: Path, x: str | None
     return names
 
 
-def acceptance(table: pd.DataFrame, params: list[str]) -> list[tuple[str, dict[str, Any]]]:
-    """The presets' acceptance criteria (`reproduce.CRITERIA`) per preset and grid point, where np-graph or
-    mu2016 ran on every seed of it."""
+def acceptance(table: pd.DataFrame, params: list[str]) -> list[tuple[str, str, dict[str, Any]]]:
+    """The presets' acceptance criteria (`reproduce.CRITERIA`) per simulate input and grid point, where np-graph
+    or mu2016 ran on every seed of it."""
     from npslam_cli.reproduce import CRITERIA, summary
 
     ok = table[(table["status"] == "ok") & table["preset"].notna()] if "preset" in table.columns else table.iloc[:0]
     out = []
     keys = params or []
-    for preset, rows in ok.groupby("preset", sort=False):
+    for _, rows in ok.groupby("entry", sort=True):  # per input of the spec: two of one preset may differ
+        preset = str(rows["preset"].iloc[0])
         if preset not in CRITERIA:
             continue
         points = [((), rows)] if not keys else list(rows.groupby(keys, sort=True, dropna=False))
         for point, sub in points:
             values = point if isinstance(point, tuple) else (point,)
-            label = str(preset) + "".join(f", {k}={v}" for k, v in zip(keys, values, strict=False))
-            summ = summary(sub.to_dict("records"), str(preset))
+            label = str(sub["input"].iloc[0]).rsplit("-s", 1)[0] + "".join(f", {k}={v}" for k, v in zip(keys, values, strict=False))
+            summ = summary(sub.to_dict("records"), preset)
             if any(m in summ for m in ("np-graph", "mu2016")):
-                out.append((label, summ))
+                out.append((label, preset, summ))
     return out
 
 
@@ -137,8 +138,7 @@ def page(table: pd.DataFrame, params: list[str], figures: list[str], figure_dir:
     acc = acceptance(table, params)
     if acc:
         parts.append("<h2>Acceptance (seeds passing each criterion)</h2>")
-        for label, summ in acc:
-            preset = label.split(",")[0]
+        for label, preset, summ in acc:
             judged = [m for m in ("np-graph", "mu2016") if m in summ]
             rows = "".join(f"<tr><td>{e(name)}</td>" + "".join(f"<td>{summ[m][name]}</td>" for m in judged) + "</tr>"
                            for name, _ in CRITERIA[preset])

@@ -27,27 +27,16 @@ import numpy as np
 import pandas as pd
 
 from npslam_cli.errors import ConfigError, InputError, OutputError, OutputExistsError
-from npslam_cli.io.artifacts import read_map
-from npslam_cli.stage import check_output, read_manifest, sha256
+from npslam_cli.io.artifacts import COV_COLUMNS, read_map
+from npslam_cli.stage import EXPORTED, check_output, read_manifest, sha256
 
 FORMATS = ("csv", "json", "ply", "mcap")
-COV_COLUMNS = ("cov_xx", "cov_xy", "cov_xz", "cov_yy", "cov_yz", "cov_zz")
 FRAME_ID = "map"
 TOPIC = "/objects"
 DETECTIONS = "vision_msgs/msg/Detection3DArray"
 MAP_STAGES = ("fbf-init", "optimize")
-# what read_map reads from a run folder (an output may be none of these)
-_RUN_FILES = ("poses.parquet", "objects.parquet", "associations.parquet", "iterations.parquet",
-              "iteration_associations.parquet", "iteration_objects.parquet", "iteration_poses.parquet", "manifest.json")
 _PSD_TOL = 1e-9  # relative: eigenvalues above -tol * the largest are rounding
 
-# vision_msgs 4.x (ROS 2 Humble) 3D messages, which npslam_cli.io.mcap does not register (its VISION_MSGS are 2D)
-VISION_MSGS_3D = {
-    "vision_msgs/msg/BoundingBox3D": "geometry_msgs/Pose center\ngeometry_msgs/Vector3 size\n",
-    "vision_msgs/msg/Detection3D": "std_msgs/Header header\nvision_msgs/ObjectHypothesisWithPose[] results\n"
-                                   "vision_msgs/BoundingBox3D bbox\nstring id\n",
-    "vision_msgs/msg/Detection3DArray": "std_msgs/Header header\nvision_msgs/Detection3D[] detections\n",
-}
 
 
 @dataclass
@@ -173,21 +162,6 @@ def to_ply(m: ObjectMap, path: Path) -> None:
     path.write_text("\n".join(head + lines) + "\n")
 
 
-def _register_detection3d() -> None:
-    """Add the vision_msgs 3D definitions to npslam's typestore (once; io.mcap.msgdef reads them from there)."""
-    from rosbags.typesys import get_types_from_msg
-
-    from npslam_cli.io.mcap import typestore
-
-    ts = typestore()
-    types: dict[str, Any] = {}
-    for name, text in VISION_MSGS_3D.items():
-        if name not in ts.fielddefs:
-            types.update(get_types_from_msg(text, name))
-    if types:
-        ts.register(types)
-
-
 def detection_array(m: ObjectMap) -> dict[str, Any]:
     """The map as a vision_msgs/Detection3DArray message (a dict for the encoder): per object a Detection3D
     whose bbox centre is its position (identity orientation, size 0: npslam estimates no extent), results[0] its
@@ -215,7 +189,6 @@ def to_mcap(m: ObjectMap, path: Path) -> None:
     from npslam_cli.io import cdr
     from npslam_cli.io.mcap import Writer
 
-    _register_detection3d()
     sec, nsec = cdr.stamp(m.stamp)
     with open(path, "wb") as f:
         w = Writer(f)
@@ -276,7 +249,8 @@ def export(run: Path, fmt: str | None = None, out: Path | None = None, force: bo
     run = Path(run)
     kind = resolve_format(fmt, out)
     target = Path(out) if out is not None else run / f"objects.{kind}"
-    inputs = [run / f for f in _RUN_FILES if (run / f).exists()]
+    # every file of the run is an input (never replaced, --force or not); earlier exports are not
+    inputs = sorted(f for f in run.iterdir() if f.is_file() and not EXPORTED.fullmatch(f.name)) if run.is_dir() else []
     check_output(target, inputs, force)  # before reading anything: a mistake costs nothing
     m = read_object_map(run)
     if kind == "json":

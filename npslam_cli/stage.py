@@ -50,15 +50,21 @@ def resolve_recorded(value: str, folder: Path) -> Path:
     return p if p.is_absolute() else Path(os.path.normpath(Path(folder) / p))
 
 
+# what `npslam export` writes into a map folder by default: derived from its artifacts, not one of them
+EXPORTED = re.compile(r"objects\.(csv|json|ply|mcap)")
+
+
 def input_hashes(paths: list[Path], folder: Path) -> dict[str, str]:
-    """sha256 of every file under the given files or folders (manifest `inputs`, keyed by recorded path)."""
+    """sha256 of every file under the given files or folders (manifest `inputs`, keyed by recorded path), but a
+    folder's own manifest.json, config.yaml and timing.json (wall times, which differ between reruns) and its
+    exports (`EXPORTED`: exporting a map, or deleting the export, changes nothing a later stage made from it)."""
     out: dict[str, str] = {}
     for p in paths:
         p = Path(p)
         files = sorted(f for f in p.rglob("*") if f.is_file()) if p.is_dir() else [p]
         for f in files:
-            if f.name in ("manifest.json", "config.yaml", "timing.json") and f.parent == p:
-                continue  # timing.json: wall times, which differ between reruns of the same input
+            if f.parent == p and (f.name in ("manifest.json", "config.yaml", "timing.json") or EXPORTED.fullmatch(f.name)):
+                continue
             out[recorded_path(f, folder)] = sha256(f)
     return out
 

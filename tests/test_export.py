@@ -253,3 +253,29 @@ def test_folders_that_are_not_maps(runs, tmp_path, cli_fails):
     cli_fails(["export", tmp_path / "nope", "-f", "csv"], "nope", "not a folder", outputs=[tmp_path / "nope"])
     (tmp_path / "f").write_text("x")
     cli_fails(["export", tmp_path / "f", "-f", "csv"], "not a folder")
+
+
+def test_the_runs_own_files_are_never_replaced(run, cli_fails):
+    """Every file of the run folder is an input of export: --out naming one is refused even with --force."""
+    for name in ("map.mcap", "config.yaml", "trajectory.tum", "objects.parquet"):
+        before = (run / name).read_bytes()
+        cli_fails(["export", run, "-f", "mcap" if name.endswith("mcap") else "csv", "--out", run / name, "--force"],
+                  "is also an input", inputs=[run / name])
+        assert (run / name).read_bytes() == before
+
+
+def test_an_export_inside_a_map_folder_is_not_one_of_its_artifacts(runs, tmp_path):
+    """optimize from an fbf-init folder holding an export records the same inputs as without it, and deleting
+    the export afterwards makes nothing stale."""
+    for name in ("sim", "fbf"):
+        shutil.copytree(runs / name, tmp_path / name)
+    cfg = NpslamConfig.model_validate({"optimize": {"method": "ol"}})
+    pipeline.optimize_run(cfg, tmp_path / "fbf", tmp_path / "a")
+    _export(tmp_path / "fbf", "-f", "json")
+    _export(tmp_path / "fbf", "-f", "ply")
+    pipeline.optimize_run(cfg, tmp_path / "fbf", tmp_path / "b")
+    inputs = [json.loads((tmp_path / n / "manifest.json").read_text())["inputs"] for n in ("a", "b")]
+    assert inputs[0] == inputs[1]
+    (tmp_path / "fbf" / "objects.json").unlink()
+    r = runner.invoke(app, ["report", str(tmp_path / "b"), "--out", str(tmp_path / "rep")])
+    assert r.exit_code == 0, r.output

@@ -168,6 +168,8 @@ class MeasurementLog:
 
 
 LOG_FILES = ("measurements.parquet", "odometry.parquet", "dataset.json")
+# objects.parquet: the marginal covariance of each object's position (map frame, m²; optional in the schema)
+COV_COLUMNS = ("cov_xx", "cov_xy", "cov_xz", "cov_yy", "cov_yz", "cov_zz")
 
 
 def read_log(folder: Path) -> MeasurementLog:

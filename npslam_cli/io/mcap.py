@@ -33,7 +33,7 @@ from scipy.spatial.transform import Rotation
 
 from npslam_cli.core.geometry import POSE_COLUMNS, from_matrices, to_matrices
 from npslam_cli.io import cdr
-from npslam_cli.io.artifacts import MapResult, MeasurementLog
+from npslam_cli.io.artifacts import COV_COLUMNS, MapResult, MeasurementLog
 from npslam_cli.reporting.palette import class_color
 
 _SEP = "=" * 80
@@ -50,6 +50,10 @@ VISION_MSGS = {
     "vision_msgs/msg/Detection2D": "std_msgs/Header header\nvision_msgs/ObjectHypothesisWithPose[] results\n"
                                    "vision_msgs/BoundingBox2D bbox\nstring id\n",
     "vision_msgs/msg/Detection2DArray": "std_msgs/Header header\nvision_msgs/Detection2D[] detections\n",
+    "vision_msgs/msg/BoundingBox3D": "geometry_msgs/Pose center\ngeometry_msgs/Vector3 size\n",
+    "vision_msgs/msg/Detection3D": "std_msgs/Header header\nvision_msgs/ObjectHypothesisWithPose[] results\n"
+                                   "vision_msgs/BoundingBox3D bbox\nstring id\n",
+    "vision_msgs/msg/Detection3DArray": "std_msgs/Header header\nvision_msgs/Detection3D[] detections\n",
 }
 
 # foxglove_msgs (Foxglove's schemas as ROS 2 messages, github.com/foxglove/foxglove-sdk schemas/ros2, the
@@ -177,7 +181,6 @@ ODOM_GROUND_TRUTH = "odom/ground_truth"  # measurements.mcap: the ground truth a
 SIGMA = 3.0  # objects are drawn as their 3-sigma ellipsoid (97 % of a 3D Gaussian's mass)
 MIN_EXTENT = 0.01  # m: no axis of an ellipsoid is drawn thinner (a planar map has no z variance)
 FIXED_SIZE = 0.3  # m: an object with neither covariance nor spread (one measurement)
-COV_COLUMNS = ("cov_xx", "cov_xy", "cov_xz", "cov_yy", "cov_yz", "cov_zz")  # objects.parquet, map frame, m^2
 
 Msg = tuple[int, str, str, bytes]  # log time (ns), topic, message name, CDR payload
 

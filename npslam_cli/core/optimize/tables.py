@@ -8,12 +8,11 @@ import pandas as pd
 from npslam_cli.core.class_model import class_posterior
 from npslam_cli.core.geometry import POSE_COLUMNS
 from npslam_cli.core.optimize.problem import GraphNoise, Problem, object_covariances, solved_object_covariances
-from npslam_cli.io.artifacts import MapResult
+from npslam_cli.io.artifacts import COV_COLUMNS, MapResult
 from npslam_cli.timing import current_parts, timed
 
 # the marginal covariance of each object's position in the map frame (m^2), upper triangle: objects.parquet's
 # columns (map.mcap draws the ellipses from them, `npslam export` carries them)
-COV_COLUMNS = ("cov_xx", "cov_xy", "cov_xz", "cov_yy", "cov_yz", "cov_zz")
 _COV_INDEX = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
 
 

@@ -23,13 +23,12 @@ COV = list(export.COV_COLUMNS)
 
 
 @pytest.fixture(scope="module")
-def runs(tmp_path_factory) -> Path:
-    """`sim` (a 120-pose simulated log), `fbf` (its fbf-init) and `np` (np-graph on it), made once: copy before
-    changing."""
+def runs(stage_dirs, tmp_path_factory) -> Path:
+    """conftest's `sim` and `fbf`, and `np` (np-graph on them), made once: copy before changing."""
     root = tmp_path_factory.mktemp("export")
-    cfg = NpslamConfig.model_validate({"simulate": {"seed": 1, "n_poses": 120}, "optimize": {"method": "np-graph"}})
-    pipeline.simulate(cfg, root / "sim")
-    pipeline.fbf_init(cfg, root / "sim", root / "fbf")
+    for name in ("sim", "fbf"):
+        shutil.copytree(stage_dirs / name, root / name)
+    cfg = NpslamConfig.model_validate({"optimize": {"method": "np-graph"}})
     pipeline.optimize_run(cfg, root / "fbf", root / "np")
     return root
 

@@ -116,8 +116,9 @@ def test_log_inputs_are_keyed_by_content_and_failures_stay_in_their_row(tmp_path
     assert table.loc[("broken", "ol"), "status"] == "failed"
     assert "measurements.parquet" in table.loc[("broken", "ol"), "error"]
     assert res.failed == 2 and len(list((out / "cells").iterdir())) == 2  # the failed cells leave no folder
-    # the same log again: reused; a changed log file: its cells run again
+    # the same log again: reused (--recompute: run again); a changed log file: its cells run again
     assert run_sweep(spec, out, scheduler=cluster.scheduler_address).reused == 2
+    assert run_sweep(spec, out, scheduler=cluster.scheduler_address, recompute=True).computed == 4
     (log / "dataset.json").write_text((log / "dataset.json").read_text() + "\n")
     assert run_sweep(spec, out, scheduler=cluster.scheduler_address).reused == 0
 
@@ -184,6 +185,10 @@ def test_spec_errors_are_one_line(tmp_path):
     r = subprocess.run([*npslam_command(), "sweep", str(bad), "--out", str(tmp_path / "o")], capture_output=True, text=True)
     assert r.returncode == 1 and r.stderr.count("\n") == 1 and "not valid YAML" in r.stderr
     assert not (tmp_path / "o").exists()
+    good = _spec(tmp_path, {"inputs": [{"simulate": {}}], "methods": ["ol"]}, "good.yaml")
+    r = subprocess.run([*npslam_command(), "sweep", str(good), "--out", str(tmp_path / "o"), "--workers", "2",
+                        "--scheduler", "tcp://127.0.0.1:1"], capture_output=True, text=True)
+    assert r.returncode == 1 and r.stderr.count("\n") == 1 and "--workers sets up a LocalCluster" in r.stderr
 
 
 def test_cli_sweep_on_its_own_local_cluster(tmp_path):

@@ -38,6 +38,8 @@ CELL_FILE = "cell.json"
 # the optimize settings fbf-init reads (tests/test_sweep.py checks that the others leave its output unchanged):
 # one fbf-init serves every method and grid point that agree on these
 FBF_SETTINGS = ("noise", "alpha_false", "alpha_class", "soft_counts")
+# the metrics that count (with the n_* ones): integers in cells.parquet
+COUNTS = ("seed", "matched", "iterations", "count_error", "false_objects", "missed_objects", "entry")
 # the sections a cell's result depends on (simulate only through its log, which is hashed on its own)
 CELL_SECTIONS = ("optimize", "report")
 
@@ -557,7 +559,13 @@ def cell_table(cells: list[Cell], params: list[str]) -> pd.DataFrame:
         rows.append({**c.head(), "status": st.get("status"), "error": st.get("error"), **st.get("metrics", {}),
                      "optimize_seconds": st.get("optimize_seconds"), "seconds": st.get("seconds"),
                      "folder": os.path.relpath(c.folder, Path(c.folder).parent.parent)})
-    return pd.DataFrame(rows)
+    table = pd.DataFrame(rows)
+    for col in table.columns:  # counts stay integers where a failed or skipped cell leaves a gap (nullable Int64)
+        v = table[col]
+        counts = col in COUNTS or col.startswith("n_")
+        if counts and v.dtype == float and v.notna().any() and bool((v.dropna() % 1 == 0).all()):
+            table[col] = v.astype("Int64")
+    return table
 
 
 def _write_outputs(out: Path, spec: SweepSpec, table: pd.DataFrame, params: list[str]) -> None:

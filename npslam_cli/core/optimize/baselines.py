@@ -46,7 +46,8 @@ def _single_solve(p: Problem, poses: np.ndarray, assign: np.ndarray, cfg: Optimi
     history: list[dict[str, float]] = []
     pose_df, obj_df, assoc = tables(p, poses, assign, locs, {}, alpha, ev)
     record(history, 1, len(obj_df), int((assign >= 0).sum()), err, time.perf_counter() - t0, 0)
-    return finish(p, poses, assign, locs, {}, alpha, ev, method, history, [iteration_frames(1, assoc, obj_df, pose_df)])
+    return finish(p, poses, assign, locs, {}, alpha, ev, method, history, [iteration_frames(1, assoc, obj_df, pose_df)],
+                  sol.noise)
 
 
 def run_r_slam(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: Progress | None = None) -> MapResult:

@@ -32,7 +32,7 @@ from scipy.spatial import cKDTree
 
 from npslam_cli.config import OptimizeConfig
 from npslam_cli.core.graph import PoseGraph
-from npslam_cli.core.optimize.problem import Problem
+from npslam_cli.core.optimize.problem import GraphNoise, Problem, Solution
 from npslam_cli.core.optimize.tables import finish, iteration_frames, record, tables
 from npslam_cli.io.artifacts import MapResult
 from npslam_cli.progress import Progress
@@ -40,6 +40,7 @@ from npslam_cli.timing import timed
 
 ODOM_SIGMA = 1.0 / np.sqrt(10.0)  # information diag(10, 10, 10)
 MEAS_SIGMA = 1.0 / np.sqrt(2.0)  # information diag(2, 2)
+NOISE = GraphNoise(float(ODOM_SIGMA), float(ODOM_SIGMA), float(MEAS_SIGMA))  # the objects' covariances use it too
 _PENDING_MAX = 128  # objects created in a sweep are scored by brute force until the tree is rebuilt
 
 
@@ -161,8 +162,12 @@ def batch_solve(p: Problem, poses: np.ndarray, assign: np.ndarray, objs: ObjectS
     for i in np.flatnonzero(member):
         g.add_measurement(int(p.frame_index[i]), int(assign[i]), p.offset[i], cov)
     err = g.optimize(max_iterations)
-    objs.pos[np.asarray(g.object_ids, dtype=np.int64)] = g.objects()[:, : p.dim]
-    return g.poses(), err
+    solved = g.objects()
+    objs.pos[np.asarray(g.object_ids, dtype=np.int64)] = solved[:, : p.dim]
+    # what was solved (the objects in_graph, the others' measurements -1): the final map's marginals come from it
+    p.last_solution = Solution(g.poses(), {int(k): solved[n] for n, k in enumerate(g.object_ids)}, err, g,
+                               np.where(member, assign, -1), NOISE)
+    return p.last_solution.poses, err
 
 
 def run_mu2016(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: Progress | None = None) -> MapResult:
@@ -203,4 +208,4 @@ def run_mu2016(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: Pro
         locs, keep = snapshot(r, err, time.perf_counter() - t0, changed)
     if progress:
         progress("mu2016: done", cfg.mu2016_rounds, cfg.mu2016_rounds)
-    return finish(p, poses, assign, locs, keep, alpha0, evidence, "mu2016", history, it_tables)
+    return finish(p, poses, assign, locs, keep, alpha0, evidence, "mu2016", history, it_tables, NOISE)

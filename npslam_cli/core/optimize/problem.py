@@ -97,16 +97,30 @@ def prepare(log: MeasurementLog, cfg: OptimizeConfig) -> Problem:
     )
 
 
+@dataclass(frozen=True)
+class GraphNoise:
+    """The noise of the graph a method solves, where it is not the problem's: odometry and measurement sigmas
+    (None: the problem's, each measurement with its own covariance; mu2016: its published constants) and a
+    robust kernel on every measurement factor (r-slam's; None: Gaussian)."""
+
+    odom_sigma_xy: float | None = None
+    odom_sigma_theta: float | None = None
+    meas_sigma: float | None = None
+    robust: str | None = None
+    robust_k: float = 1.0
+
+
 @dataclass
 class Solution:
-    """A solved graph: poses, object locations, the graph error, the graph (for marginals) and the
-    association it was solved for (-1 = left out)."""
+    """A solved graph: poses, object locations, the graph error, the graph (for marginals), the
+    association it was solved for (-1 = left out) and the noise it was built with."""
 
     poses: np.ndarray
     locations: dict[int, np.ndarray]
     error: float
     graph: PoseGraph
     assign: np.ndarray | None = None
+    noise: GraphNoise = GraphNoise()
 
 
 @timed("solve")
@@ -125,12 +139,14 @@ def solve(p: Problem, poses: np.ndarray, assign: np.ndarray, cfg: OptimizeConfig
         loc = np.zeros(3)
         loc[: p.dim] = np.median(w[assign == k], axis=0) if robust else w[assign == k].mean(axis=0)
         g.add_object(int(k), loc)
+    k_robust = cfg.robust_k if robust_k is None else robust_k
     for i in np.flatnonzero(assign >= 0):
-        g.add_measurement(int(p.frame_index[i]), int(assign[i]), p.offset[i], p.cov[i], robust,
-                          cfg.robust_k if robust_k is None else robust_k, p.measurement_model(int(i)))
+        g.add_measurement(int(p.frame_index[i]), int(assign[i]), p.offset[i], p.cov[i], robust, k_robust,
+                          p.measurement_model(int(i)))
     err = g.optimize(cfg.lm_max_iterations)
     objs = g.objects()
-    sol = Solution(g.poses(), {int(k): objs[n] for n, k in enumerate(g.object_ids)}, err, g, assign.copy())
+    sol = Solution(g.poses(), {int(k): objs[n] for n, k in enumerate(g.object_ids)}, err, g, assign.copy(),
+                   GraphNoise(robust=robust, robust_k=k_robust) if robust else GraphNoise())
     p.last_solution = sol
     return sol
 
@@ -187,21 +203,15 @@ def solve_incremental(p: Problem, poses: np.ndarray, assign: np.ndarray, cfg: Op
 
 # --- the final map's object marginals ---------------------------------------------------------------------
 
-@dataclass(frozen=True)
-class GraphNoise:
-    """A method's own noise where its graph does not use the problem's (mu2016's published constants)."""
-
-    odom_sigma_xy: float
-    odom_sigma_theta: float
-    meas_sigma: float
-
-
-def solved_object_covariances(p: Problem, poses: np.ndarray, rows: np.ndarray, n_objects: int) -> np.ndarray | None:
+def solved_object_covariances(p: Problem, poses: np.ndarray, rows: np.ndarray, n_objects: int,
+                              noise: GraphNoise = GraphNoise()) -> np.ndarray | None:
     """(K, d, d) object marginals from the last `solve`'s graph (its cached gtsam.Marginals), when the map is
-    that solve's: the same poses and the same measurements grouped the same way (`rows`: measurement ->
-    object row 0..K-1, -1 = not in the graph); None otherwise."""
+    that solve's: the same poses, the same noise and the same measurements grouped the same way (`rows`:
+    measurement -> object row 0..K-1, -1 = not in the graph); None otherwise (another method's solve, objects
+    pruned or added after it: its graph is not the final association's)."""
     sol = p.last_solution
-    if sol is None or sol.assign is None or sol.poses.shape != poses.shape or not np.array_equal(sol.poses, poses):
+    if sol is None or sol.assign is None or sol.noise != noise or sol.poses.shape != poses.shape \
+            or not np.array_equal(sol.poses, poses):
         return None
     on = rows >= 0
     if len(sol.assign) != len(rows) or not np.array_equal(on, sol.assign >= 0):
@@ -216,16 +226,19 @@ def solved_object_covariances(p: Problem, poses: np.ndarray, rows: np.ndarray, n
 
 @timed("marginals")
 def object_covariances(p: Problem, poses: np.ndarray, rows: np.ndarray, locations: np.ndarray,
-                       noise: GraphNoise | None = None) -> np.ndarray:
+                       noise: GraphNoise = GraphNoise()) -> np.ndarray:
     """(K, d, d) marginal covariance of each object's position in the map frame, from the factor graph of the
     association `rows` (measurement -> object row 0..K-1, -1 = left out) linearised at `poses` and
-    `locations` (K, 3): the prior on x_0, the odometry and the measurements, with the problem's noise (or
-    `noise`); one gtsam.Marginals for the whole graph.
+    `locations` (K, 3): the prior on x_0, the odometry and the measurements, with the noise of the method's
+    solve (`noise`: the problem's sigmas or the method's, and its robust kernel, reweighted at this estimate
+    as gtsam linearises it); one gtsam.Marginals for the whole graph. Every object of `rows` is in it, with
+    all its measurements, whether or not the method's last solve had it.
 
     An object seen once is a leaf of that graph: it adds nothing to the poses, so it is left out of the
     factorisation and gets its pose's marginal carried through its measurement, J S_x J^T + R C R^T (exact
-    at a solution, where a leaf's residual is zero). When every object is a leaf (fbf-init, ol) what is left
-    is the odometry chain, whose pose marginals are propagated step by step (`chain_pose_covariances`)."""
+    at a solution, where a leaf's residual is zero and a robust kernel's weight is 1). When every object is a
+    leaf (fbf-init, ol) what is left is the odometry chain, whose pose marginals are propagated step by step
+    (`chain_pose_covariances`)."""
     K, d = len(locations), p.dim
     on = rows >= 0
     n = np.bincount(rows[on], minlength=K)
@@ -235,8 +248,10 @@ def object_covariances(p: Problem, poses: np.ndarray, rows: np.ndarray, location
     multi = np.flatnonzero(n > 1)
     leaves = np.flatnonzero(single)
     frames = p.frame_index[leaves]
-    sig_xy, sig_th = (p.sigma_xy, p.sigma_theta) if noise is None else (noise.odom_sigma_xy, noise.odom_sigma_theta)
-    meas_cov = p.cov if noise is None else np.broadcast_to(np.eye(3) * noise.meas_sigma**2, p.cov.shape)
+    own_odom = noise.odom_sigma_xy is None and noise.odom_sigma_theta is None
+    sig_xy = p.sigma_xy if noise.odom_sigma_xy is None else noise.odom_sigma_xy
+    sig_th = p.sigma_theta if noise.odom_sigma_theta is None else noise.odom_sigma_theta
+    meas_cov = p.cov if noise.meas_sigma is None else np.broadcast_to(np.eye(3) * noise.meas_sigma**2, p.cov.shape)
     out = np.zeros((K, d, d))
     if len(multi):
         g = PoseGraph(p.planar)
@@ -244,13 +259,12 @@ def object_covariances(p: Problem, poses: np.ndarray, rows: np.ndarray, location
             g.add_pose(t, row)
         g.add_prior(0, p.odometry[0], p.prior_sigma)
         for t in range(1, len(poses)):
-            g.add_odometry(t - 1, t, p.odometry[t - 1], p.odometry[t], sig_xy, sig_th,
-                           p.odometry_step(t) if noise is None else None)
+            g.add_odometry(t - 1, t, p.odometry[t - 1], p.odometry[t], sig_xy, sig_th, p.odometry_step(t) if own_odom else None)
         for k in multi.tolist():
             g.add_object(k, locations[k])
         for i in np.flatnonzero(on & ~single).tolist():
-            g.add_measurement(int(p.frame_index[i]), int(rows[i]), p.offset[i], meas_cov[i],
-                              model=p.measurement_model(i) if noise is None else None)
+            g.add_measurement(int(p.frame_index[i]), int(rows[i]), p.offset[i], meas_cov[i], noise.robust, noise.robust_k,
+                              p.measurement_model(i) if noise.meas_sigma is None else None)
         pose_cov, obj_cov = g.marginal_covariances(np.unique(frames).tolist(), multi.tolist())
         for k in multi.tolist():
             out[k] = obj_cov[k]
@@ -265,6 +279,29 @@ def object_covariances(p: Problem, poses: np.ndarray, rows: np.ndarray, location
         world = rotate_covariances(T, np.asarray(meas_cov)[leaves])[:, :d, :d]
         out[rows[leaves]] = world + J @ Sx @ np.transpose(J, (0, 2, 1))
     return out
+
+
+def chain_object_covariances(p: Problem, poses: np.ndarray, rows: np.ndarray, n_objects: int,
+                             noise: GraphNoise = GraphNoise()) -> np.ndarray:
+    """(K, d, d) each object's covariance from the odometry chain alone: every measurement is a leaf of the
+    dead-reckoning graph (`chain_pose_covariances` carried through it, as for fbf-init), and an object's
+    measurements are fused as independent (information added). No loop closure narrows it, and the fusion
+    ignores that the measurements share the chain: an approximation, for where gtsam cannot factor the final
+    graph (an object the solve collapsed onto its pose, at range 0, makes the system indeterminate)."""
+    d = p.dim
+    on = np.flatnonzero(rows >= 0)
+    sig_xy = p.sigma_xy if noise.odom_sigma_xy is None else noise.odom_sigma_xy
+    sig_th = p.sigma_theta if noise.odom_sigma_theta is None else noise.odom_sigma_theta
+    meas_cov = p.cov if noise.meas_sigma is None else np.broadcast_to(np.eye(3) * noise.meas_sigma**2, p.cov.shape)
+    frames = p.frame_index[on]
+    Sx = chain_pose_covariances(poses, p.planar, p.prior_sigma, sig_xy, sig_th)[frames]
+    T = to_matrices(poses)[frames]
+    R, o = T[:, :3, :3], p.offset[on]
+    J = R[:, :2, :2] @ _pose2_jacobian(o) if p.planar else np.concatenate([-R @ _skew(o), R], axis=2)
+    each = rotate_covariances(T, np.asarray(meas_cov)[on])[:, :d, :d] + J @ Sx @ np.transpose(J, (0, 2, 1))
+    info = np.zeros((n_objects, d, d))
+    np.add.at(info, rows[on], np.linalg.inv(each))
+    return np.linalg.inv(info)
 
 
 def chain_pose_covariances(poses: np.ndarray, planar: bool, prior_sigma: float, sigma_xy: float,

@@ -7,7 +7,13 @@ import pandas as pd
 
 from npslam_cli.core.class_model import class_posterior
 from npslam_cli.core.geometry import POSE_COLUMNS
-from npslam_cli.core.optimize.problem import GraphNoise, Problem, object_covariances, solved_object_covariances
+from npslam_cli.core.optimize.problem import (
+    GraphNoise,
+    Problem,
+    chain_object_covariances,
+    object_covariances,
+    solved_object_covariances,
+)
 from npslam_cli.io.artifacts import COV_COLUMNS, MapResult
 from npslam_cli.timing import current_parts, timed
 
@@ -57,27 +63,25 @@ def tables(p: Problem, poses: np.ndarray, assign: np.ndarray, locations: dict[in
     return pose_df, obj_df, assoc
 
 
-def final_covariances(p: Problem, poses: np.ndarray, rows: np.ndarray, locations: np.ndarray, method: str) -> np.ndarray:
-    """(K, 3, 3) marginal covariance of each final object (z-terms 0 on planar logs), from the factor graph of
-    the final association at the final estimate: the last solve's graph (and its Marginals, which np-graph's
-    merge step may already hold) when the map is that solve's, else that graph rebuilt with the method's noise
-    (fbf-init and ol: dead reckoning, one object per detection; mu2016: its published constants)."""
+def final_covariances(p: Problem, poses: np.ndarray, rows: np.ndarray, locations: np.ndarray,
+                      noise: GraphNoise = GraphNoise()) -> np.ndarray:
+    """(K, 3, 3) marginal covariance of each final object (z-terms 0 on planar logs): gtsam.Marginals of the
+    factor graph of the final association at the final estimate, built with the noise of the method's solve
+    (`noise`: r-slam's robust kernel, mu2016's published constants). That graph is the last solve's when the
+    map is that solve's (its Marginals, which np-graph's merge step may already hold), else it is rebuilt
+    (fbf-init and ol: dead reckoning, one object per detection; any object pruned or added after the last
+    solve); both give the same (tested). Where gtsam finds that graph indeterminate, the odometry chain's
+    (`chain_object_covariances`, an approximation)."""
     K, d = len(locations), p.dim
-    cov = solved_object_covariances(p, poses, rows, K)
-    if cov is None:
-        cov = object_covariances(p, poses, rows, locations, _method_noise(method))
+    try:
+        cov = solved_object_covariances(p, poses, rows, K, noise)
+        if cov is None:
+            cov = object_covariances(p, poses, rows, locations, noise)
+    except RuntimeError:  # gtsam cannot factor it (indeterminate: mu2016 collapses some objects onto a pose)
+        cov = chain_object_covariances(p, poses, rows, K, noise)
     out = np.zeros((K, 3, 3))
     out[:, :d, :d] = 0.5 * (cov + np.transpose(cov, (0, 2, 1)))  # gtsam's inverse is symmetric to rounding
     return out
-
-
-def _method_noise(method: str) -> GraphNoise | None:
-    """The noise of a method's graph where it is not the problem's."""
-    if method == "mu2016":
-        from npslam_cli.core.optimize.mu2016 import MEAS_SIGMA, ODOM_SIGMA  # mu2016 imports this module
-
-        return GraphNoise(float(ODOM_SIGMA), float(ODOM_SIGMA), float(MEAS_SIGMA))
-    return None
 
 
 def with_covariances(objects: pd.DataFrame, cov: np.ndarray) -> pd.DataFrame:
@@ -102,10 +106,13 @@ def iteration_frames(it: int, assoc: pd.DataFrame, objs: pd.DataFrame,
 
 def finish(p: Problem, poses: np.ndarray, assign: np.ndarray, locations: dict[int, np.ndarray],
             keep: dict[int, bool], alpha: np.ndarray, evidence: np.ndarray, method: str,
-            history: list[dict[str, float]], it_tables: list[tuple[pd.DataFrame, pd.DataFrame, pd.DataFrame]]) -> MapResult:
+            history: list[dict[str, float]], it_tables: list[tuple[pd.DataFrame, pd.DataFrame, pd.DataFrame]],
+            noise: GraphNoise = GraphNoise()) -> MapResult:
+    """The method's MapResult: the final tables, each object with its marginal covariance (`noise`: that of the
+    method's solve, see final_covariances), the per-iteration history and the timing."""
     pose_df, obj_df, assoc = tables(p, poses, assign, locations, keep, alpha, evidence)
     obj_df = with_covariances(obj_df, final_covariances(p, poses, assoc["object"].to_numpy(),
-                                                        obj_df[["x", "y", "z"]].to_numpy(dtype=float), method))
+                                                        obj_df[["x", "y", "z"]].to_numpy(dtype=float), noise))
     # wall times leave the tables (they would make reruns differ): to MapResult.timing / timing.json
     seconds = [float(row.pop("seconds", 0.0)) for row in history]
     iters = pd.DataFrame(history).astype({"iteration": "int64", "n_objects": "int64", "n_inliers": "int64",

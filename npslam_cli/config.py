@@ -101,6 +101,10 @@ class OptimizeConfig(_Section):
     max_defer: int = Field(150, ge=0, description="frames a tracklet may wait for a clear decision; then it is a new object")
     class_gate: float = Field(1e-3, gt=0, lt=1, description="skip objects whose class evidence ratio for a tracklet "
                               "is below this (candidates of another class)")
+    p_detect: float | None = Field(None, gt=0, lt=1, description="chance an object in range and field of view is detected "
+                                   "in a frame (default: dataset.json sensor.p_detect; without it no negative evidence): a "
+                                   "loop closure that leaves a mapped object in view undetected, or puts a new one where "
+                                   "earlier frames looked and saw nothing, is that much less likely (planar logs)")
     local_sigma: float = Field(0.05, ge=0, description="local noise of a tracklet-object pairing beyond their means' (m)")
     isam_extra_steps: int = Field(0, ge=0, description="extra ISAM2 iterations after a chunk with loop closures")
     merge_gate: float = Field(0.9999, gt=0, lt=1, description="chi-square gate on two objects' marginals for a merge")

@@ -4,6 +4,7 @@ acceptance on the aliasing, mu2016, hard and tiles presets."""
 from __future__ import annotations
 
 from functools import cache
+from types import SimpleNamespace
 
 import numpy as np
 import pandas as pd
@@ -14,6 +15,7 @@ from npslam_cli.core.class_model import dirichlet_prior, label_evidence
 from npslam_cli.core.geometry import POSE_COLUMNS
 from npslam_cli.core.optimize import optimize, prepare
 from npslam_cli.core.optimize.closures import NEW, Pending, decide, score
+from npslam_cli.core.optimize.negative import MAX_UNSEEN, Evidence, View
 from npslam_cli.core.optimize.problem import base_log_density, solve, solve_incremental
 from npslam_cli.core.optimize.scores import Drift, merge_log_odds
 from npslam_cli.core.optimize.tracklets import build_tracklets
@@ -84,6 +86,67 @@ def test_decide_four_chairs_count_decides():
     assert dec.choice == [0, 1, 2, 3] and all(dec.certain)
     # with a new object nearly as likely as a pairing, the end chair no longer settles it
     pend, G, conflicts = _group([(i, [0, 1, 2, 3]) for i in range(4)], new_score=0.0)
+    assert not any(decide(pend, G, LOG_ODDS, conflicts).certain)
+
+
+def _planar_poses(xyt: np.ndarray) -> np.ndarray:
+    T = np.tile(np.eye(4), (len(xyt), 1, 1))
+    c, s_ = np.cos(xyt[:, 2]), np.sin(xyt[:, 2])
+    T[:, 0, 0], T[:, 0, 1], T[:, 1, 0], T[:, 1, 1] = c, -s_, s_, c
+    T[:, :2, 3] = xyt[:, :2]
+    return T
+
+
+def _stub_replay(T: np.ndarray, dets: list[tuple[int, np.ndarray]], sensor_range: float = 10.0, p_detect: float = 0.9,
+                 objects: dict[int, np.ndarray] | None = None):
+    """The little of `_Replay` that `negative.View` and `negative.Evidence` read: solved poses T, detections
+    (frame, world point), and mapped objects (id -> position) of 200 real-label detections each."""
+    frame_index = np.array([f for f, _ in dets], dtype=np.int64)
+    world = np.array([np.append(w, 0.0) for _, w in dets]).reshape(-1, 3)
+    offset = np.einsum("nji,nj->ni", T[frame_index, :3, :3], world - T[frame_index, :3, 3])
+    p = SimpleNamespace(sensor_range=sensor_range, sensor_fov=np.radians(70.0), p_detect=p_detect,
+                        frame_index=frame_index, offset=offset, planar=True)
+    objects = objects or {}
+    counts = np.zeros((max(objects, default=0) + 1, 2))
+    counts[:, 1] = 200.0
+    rp = SimpleNamespace(p=p, now=len(T), g=SimpleNamespace(solved_pose_matrices=lambda n: T[:n]),
+                         cfg=SimpleNamespace(pass_gap=10), alpha=np.array([0.5, 1.0]),
+                         ev=np.tile([0.0, 1.0], (len(dets), 1)), position=lambda k: objects[k],
+                         ix=SimpleNamespace(counts=counts))
+    rp.view = lambda: View(rp)
+    return rp
+
+
+def test_negative_view_counts_misses():
+    """A place well inside the view of 10 frames and detected near in 7 of them: 3 misses; outside the field of
+    view, beyond the range, or detected in every frame: none; misses are capped at MAX_UNSEEN."""
+    T = _planar_poses(np.tile([0.0, 0.0, 0.0], (12, 1)))
+    rp = _stub_replay(T, [(f, np.array([3.0, 0.1])) for f in range(7)] + [(f, np.array([2.0, 0.0])) for f in range(12)])
+    view = View(rp)
+    pts = np.array([[3.0, 0.0], [3.0, 3.0], [9.5, 0.0], [2.0, 0.0]])
+    assert view.misses(pts, np.arange(10)).tolist() == [3, 0, 0, 0]
+    assert view.misses(pts[:1], np.arange(12)).tolist() == [MAX_UNSEEN]
+
+
+def test_negative_evidence_breaks_shifted_row():
+    """The ambiguous row of chairs (chairs 1-3 drifted by one spacing): the robot, looking along the row, sees
+    chairs 1-3; shifted by one, it should also see the mapped chair 3 at the row's far end, and does not, in
+    each of the pending frames: with the negative evidence the true pairing is certain."""
+    pend, G, conflicts = _group([(1, [0, 1, 2, 3]), (2, [0, 1, 2, 3]), (3, [0, 1, 2, 3])])
+    frames = range(100, 105)
+    for t in pend:
+        t.frames = frozenset(frames)
+    # frames 0-99 far away; frames 100-104 at (-1.5, 0.3) in the drifted estimate, looking along +x
+    T = _planar_poses(np.array([[100.0, 100.0, 0.0]] * 100 + [[-1.5, 0.3, 0.0]] * 5))
+    seen = [OBJECTS[c] - SHIFT for c in (1, 2, 3)]  # chairs 1-3 where the drifted estimate puts them
+    rp = _stub_replay(T, [(f, w) for w in seen for f in frames], objects=OBJECTS)
+    looks = [SimpleNamespace(t=n, upto=5, wm=w, frames=frozenset(frames)) for n, w in enumerate(seen)]
+    rp.tr = SimpleNamespace(members=[np.arange(5 * n, 5 * n + 5) for n in range(3)])
+    evidence = Evidence(rp, looks, pend)
+    assert evidence([1, 2, 3], SHIFT) == 0.0  # chair 0 is out of view once the frames are corrected
+    assert evidence([0, 1, 2], np.zeros(2)) < -LOG_ODDS  # chair 3 in view, five misses
+    dec = decide(pend, G, LOG_ODDS, conflicts, evidence=evidence)
+    assert dec.choice == [1, 2, 3] and all(dec.certain)
     assert not any(decide(pend, G, LOG_ODDS, conflicts).certain)
 
 

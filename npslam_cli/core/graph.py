@@ -180,6 +180,18 @@ class IncrementalGraph(PoseGraph):
         self.graph = gtsam.NonlinearFactorGraph()
         self.values = gtsam.Values()
 
+    def solved_pose_matrices(self, n: int) -> np.ndarray:
+        """(n, 4, 4) the poses 0..n-1 of ISAM2's current estimate (one read of the whole estimate)."""
+        est = self.isam.calculateEstimate()
+        if self.planar:  # every Pose2 of the estimate in key order (X(0), X(1), ...) in one call
+            xyt = gtsam.utilities.extractPose2(est)[:n]
+            c, s = np.cos(xyt[:, 2]), np.sin(xyt[:, 2])
+            T = np.tile(np.eye(4), (len(xyt), 1, 1))
+            T[:, 0, 0], T[:, 0, 1], T[:, 1, 0], T[:, 1, 1] = c, -s, s, c
+            T[:, :2, 3] = xyt[:, :2]
+            return T
+        return np.stack([est.atPose3(X(i)).matrix() for i in range(n)])
+
     def solve_all(self) -> None:
         """Read the whole estimate (for the final poses and objects)."""
         with part("solve"):

@@ -186,7 +186,7 @@ def build_log(cfg: SimulateConfig, truth: np.ndarray, odom: np.ndarray, rows: li
     dataset = {
         "planar": True,
         "classes": names,
-        "sensor": {"max_range": cfg.max_range, "fov_deg": cfg.fov_deg},
+        "sensor": {"max_range": cfg.max_range, "fov_deg": cfg.fov_deg, "p_detect": cfg.p_detect},
         "noise": {"odom_sigma_xy": cfg.odom_sigma_xy, "odom_sigma_theta": cfg.odom_sigma_theta,
                   "meas_sigma": cfg.meas_sigma},
         "source": source,

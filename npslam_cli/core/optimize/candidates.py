@@ -26,6 +26,7 @@ from scipy.sparse import csr_matrix
 from npslam_cli.core.class_model import class_posterior
 from npslam_cli.core.graph import X
 from npslam_cli.core.optimize.closures import Pending
+from npslam_cli.core.optimize.negative import log_missed
 from npslam_cli.core.optimize.scores import class_join, class_new, crp_join, crp_new
 
 if TYPE_CHECKING:
@@ -51,6 +52,7 @@ class Look:
     cand: list[int]
     prior: np.ndarray
     false_alone: bool  # its own label-0 posterior exceeds tau: a likely false positive
+    miss0: float = 0.0  # the negative evidence (a) in new_score (`negative`)
 
 
 def jacobian(planar: bool, R: np.ndarray, o: np.ndarray) -> np.ndarray:
@@ -107,7 +109,13 @@ def look(rp: _Replay, t: int, upto: int) -> Look:
                 prior.append(float(crp_join(np.array([ob.n_tracklets]))[0] + cjk))
     post0 = class_posterior(rp.alpha, e)[0][0]
     new = crp_new(cfg.dp_concentration) + rp.log_p0 + cn
-    return Look(t, upto, wm, Cm, rf, Jx, frames, new, cand, np.array(prior), bool(post0 > cfg.tau))
+    miss0 = 0.0
+    if rp.negative:
+        # negative evidence (a) at the current estimate: a new real object where earlier frames saw the place and
+        # detected nothing there was missed in each of them (`negative`)
+        n = int(rp.view().misses(wm[None, :2], np.arange(max(min(frames) - cfg.pass_gap, 0)))[0])
+        miss0 = float(log_missed(post0, n, rp.p.p_detect)) if n else 0.0  # type: ignore[arg-type]
+    return Look(t, upto, wm, Cm, rf, Jx, frames, new + miss0, cand, np.array(prior), bool(post0 > cfg.tau), miss0)
 
 
 def group(rp: _Replay, looks: list[Look], thresh: float | None = None,
@@ -166,5 +174,5 @@ def group(rp: _Replay, looks: list[Look], thresh: float | None = None,
                 Ss.append(S)
         pend.append(Pending(lk.new_score, [lk.cand[c] for c in keep_c], lk.prior[keep_c] if keep_c else np.zeros(0),
                             np.array(rs).reshape(-1, d), np.array(Ss).reshape(-1, d, d), np.array(rows, dtype=np.int64),
-                            lk.frames))
+                            lk.frames, lk.miss0))
     return pend, G

@@ -24,6 +24,7 @@ of the best agrees with it; the others wait for more evidence.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -45,6 +46,11 @@ class Pending:
     S: np.ndarray  # (c, d, d) the pairing's own noise
     rows: np.ndarray  # (c,) block row of each pairing in the group's joint covariance G
     frames: frozenset[int] = field(default_factory=frozenset)
+    miss0: float = 0.0  # the negative evidence (a) in new_score, at the current estimate (`negative`)
+
+
+# negative evidence of a hypothesis (its choice, its offset or None): `negative.Evidence`
+EvidenceFn = Callable[[list[int], "np.ndarray | None"], float]
 
 
 @dataclass
@@ -57,9 +63,9 @@ class Decision:
     n_hypotheses: int
 
 
-def score(pend: list[Pending], G: np.ndarray, choice: list[int]) -> float:
-    """L(H) of one hypothesis (see the module docstring)."""
-    total = 0.0
+def score(pend: list[Pending], G: np.ndarray, choice: list[int], evidence: EvidenceFn | None = None) -> float:
+    """L(H) of one hypothesis (see the module docstring), with the sensor model's negative evidence if given."""
+    total = evidence(choice, _mean_offset(pend, choice)) if evidence is not None else 0.0
     r, rows, S = [], [], []
     for t, j in zip(pend, choice, strict=True):
         if j == NEW:
@@ -119,14 +125,14 @@ def _mean_offset(pend: list[Pending], choice: list[int]) -> np.ndarray | None:
 
 
 def decide(pend: list[Pending], G: np.ndarray, log_odds: float, conflicts: set[tuple[int, int]] | None = None,
-           refine_steps: int = 2) -> Decision:
+           refine_steps: int = 2, evidence: EvidenceFn | None = None) -> Decision:
     """The jointly compatible assignment of the pending tracklets (see the module docstring)."""
     conflicts = conflicts or set()
     d = next((t.r.shape[1] for t in pend if len(t.r)), 2)
     stack = _Seeds(pend)
     seeds = [np.zeros(d)] + [t.r[c] for t in pend for c in range(len(t.cand))]
     none = tuple([NEW] * len(pend))
-    hyps: dict[tuple[int, ...], float] = {none: score(pend, G, list(none))}
+    hyps: dict[tuple[int, ...], float] = {none: score(pend, G, list(none), evidence)}
     tried: list[np.ndarray] = []
     for delta in seeds:
         if any(float(np.sum((delta - u) ** 2)) < _SEED_SIGMA**2 for u in tried):
@@ -136,7 +142,7 @@ def decide(pend: list[Pending], G: np.ndarray, log_odds: float, conflicts: set[t
             choice = stack.assign(delta, conflicts)
             key = tuple(choice)
             if key not in hyps:
-                hyps[key] = score(pend, G, choice)
+                hyps[key] = score(pend, G, choice, evidence)
             nxt = _mean_offset(pend, choice)
             if nxt is None or np.allclose(nxt, delta):
                 break

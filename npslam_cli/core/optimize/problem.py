@@ -39,6 +39,9 @@ class Problem:
     sigma_theta: float
     prior_sigma: float
     gt_object: np.ndarray | None
+    sensor_range: float | None = None  # dataset.json sensor: where an object can be seen from a pose
+    sensor_fov: float | None = None  # full horizontal field of view (rad)
+    p_detect: float | None = None  # chance such an object is detected in a frame (None: no negative evidence)
     _factors: dict[str, list[Any]] = field(default_factory=dict, repr=False)
     # the last `solve`'s result: its graph gives the final map's object marginals (tables.finish) without a
     # second factorisation when the map is that solve's
@@ -75,6 +78,8 @@ class Problem:
 def prepare(log: MeasurementLog, cfg: OptimizeConfig) -> Problem:
     """Arrays for the solver from a measurement log (sigmas: config, then dataset.json, then defaults)."""
     noise = log.dataset.get("noise", {})
+    sensor = log.dataset.get("sensor", {})
+    p_detect = cfg.p_detect or sensor.get("p_detect")
     sigma_xy = cfg.noise.odom_sigma_xy or noise.get("odom_sigma_xy") or DEFAULT_ODOM_SIGMA_XY
     sigma_th = cfg.noise.odom_sigma_theta or noise.get("odom_sigma_theta") or DEFAULT_ODOM_SIGMA_THETA
     meas_sigma = cfg.noise.meas_sigma or noise.get("meas_sigma") or DEFAULT_MEAS_SIGMA
@@ -94,6 +99,9 @@ def prepare(log: MeasurementLog, cfg: OptimizeConfig) -> Problem:
         offset=m[["x", "y", "z"]].to_numpy(dtype=float), cov=cov,
         odometry=odom[POSE_COLUMNS].to_numpy(dtype=float), frames=odom[["frame", "stamp"]].copy(),
         sigma_xy=float(sigma_xy), sigma_theta=float(sigma_th), prior_sigma=cfg.noise.prior_sigma, gt_object=gt,
+        sensor_range=float(sensor["max_range"]) if "max_range" in sensor else None,
+        sensor_fov=float(np.radians(sensor["fov_deg"])) if "fov_deg" in sensor else None,
+        p_detect=float(p_detect) if p_detect else None,
     )
 
 

@@ -15,6 +15,7 @@ from npslam_cli.core.geometry import from_matrices, sensor_to_world, to_matrices
 from npslam_cli.core.graph import IncrementalGraph, L
 from npslam_cli.core.optimize.candidates import group, look
 from npslam_cli.core.optimize.closures import NEW, decide
+from npslam_cli.core.optimize.negative import Evidence, View
 from npslam_cli.core.optimize.object_index import ObjectIndex
 from npslam_cli.core.optimize.problem import Problem
 from npslam_cli.core.optimize.scores import Drift
@@ -65,6 +66,9 @@ class _Replay:
         self.gate = chi2.ppf(cfg.gate_chi2, self.d)
         self.closures = self.deferred_new = self.merged = 0
         self._T: dict[int, np.ndarray] = {}
+        self._view: View | None = None  # for the negative evidence
+        # negative evidence needs a planar sensor model (range, field of view, detection chance)
+        self.negative = bool(p.planar and p.p_detect is not None and p.sensor_range and p.sensor_fov)
         self._pos: dict[int, np.ndarray] = {}
         self.ready_since: dict[int, int] = {}  # tracklet -> the frame its decision was first asked for
         self.ix = ObjectIndex(self.d, ev.shape[1])
@@ -89,6 +93,7 @@ class _Replay:
         """Solve the buffered chunk (ISAM2); cached poses and positions are read again when asked."""
         self.g.update(extra_steps)
         self._T, self._pos = {}, {}
+        self._view = None
         for k in self._unsolved_in_graph:
             self.ix.solved[k] = True
         self._unsolved_in_graph = set()
@@ -99,6 +104,12 @@ class _Replay:
         for f in set(frames.tolist()) - self._T.keys():
             self._T[f] = self.g.pose_matrix(f)
         return np.stack([self._T[f] for f in frames.tolist()])
+
+    def view(self) -> View:
+        """Solved poses and detections for the negative evidence (`negative`), read once per update."""
+        if self._view is None:
+            self._view = View(self)
+        return self._view
 
     def world(self, dets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """World points and covariances of detections under the current estimate."""
@@ -247,7 +258,8 @@ class _Replay:
         if joint:
             pend, G = group(self, joint)
             conflicts = {(a, b) for a in range(len(pend)) for b in range(a + 1, len(pend)) if pend[a].frames & pend[b].frames}
-            dec = decide(pend, G, self.cfg.closure_log_odds, conflicts)
+            evidence = Evidence(self, joint, pend) if self.negative else None
+            dec = decide(pend, G, self.cfg.closure_log_odds, conflicts, evidence=evidence)
             for n, lk in enumerate(joint):
                 k = dec.choice[n]
                 if dec.certain[n] or not pend[n].cand:

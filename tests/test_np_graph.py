@@ -288,6 +288,24 @@ def test_aliasing_preset(seed):
     assert e["ate_rmse"] <= ol["ate_rmse"]
 
 
+@pytest.mark.parametrize("seed", [2, 7])
+def test_aliasing_with_more_drift_than_the_chairs_spacing(seed):
+    """The look-alike office with the paper's odometry noise (drift between laps beyond the 1.2 m spacing of
+    the chairs): without the sensor model's negative evidence seed 2 gave 25 objects (14 matched) and seed 7
+    21 (6 matched), "shifted by one chair" closures; with it both equal the oracle."""
+    cfg = SimulateConfig(preset="aliasing", seed=seed, odom_sigma_xy=0.02, odom_sigma_theta=0.01)
+    log = simulate(cfg)
+    e = evaluate(optimize(log, log.odometry, OptimizeConfig(method="np-graph")), log)
+    oracle = evaluate(optimize(log, log.odometry, OptimizeConfig(method="oracle")), log)
+    assert e["n_objects"] == 17 and e["matched"] == 17
+    assert e["ate_rmse"] <= 1.5 * oracle["ate_rmse"]
+    off = evaluate(optimize(log, log.odometry, OptimizeConfig(method="np-graph", p_detect=None)), log)
+    assert off["n_objects"] == e["n_objects"]  # p_detect=None is the dataset's: the same run
+    log.dataset["sensor"].pop("p_detect")
+    without = evaluate(optimize(log, log.odometry, OptimizeConfig(method="np-graph")), log)
+    assert without["matched"] < 17  # without a sensor model the shifted closures come back
+
+
 def test_mu2016_simulation(shared_data):
     """The authors' simulated scene: the 15 objects, all matched, ATE within 2% of the oracle's."""
     e = _run("mu2016", 0, "np-graph")[1]

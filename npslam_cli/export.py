@@ -16,9 +16,7 @@ from __future__ import annotations
 import json
 import math
 import os
-import uuid
 from collections.abc import Callable
-from contextlib import suppress
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -26,9 +24,9 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from npslam_cli.errors import ConfigError, InputError, OutputError, OutputExistsError
+from npslam_cli.errors import ConfigError, InputError
 from npslam_cli.io.artifacts import COV_COLUMNS, read_map
-from npslam_cli.stage import EXPORTED, check_output, read_manifest, sha256
+from npslam_cli.stage import EXPORTED, check_output, read_manifest, sha256, write_atomic
 
 FORMATS = ("csv", "json", "ply", "mcap")
 FRAME_ID = "map"
@@ -208,36 +206,6 @@ def resolve_format(fmt: str | None, out: Path | None) -> str:
     if fmt.lower() not in FORMATS:
         raise ConfigError(f"--format: {fmt!r} is not one of {', '.join(FORMATS)}")
     return fmt.lower()
-
-
-def write_atomic(out: Path, inputs: list[Path], force: bool, write: Callable[[Path], None]) -> None:
-    """`write(tmp)` a temporary file beside `out`, then move it to `out`: never over an input, never over an
-    existing file without `force` (checked before any work and again at the rename, which a hard link makes
-    refuse an existing file), nothing left behind on an error or Ctrl-C."""
-    check_output(out, inputs, force)
-    if out.is_dir():
-        raise OutputError(out, "is a folder: give a file name with --out")
-    try:
-        out.parent.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise OutputError(out, f"cannot create its folder ({exc.strerror})") from exc
-    tmp = out.parent / f".{out.name}.partial-{os.getpid()}-{uuid.uuid4().hex[:8]}"
-    try:
-        write(tmp)
-        if force:
-            os.replace(tmp, out)
-            return
-        try:
-            os.link(tmp, out)  # atomic, and fails when out appeared meanwhile
-        except FileExistsError:
-            raise OutputExistsError(out) from None
-        except OSError:  # a file system without hard links
-            if out.exists():
-                raise OutputExistsError(out) from None
-            os.replace(tmp, out)
-    finally:
-        with suppress(FileNotFoundError):
-            tmp.unlink()
 
 
 WRITERS: dict[str, Callable[[ObjectMap, Path], None]] = {"csv": to_csv, "ply": to_ply, "mcap": to_mcap}

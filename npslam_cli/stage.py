@@ -13,7 +13,7 @@ import shutil
 import signal
 import uuid
 import warnings
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager, suppress
 from pathlib import Path
 from typing import Any
@@ -171,6 +171,36 @@ def _signals_blocked() -> Iterator[None]:
         yield
     finally:
         signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
+def write_atomic(out: Path, inputs: list[Path], force: bool, write: Callable[[Path], None]) -> None:
+    """`write(tmp)` a temporary file beside `out`, then move it to `out`: never over an input, never over an
+    existing file without `force` (checked before any work and again at the rename, which a hard link makes
+    refuse an existing file), nothing left behind on an error or Ctrl-C."""
+    check_output(out, inputs, force)
+    if out.is_dir():
+        raise OutputError(out, "is a folder: give a file name with --out")
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise OutputError(out, f"cannot create its folder ({exc.strerror})") from exc
+    tmp = out.parent / f".{out.name}.partial-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+    try:
+        write(tmp)
+        if force:
+            os.replace(tmp, out)
+            return
+        try:
+            os.link(tmp, out)  # atomic, and fails when out appeared meanwhile
+        except FileExistsError:
+            raise OutputExistsError(out) from None
+        except OSError:  # a file system without hard links
+            if out.exists():
+                raise OutputExistsError(out) from None
+            os.replace(tmp, out)
+    finally:
+        with suppress(FileNotFoundError):
+            tmp.unlink()
 
 
 @contextmanager

@@ -347,24 +347,29 @@ def plan(spec: SweepSpec, out: Path, base: dict[str, Any] | None = None, source:
 
 # --- the tasks (run on Dask workers: plain functions of plain data) ----------------------------------------
 
+def _once(folder: Path, make: Callable[[], object]) -> str:
+    """`make()` the stage output `folder` unless it is there; another worker that made it meanwhile (the same
+    key: the same output) is fine."""
+    if not (folder / "manifest.json").exists():
+        try:
+            make()
+        except NpslamError:
+            if not (folder / "manifest.json").exists():
+                raise
+    return str(folder)
+
+
 def make_log(job: LogJob) -> str:
     """Simulate or ingest a log into its folder (atomic; an existing one is the same log: its key is its name)."""
     from npslam_cli import pipeline
 
     folder = Path(job.folder)
-    if (folder / "manifest.json").exists():
-        return job.folder
     cfg = validate_config({job.kind: job.settings}, "sweep log")
-    try:
-        if job.kind == "ingest":
-            assert job.dataset is not None
-            pipeline.detect_ingest(cfg, Path(job.dataset), folder)
-        else:
-            pipeline.simulate(cfg, folder)
-    except NpslamError:  # another worker made it meanwhile (the same key: the same log)
-        if not (folder / "manifest.json").exists():
-            raise
-    return job.folder
+    if job.kind == "ingest":
+        assert job.dataset is not None
+        dataset = Path(job.dataset)
+        return _once(folder, lambda: pipeline.detect_ingest(cfg, dataset, folder))
+    return _once(folder, lambda: pipeline.simulate(cfg, folder))
 
 
 def make_fbf(job: FbfJob, log_dir: str) -> str:
@@ -372,14 +377,7 @@ def make_fbf(job: FbfJob, log_dir: str) -> str:
     from npslam_cli import pipeline
 
     folder = Path(job.folder)
-    if (folder / "manifest.json").exists():
-        return job.folder
-    try:
-        pipeline.fbf_init(NpslamConfig.model_validate(job.config), Path(log_dir), folder)
-    except NpslamError:
-        if not (folder / "manifest.json").exists():
-            raise
-    return job.folder
+    return _once(folder, lambda: pipeline.fbf_init(NpslamConfig.model_validate(job.config), Path(log_dir), folder))
 
 
 def read_cell(folder: Path, key: str) -> dict[str, Any] | None:
@@ -570,9 +568,8 @@ def cell_table(cells: list[Cell], params: list[str]) -> pd.DataFrame:
 
 def _write_outputs(out: Path, spec: SweepSpec, table: pd.DataFrame, params: list[str]) -> None:
     """cells.parquet, spec.yaml and report/ of this spec (each replaced atomically; the cells stay)."""
-    from npslam_cli.export import write_atomic
     from npslam_cli.reporting.sweep import build_sweep_report
-    from npslam_cli.stage import output_folder
+    from npslam_cli.stage import output_folder, write_atomic
 
     out.mkdir(parents=True, exist_ok=True)
     write_atomic(out / "cells.parquet", [], True, lambda p: table.to_parquet(p, index=False))

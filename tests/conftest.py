@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-from helpers import SHARED_DATA
+from helpers import SHARED_DATA, copy_folders
 
 from npslam_cli.config import SimulateConfig
 from npslam_cli.io.artifacts import MeasurementLog
@@ -51,11 +51,7 @@ def stage_dirs(tmp_path_factory) -> Path:
 @pytest.fixture
 def stages(stage_dirs, tmp_path) -> Path:
     """A private copy of `stage_dirs` (sim, fbf) in tmp_path, free to edit."""
-    import shutil
-
-    for name in ("sim", "fbf"):
-        shutil.copytree(stage_dirs / name, tmp_path / name)
-    return tmp_path
+    return copy_folders(stage_dirs, tmp_path, "sim", "fbf")
 
 
 @pytest.fixture

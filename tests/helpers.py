@@ -75,6 +75,15 @@ def drifted(poses: pd.DataFrame, start: int, stop: int, dx: float) -> pd.DataFra
     return out
 
 
+def copy_folders(src: Path, dst: Path, *names: str) -> Path:
+    """Copies of the stage folders `names` of `src` in `dst` (side by side, as their manifests record them)."""
+    import shutil
+
+    for name in names:
+        shutil.copytree(Path(src) / name, Path(dst) / name)
+    return Path(dst)
+
+
 def npslam_command() -> list[str]:
     """The installed `npslam` beside this interpreter (the venv's), else the one on PATH, else the app via -c."""
     import shutil

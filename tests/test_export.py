@@ -4,12 +4,12 @@ objects.parquet; writing is atomic and refuses to overwrite; bad input is one li
 from __future__ import annotations
 
 import json
-import shutil
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pytest
+from helpers import copy_folders
 from typer.testing import CliRunner
 
 from npslam_cli import export, pipeline
@@ -25,9 +25,7 @@ COV = list(export.COV_COLUMNS)
 @pytest.fixture(scope="module")
 def runs(stage_dirs, tmp_path_factory) -> Path:
     """conftest's `sim` and `fbf`, and `np` (np-graph on them), made once: copy before changing."""
-    root = tmp_path_factory.mktemp("export")
-    for name in ("sim", "fbf"):
-        shutil.copytree(stage_dirs / name, root / name)
+    root = copy_folders(stage_dirs, tmp_path_factory.mktemp("export"), "sim", "fbf")
     cfg = NpslamConfig.model_validate({"optimize": {"method": "np-graph"}})
     pipeline.optimize_run(cfg, root / "fbf", root / "np")
     return root
@@ -36,9 +34,7 @@ def runs(stage_dirs, tmp_path_factory) -> Path:
 @pytest.fixture
 def run(runs, tmp_path) -> Path:
     """A private copy of the np-graph run (its log beside it, as the manifest records it)."""
-    for name in ("sim", "np"):
-        shutil.copytree(runs / name, tmp_path / name)
-    return tmp_path / "np"
+    return copy_folders(runs, tmp_path, "sim", "np") / "np"
 
 
 def _export(*args) -> str:
@@ -266,8 +262,7 @@ def test_the_runs_own_files_are_never_replaced(run, cli_fails):
 def test_an_export_inside_a_map_folder_is_not_one_of_its_artifacts(runs, tmp_path):
     """optimize from an fbf-init folder holding an export records the same inputs as without it, and deleting
     the export afterwards makes nothing stale."""
-    for name in ("sim", "fbf"):
-        shutil.copytree(runs / name, tmp_path / name)
+    copy_folders(runs, tmp_path, "sim", "fbf")
     cfg = NpslamConfig.model_validate({"optimize": {"method": "ol"}})
     pipeline.optimize_run(cfg, tmp_path / "fbf", tmp_path / "a")
     _export(tmp_path / "fbf", "-f", "json")

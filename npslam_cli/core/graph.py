@@ -17,6 +17,15 @@ import numpy as np
 from npslam_cli.core.geometry import from_matrices, planar
 from npslam_cli.timing import part
 
+
+def pose2_matrices(xyt: np.ndarray) -> np.ndarray:
+    """(N, 4, 4) homogeneous matrices of (N, 3) planar poses x, y, theta (gtsam.utilities.extractPose2's rows)."""
+    c, s = np.cos(xyt[:, 2]), np.sin(xyt[:, 2])
+    T = np.tile(np.eye(4), (len(xyt), 1, 1))
+    T[:, 0, 0], T[:, 0, 1], T[:, 1, 0], T[:, 1, 1] = c, -s, s, c
+    T[:, :2, 3] = xyt[:, :2]
+    return T
+
 X = gtsam.symbol_shorthand.X
 L = gtsam.symbol_shorthand.L
 
@@ -184,12 +193,7 @@ class IncrementalGraph(PoseGraph):
         """(n, 4, 4) the poses 0..n-1 of ISAM2's current estimate (one read of the whole estimate)."""
         est = self.isam.calculateEstimate()
         if self.planar:  # every Pose2 of the estimate in key order (X(0), X(1), ...) in one call
-            xyt = gtsam.utilities.extractPose2(est)[:n]
-            c, s = np.cos(xyt[:, 2]), np.sin(xyt[:, 2])
-            T = np.tile(np.eye(4), (len(xyt), 1, 1))
-            T[:, 0, 0], T[:, 0, 1], T[:, 1, 0], T[:, 1, 1] = c, -s, s, c
-            T[:, :2, 3] = xyt[:, :2]
-            return T
+            return pose2_matrices(gtsam.utilities.extractPose2(est)[:n])
         return np.stack([est.atPose3(X(i)).matrix() for i in range(n)])
 
     def solve_all(self) -> None:
@@ -210,12 +214,7 @@ class IncrementalGraph(PoseGraph):
     def pose_matrices(self) -> np.ndarray:
         """(N, 4, 4) every solved pose, in pose-id order (one vectorised read of the estimate)."""
         if self.planar:
-            p = gtsam.utilities.extractPose2(self.estimate)
-            c, s = np.cos(p[:, 2]), np.sin(p[:, 2])
-            T = np.tile(np.eye(4), (len(p), 1, 1))
-            T[:, 0, 0], T[:, 0, 1], T[:, 1, 0], T[:, 1, 1] = c, -s, s, c
-            T[:, 0, 3], T[:, 1, 3] = p[:, 0], p[:, 1]
-            return T
+            return pose2_matrices(gtsam.utilities.extractPose2(self.estimate))
         p = gtsam.utilities.extractPose3(self.estimate)
         T = np.tile(np.eye(4), (len(p), 1, 1))
         T[:, :3, :3] = p[:, :9].reshape(-1, 3, 3)

@@ -104,6 +104,15 @@ def _check_arrays(s: pd.Series, spec: dict[str, Any], col: str, path: Path | str
             raise InputError(path, f"row {row}, column {col}: not finite")
 
 
+def read_user_table(path: Path) -> pd.DataFrame:
+    """A table a user gives (CSV, or Parquet by its suffix), unvalidated; one InputError when it cannot be read."""
+    try:
+        return pd.read_parquet(path) if Path(path).suffix.lower() == ".parquet" else pd.read_csv(path)
+    except Exception as exc:  # pandas/pyarrow raise many kinds
+        kind = Path(path).suffix.lower()[1:].upper() or "CSV"
+        raise InputError(path, f"not a readable {kind} table ({' '.join(str(exc).split())})") from exc
+
+
 def read_table(path: Path, name: str) -> pd.DataFrame:
     """Read a Parquet artifact and validate it."""
     if not path.is_file():

@@ -336,7 +336,7 @@ def markdown(rep: Report) -> str:
     return "\n".join(out) + "\n"
 
 
-_CSS = """body{font-family:system-ui,sans-serif;max-width:1200px;margin:2em auto;padding:0 1em;color:#222}
+CSS = """body{font-family:system-ui,sans-serif;max-width:1200px;margin:2em auto;padding:0 1em;color:#222}
 table{border-collapse:collapse;font-size:0.9em}th,td{border:1px solid #ccc;padding:3px 8px;text-align:right}
 th:first-child,td:first-child{text-align:left}th{background:#f0f0f0}img{max-width:100%;border:1px solid #eee}
 figure{margin:1.5em 0}figcaption{color:#555;font-size:0.9em}"""
@@ -347,7 +347,7 @@ def html_page(rep: Report, figure_dir: Path) -> str:
     head, rows = table_rows(rep.metrics)
     e = html.escape
     parts = ["<!DOCTYPE html>", "<html><head><meta charset='utf-8'><title>npslam report</title>",
-             f"<style>{_CSS}</style></head><body>", "<h1>npslam report</h1>",
+             f"<style>{CSS}</style></head><body>", "<h1>npslam report</h1>",
              f"<p>Log: {e(str(rep.log.dataset.get('source', '-')))}; {len(rep.log.odometry)} frames, "
              f"{len(rep.log.measurements)} detections, {len(rep.log.dataset['classes'])} classes "
              f"({e(', '.join(rep.log.dataset['classes']))}), {'planar' if rep.log.planar else '3D'}.</p>",

@@ -15,7 +15,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
-from npslam_cli.reporting.pages import _CSS  # noqa: E402
+from npslam_cli.reporting.pages import CSS  # noqa: E402
 
 DPI = 110
 # the per-cell values the tables and heat maps average: (column, title); count_abs is |n_objects - n_true|
@@ -123,7 +123,7 @@ def page(table: pd.DataFrame, params: list[str], figures: list[str], figure_dir:
     e = html.escape
     n_fail = int((table["status"] == "failed").sum())
     parts = ["<!DOCTYPE html>", "<html><head><meta charset='utf-8'><title>npslam sweep</title>",
-             f"<style>{_CSS}</style></head><body>", "<h1>npslam sweep</h1>",
+             f"<style>{CSS}</style></head><body>", "<h1>npslam sweep</h1>",
              f"<p>{len(table)} cells: {table['input'].nunique()} inputs × {table['method'].nunique()} methods"
              + (f" × grid over {e(', '.join(params))}" if params else "") + f"; {n_fail} failed. One row per cell in "
              "cells.parquet.</p>"]

@@ -25,6 +25,7 @@ import pandas as pd
 
 from npslam_cli.core.time_sync import nearest
 from npslam_cli.errors import InputError
+from npslam_cli.io.artifacts import read_user_table
 from npslam_cli.sources.ingest import DETECTION_COLUMNS, Frame
 
 COCO80 = [
@@ -207,10 +208,7 @@ def read_detections(path: Path, frames: list[Frame], fmt: str | None, classes: s
 
 
 def _read_table(path: Path, classes: str) -> pd.DataFrame:
-    try:
-        df = pd.read_parquet(path) if path.suffix.lower() == ".parquet" else pd.read_csv(path)
-    except Exception as exc:  # pandas/pyarrow raise many kinds
-        raise InputError(path, f"unreadable table ({exc})") from exc
+    df = read_user_table(path)
     need = {"label", "score", "x1", "y1", "x2", "y2"}
     if not need <= set(df.columns) or not ({"stamp", "frame"} & set(df.columns)):
         raise InputError(path, f"columns {', '.join(sorted(need - set(df.columns)) or ['stamp or frame'])} are missing "

@@ -21,7 +21,7 @@ import numpy as np
 import pandas as pd
 
 from npslam_cli.errors import InputError
-from npslam_cli.io.artifacts import validate_table
+from npslam_cli.io.artifacts import read_user_table, validate_table
 
 TABLE_SUFFIXES = (".csv", ".parquet")
 CUBOID_FIELDS = ("x", "y", "z", "yaw", "sx", "sy", "sz")
@@ -40,11 +40,7 @@ def read_truth_objects(path: Path, label: str) -> pd.DataFrame:
 
 
 def _table(path: Path) -> pd.DataFrame:
-    try:
-        df = pd.read_parquet(path) if path.suffix.lower() == ".parquet" else pd.read_csv(path)
-    except Exception as exc:  # pandas/pyarrow raise many kinds
-        raise InputError(path, f"not a readable {path.suffix.lower()[1:].upper()} table ({' '.join(str(exc).split())})") \
-            from exc
+    df = read_user_table(path)
     missing = [c for c in ("label", "x", "y", "z") if c not in df.columns]
     if missing:
         raise InputError(path, f"missing column(s) {', '.join(missing)} (ground-truth objects: object,label,x,y,z)")

@@ -59,6 +59,12 @@ class SimulateConfig(_Section):
     p_false_positive: float = Field(0.08, ge=0, le=1, description="false detections per frame (hard, aliasing)")
     fp_score_max: float = Field(0.4, ge=0, le=1, description="false positives score below this (hard, aliasing)")
     tiles: int = Field(1, ge=1, description="tiles preset: paper scenes visited one after the other")
+    # a log that lies about its noise (every preset): drawn at a multiple of what dataset.json states
+    meas_noise_scale: float = Field(1.0, gt=0, le=100, description="true / stated measurement noise: detections are "
+                                    "drawn with meas_sigma times this, dataset.json states meas_sigma")
+    odom_noise_scale: float = Field(1.0, gt=0, le=100, description="true / stated odometry noise (both sigmas)")
+    detection_offset: int = Field(0, ge=-50, le=50, description="frames between a detection's pose and the frame it "
+                                  "is logged at (a clock offset between detector and odometry; 0 = none)")
     source: str | None = Field(None, description="mu2016 preset: the folder holding simulation.mat, or the file "
                                "(default: ../shared/data/mu2016_simulation beside the current folder or the repo)")
 
@@ -77,6 +83,11 @@ class NoiseConfig(_Section):
     odom_sigma_theta: float | None = Field(None, gt=0)
     meas_sigma: float | None = Field(None, gt=0, description="used when a measurement has no cov")
     prior_sigma: float = Field(1e-3, gt=0, description="prior on the first pose")
+    estimate: bool = Field(True, description="np-graph: estimate the measurement noise (per class) and the odometry "
+                           "noise from the data, the stated values (above, else dataset.json) as the starting point; "
+                           "false: trust the stated noise")
+    estimate_bound: float = Field(10.0, gt=1, description="an estimate is kept within this factor of the stated sigma "
+                                  "(one that reaches it is reported)")
 
 
 class OptimizeConfig(_Section):

@@ -231,6 +231,7 @@ class MapResult:
     method: str = "ol"
     iteration_poses: pd.DataFrame | None = None
     timing: dict[str, Any] | None = None  # wall seconds per part and per iteration (timing.json, never hashed)
+    noise: dict[str, Any] | None = None  # the noise the method estimated, beside the stated (noise.json; np-graph)
 
 
 def write_map(result: MapResult, folder: Path) -> list[Path]:
@@ -251,6 +252,9 @@ def write_map(result: MapResult, folder: Path) -> list[Path]:
             written.append(folder / fname)
     write_tum(result.poses, folder / "trajectory.tum")
     written.append(folder / "trajectory.tum")
+    if result.noise is not None:
+        (folder / "noise.json").write_text(json.dumps(result.noise, indent=2, sort_keys=True, allow_nan=False) + "\n")
+        written.append(folder / "noise.json")
     return written
 
 
@@ -278,8 +282,9 @@ def read_map(folder: Path) -> MapResult:
         meta = read_json(manifest, "manifest")
         if meta["stage"] != "fbf-init":
             method = str(meta["config"].get("optimize", {}).get("method", "ol"))
+    noise = read_json(folder / "noise.json", "noise") if (folder / "noise.json").exists() else None
     return MapResult(poses, objects, assoc, opt["iterations"], opt["iteration_associations"],
-                     opt["iteration_objects"], method, opt["iteration_poses"])
+                     opt["iteration_objects"], method, opt["iteration_poses"], noise=noise)
 
 
 def write_tum(poses: pd.DataFrame, path: Path) -> None:

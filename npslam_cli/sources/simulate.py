@@ -264,14 +264,66 @@ def mu2016_source(cfg: SimulateConfig) -> Path:
 
 
 def simulate(cfg: SimulateConfig) -> MeasurementLog:
-    """The simulation of `cfg.preset` as a measurement log with ground truth; deterministic in `cfg.seed`."""
-    if cfg.preset == "aliasing":
-        return simulate_aliasing(cfg)
-    if cfg.preset == "tiles":
-        return simulate_tiles(cfg)
-    if cfg.preset == "mu2016":
-        from npslam_cli.sources.datasets.mu2016_sim import load_mu2016
+    """The simulation of `cfg.preset` as a measurement log with ground truth; deterministic in `cfg.seed`.
 
-        return load_mu2016(mu2016_source(cfg), seed=cfg.seed, odom_sigma_xy=cfg.odom_sigma_xy,
-                           odom_sigma_theta=cfg.odom_sigma_theta, meas_sigma=cfg.meas_sigma)
-    return simulate_paper(cfg)
+    A log can lie about its noise (`meas_noise_scale`, `odom_noise_scale`: drawn at that multiple of the
+    sigmas dataset.json states) and about its clock (`detection_offset`: every detection logged at the
+    frame that many frames after the pose it was seen from), so that a method's robustness to a wrong noise
+    model is testable on every preset."""
+    drawn = cfg.model_copy(update={"meas_sigma": cfg.meas_sigma * cfg.meas_noise_scale,
+                                   "odom_sigma_xy": cfg.odom_sigma_xy * cfg.odom_noise_scale,
+                                   "odom_sigma_theta": cfg.odom_sigma_theta * cfg.odom_noise_scale})
+    if cfg.preset == "aliasing":
+        log = simulate_aliasing(drawn)
+    elif cfg.preset == "tiles":
+        log = simulate_tiles(drawn)
+    elif cfg.preset == "mu2016":
+        log = _simulate_mu2016(cfg)
+    else:
+        log = simulate_paper(drawn)
+    if cfg.preset != "mu2016":
+        log.dataset["noise"] = {"odom_sigma_xy": cfg.odom_sigma_xy, "odom_sigma_theta": cfg.odom_sigma_theta,
+                                "meas_sigma": cfg.meas_sigma}
+    _describe_lies(log, cfg)
+    return offset_detections(log, cfg.detection_offset) if cfg.detection_offset else log
+
+
+def _simulate_mu2016(cfg: SimulateConfig) -> MeasurementLog:
+    """The authors' scene; a noise scale s makes the log's whole noise (the file's draw and the added one)
+    s times what dataset.json states: added_true = sqrt(s^2 (file^2 + added^2) - file^2)."""
+    from npslam_cli.sources.datasets.mu2016_sim import FILE_NOISE, load_mu2016
+
+    stated = {"odom_sigma_xy": cfg.odom_sigma_xy, "odom_sigma_theta": cfg.odom_sigma_theta, "meas_sigma": cfg.meas_sigma}
+    scale = {"odom_sigma_xy": cfg.odom_noise_scale, "odom_sigma_theta": cfg.odom_noise_scale, "meas_sigma": cfg.meas_noise_scale}
+    drawn = {k: float(np.sqrt(max(scale[k] ** 2 * (FILE_NOISE[k] ** 2 + v**2) - FILE_NOISE[k] ** 2, 0.0)))
+             for k, v in stated.items()}
+    log = load_mu2016(mu2016_source(cfg), seed=cfg.seed, **drawn)
+    log.dataset["noise"] = {k: float(np.hypot(FILE_NOISE[k], v)) for k, v in stated.items()}
+    return log
+
+
+def _describe_lies(log: MeasurementLog, cfg: SimulateConfig) -> None:
+    """dataset.json says what the simulation drew beyond what it states (the solver never reads this)."""
+    lies = {"meas_noise_scale": cfg.meas_noise_scale, "odom_noise_scale": cfg.odom_noise_scale,
+            "detection_offset": cfg.detection_offset}
+    lies = {k: v for k, v in lies.items() if v != (0 if k == "detection_offset" else 1.0)}
+    if lies:
+        log.dataset["source"] += " " + " ".join(f"{k}={v}" for k, v in lies.items())
+        log.dataset["drawn_noise"] = {k: float(v) * (cfg.meas_noise_scale if k == "meas_sigma" else cfg.odom_noise_scale)
+                                      for k, v in log.dataset["noise"].items()}
+
+
+def offset_detections(log: MeasurementLog, offset: int) -> MeasurementLog:
+    """Every detection logged `offset` frames after the pose it was seen from (those that would fall outside
+    the log are dropped, the rest renumbered): the clock offset a detector and an odometry can have."""
+    m = log.measurements
+    frames = log.odometry["frame"].to_numpy()
+    stamps = log.odometry["stamp"].to_numpy()
+    row = np.searchsorted(frames, m["frame"].to_numpy()) + offset
+    ok = (row >= 0) & (row < len(frames))
+    m = m.loc[ok].copy()
+    m["frame"] = frames[row[ok]]
+    m["stamp"] = stamps[row[ok]]
+    m = m.sort_values(["frame", "det"], kind="stable").reset_index(drop=True)
+    m["det"] = np.arange(len(m), dtype=np.int64)
+    return MeasurementLog(m, log.odometry, log.dataset, log.gt_poses, log.gt_objects, source=log.source)

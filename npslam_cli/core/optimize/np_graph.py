@@ -27,6 +27,7 @@ from npslam_cli.core.class_model import dirichlet_prior, label_evidence
 from npslam_cli.core.optimize.associate import AssociationInput, associate, n_moved, same_partition
 from npslam_cli.core.optimize.baselines import fbf_objects
 from npslam_cli.core.optimize.incremental import associate_incremental
+from npslam_cli.core.optimize.noise import estimate_noise, stated_noise
 from npslam_cli.core.optimize.problem import Problem, Solution, base_log_density, solve
 from npslam_cli.core.optimize.refine import keep_flags, merge_duplicates
 from npslam_cli.core.optimize.tables import finish, iteration_frames, record, tables
@@ -80,9 +81,13 @@ def run_np_graph(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: P
         return finish(p, poses, assign, {}, {}, alpha, ev, "np-graph", hist.rows, hist.tabs)
     w0, _ = p.world(poses)
     log_p0 = base_log_density(w0, cfg.base_margin)
-    # 1. tracklets
+    # 1. tracklets (and the noise they show, iterated with them: noise.estimate_noise)
     t0 = time.perf_counter()
-    tr = build_tracklets(p, poses, ev, alpha, cfg.dp_concentration, log_p0, cfg.gate_chi2, cfg.pass_gap, cfg.soft_counts)
+    if cfg.noise.estimate:
+        p, noise, tr = estimate_noise(p, poses, ev, alpha, cfg, log_p0)
+    else:
+        noise = stated_noise(p, "optimize.noise.estimate is off")
+        tr = build_tracklets(p, poses, ev, alpha, cfg.dp_concentration, log_p0, cfg.gate_chi2, cfg.pass_gap, cfg.soft_counts)
     assign = tr.of.copy()
     keep = keep_flags(assign, ev, alpha, cfg)
     hist.add(poses, assign, _locations(p, poses, assign, {}), keep, 0.0, time.perf_counter() - t0, n_moved(np.arange(n), assign))
@@ -122,7 +127,9 @@ def run_np_graph(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: P
     last = hist.rows.pop()  # the last iteration's row now holds the final map (and keeps its count of changes)
     hist.tabs.pop()
     hist.add(sol.poses, assign, locs, keep, sol.error, last["seconds"] + time.perf_counter() - t0, int(last["n_changed"]))
-    return finish(p, sol.poses, assign, locs, keep, alpha, ev, "np-graph", hist.rows, hist.tabs)
+    result = finish(p, sol.poses, assign, locs, keep, alpha, ev, "np-graph", hist.rows, hist.tabs)
+    result.noise = noise.as_dict()
+    return result
 
 
 def _same_inliers(a: np.ndarray, keep_a: dict[int, bool], b: np.ndarray, keep_b: dict[int, bool]) -> bool:

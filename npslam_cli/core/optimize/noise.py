@@ -1,0 +1,267 @@
+"""Noise estimated from the data (`optimize.noise.estimate`): what a log states about its noise is a starting
+point, not a fact. A real detector's centroid noise and a real odometry's drift are on nobody's box, and a model
+that is overconfident splits objects (measurements noisier than stated) or takes wrong loop closures (odometry
+noisier than stated).
+
+The evidence is the detections that are almost surely of one object: two detections i, j of one tracklet (a
+short pass, `tracklets.build_tracklets`), or of consecutive passes of one object, differ in the world (under
+dead reckoning) by their two measurement errors and the odometry's drift between their frames a < b:
+
+    cov(w_j - w_i) = s_c(i) C_i + s_c(j) C_j + v_xy (b - a) I + v_theta sum_{k=a}^{b-1} (|l - p_k|^2 I - (l - p_k)(l - p_k)^T)
+
+C_i is the stated world covariance of detection i, s_c the variance scale of its class, v_xy and v_theta the
+per-step odometry variances (translation, rotation: a heading error at step k turns everything later about
+p_k; first order), l the object's position. The covariance is linear in the variance components
+(s_1..s_C, v_xy, v_theta), so their maximum (composite) likelihood is found by Fisher scoring, theta <- F^-1 q
+(the iterated MINQUE / REML fixed point), over pairs at lags 1, 2, 4, ... of each tracklet, trimmed at the
+chi-square 0.999 bound (a wrong pairing must not inflate the noise). Tracklets are built with the noise they
+estimate, so the two are iterated until they agree: a gate too narrow for the true noise cuts a tracklet's
+tail and biases the estimate low; the next round's wider gate lets it back.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+from scipy.stats import chi2
+
+from npslam_cli.config import OptimizeConfig
+from npslam_cli.core.optimize.problem import Problem
+from npslam_cli.core.optimize.tracklets import Tracklets, build_tracklets
+
+MIN_PAIRS = 30  # fewer than this and the stated noise is kept
+MIN_CLASS_PAIRS = 60  # a class with fewer pairs shares the pooled measurement scale
+TRIM = 0.999  # pairs beyond this chi-square bound are left out of a fit (wrong pairings)
+MAX_RSE = 0.35  # an odometry component whose relative standard error exceeds this is not supported by the data
+
+
+@dataclass(frozen=True)
+class NoiseEstimate:
+    """What the data says about the noise, next to what the log stated (sigmas: m, rad; per step for odometry)."""
+
+    stated_meas_sigma: float  # median over measurements of sqrt(trace(C) / d) of the stated covariance
+    meas_sigma: float  # the same with the estimated scale
+    class_meas_sigma: dict[str, float]  # per class with enough data
+    stated_odom_sigma_xy: float
+    stated_odom_sigma_theta: float
+    odom_sigma_xy: float
+    odom_sigma_theta: float
+    estimated: bool  # False: the stated noise is kept (`note` says why)
+    n_pairs: int = 0
+    n_tracklets: int = 0
+    rounds: int = 0
+    at_bound: tuple[str, ...] = ()
+    note: str = ""
+    class_scale: dict[str, float] = field(default_factory=dict, repr=False)  # variance scales s_c
+
+    def as_dict(self) -> dict[str, Any]:
+        """For metrics.json and the report."""
+        return {"estimated": self.estimated, "note": self.note,
+                "stated": {"meas_sigma": self.stated_meas_sigma, "odom_sigma_xy": self.stated_odom_sigma_xy,
+                           "odom_sigma_theta": self.stated_odom_sigma_theta},
+                "estimate": {"meas_sigma": self.meas_sigma, "odom_sigma_xy": self.odom_sigma_xy,
+                             "odom_sigma_theta": self.odom_sigma_theta},
+                "meas_sigma_per_class": dict(self.class_meas_sigma), "n_pairs": self.n_pairs,
+                "n_tracklets": self.n_tracklets, "rounds": self.rounds, "at_bound": list(self.at_bound)}
+
+    def sentence(self) -> str:
+        """One line for the summary: what was estimated against what the log says."""
+        if not self.estimated:
+            return f"noise: the stated noise is kept ({self.note})"
+        bound = f"; at the bound: {', '.join(self.at_bound)}" if self.at_bound else ""
+        return (f"noise: centroids scatter {self.meas_sigma:.3g} m, the log says {self.stated_meas_sigma:.3g} m; odometry "
+                f"{self.odom_sigma_xy:.3g} m / {self.odom_sigma_theta:.3g} rad per step, the log says "
+                f"{self.stated_odom_sigma_xy:.3g} m / {self.stated_odom_sigma_theta:.3g} rad{bound}")
+
+
+def stated_noise(p: Problem, note: str = "not estimated") -> NoiseEstimate:
+    """The log's own noise, as an estimate that was not made."""
+    s = _median_sigma(p)
+    return NoiseEstimate(s, s, {}, p.sigma_xy, p.sigma_theta, p.sigma_xy, p.sigma_theta, False, note=note)
+
+
+def with_noise(p: Problem, est: NoiseEstimate) -> Problem:
+    """The problem with the estimated noise (each measurement's covariance scaled by its class's variance scale)."""
+    scale = np.ones(len(p.det))
+    for c, s in est.class_scale.items():
+        scale[p.label == p.classes.index(c) + 1] = s
+    cov = p.cov * scale[:, None, None]
+    if p.planar:
+        cov[:, 2, 2] = 1.0
+    return replace(p, cov=cov, sigma_xy=est.odom_sigma_xy, sigma_theta=est.odom_sigma_theta, _factors={},
+                   last_solution=None)
+
+
+def tracklet_pairs(members: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Detection pairs (earlier, later) of each tracklet of 3 or more detections, at lags 1, 2, 4, ... in it."""
+    ii: list[np.ndarray] = []
+    jj: list[np.ndarray] = []
+    for m in members:
+        if len(m) < 3:
+            continue
+        lag = 1
+        while lag < len(m):
+            ii.append(m[:-lag])
+            jj.append(m[lag:])
+            lag *= 2
+    if not ii:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    return np.concatenate(ii), np.concatenate(jj)
+
+
+def closure_pairs(assign: np.ndarray, of: np.ndarray, frame_index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Detection pairs across the passes of one object: the last detection of each pass with the first of the
+    object's next pass (the drift over a loop)."""
+    on = np.flatnonzero(assign >= 0)
+    if not len(on):
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    order = on[np.lexsort((frame_index[on], assign[on]))]
+    ii, jj = [], []
+    for a, b in zip(order[:-1], order[1:], strict=True):
+        if assign[a] == assign[b] and of[a] != of[b]:
+            ii.append(a)
+            jj.append(b)
+    return np.array(ii, np.int64), np.array(jj, np.int64)
+
+
+def fit_noise(p: Problem, poses: np.ndarray, ii: np.ndarray, jj: np.ndarray, bound: float,
+              n_tracklets: int = 0) -> NoiseEstimate:
+    """The variance components from detection pairs (module docstring), the log's noise as the start."""
+    if len(ii) < MIN_PAIRS:
+        return stated_noise(p, f"too little to estimate from: {len(ii)} detection pairs in passes, {MIN_PAIRS} needed")
+    d = p.dim
+    w, c = p.world(poses)
+    a, b = p.frame_index[ii], p.frame_index[jj]
+    swap = a > b
+    ii, jj = np.where(swap, jj, ii), np.where(swap, ii, jj)
+    a, b = np.minimum(a, b), np.maximum(a, b)
+    r = w[jj] - w[ii]
+    odo_xy, odo_th = _drift_components(poses[:, :d], a, b, w[jj])
+    labels = p.label
+    counts = np.bincount(np.concatenate([labels[ii], labels[jj]]), minlength=len(p.classes) + 1)
+    own = [k for k in range(1, len(p.classes) + 1) if counts[k] >= 2 * MIN_CLASS_PAIRS]
+    groups = [[k] for k in own] if len(own) > 1 else []
+    rest = [k for k in range(1, len(p.classes) + 1) if [k] not in groups]
+    if rest:
+        groups.append(rest)
+    B = [_class_component(c, labels, ii, jj, g) for g in groups] + [odo_xy, odo_th]
+    lo = np.array([1.0 / bound**2] * len(groups) + [(p.sigma_xy / bound) ** 2, (p.sigma_theta / bound) ** 2])
+    hi = np.array([bound**2] * len(groups) + [(p.sigma_xy * bound) ** 2, (p.sigma_theta * bound) ** 2])
+    theta0 = np.array([1.0] * len(groups) + [p.sigma_xy**2, p.sigma_theta**2])
+    theta, F, keep = _fisher_scoring(r, np.stack(B), theta0, lo, hi, d)
+    rse = np.sqrt(np.maximum(np.diag(np.linalg.pinv(F)), 0.0)) * 2.0 / np.maximum(theta, 1e-300)  # x2: pairs overlap
+    g = len(groups)
+    names = [p.classes[k - 1] for grp in groups for k in grp]
+    class_scale = {p.classes[k - 1]: float(theta[n]) for n, grp in enumerate(groups) for k in grp}
+    sxy = float(np.sqrt(theta[g])) if rse[g] <= MAX_RSE else p.sigma_xy
+    sth = float(np.sqrt(theta[g + 1])) if rse[g + 1] <= MAX_RSE else p.sigma_theta
+    at = [f"meas_sigma[{', '.join(p.classes[k - 1] for k in grp)}]" for n, grp in enumerate(groups)
+          if np.isclose(theta[n], lo[n]) or np.isclose(theta[n], hi[n])]
+    at += [n for n, v, i in (("odom_sigma_xy", sxy, g), ("odom_sigma_theta", sth, g + 1))
+           if np.isclose(v**2, lo[i]) or np.isclose(v**2, hi[i])]
+    unsupported = [n for n, i in (("odom_sigma_xy", g), ("odom_sigma_theta", g + 1)) if rse[i] > MAX_RSE]
+    stated = _median_sigma(p)
+    scale = np.ones(len(p.det))
+    for k_name, s in class_scale.items():
+        scale[p.label == p.classes.index(k_name) + 1] = s
+    per_class = {}
+    if len(groups) > 1:
+        per_class = {n: float(np.sqrt(class_scale[n]) * _median_sigma(p, p.label == p.classes.index(n) + 1)) for n in names
+                     if len(next(grp for grp in groups if p.classes.index(n) + 1 in grp)) == 1}
+    note = f"{int(keep.sum())} of {len(r)} pairs"
+    if unsupported:
+        note += f"; the data does not determine {', '.join(unsupported)}: stated value kept"
+    return NoiseEstimate(stated, float(np.median(np.sqrt(scale)) * stated), per_class, p.sigma_xy, p.sigma_theta,
+                         sxy, sth, True, n_pairs=int(keep.sum()), n_tracklets=n_tracklets, at_bound=tuple(at),
+                         note=note, class_scale=class_scale)
+
+
+def _fisher_scoring(r: np.ndarray, B: np.ndarray, theta: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+                    d: int, iters: int = 30) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """ML of theta in cov(r_p) = sum_m theta_m B_mp, with pairs beyond the TRIM bound left out (re-decided
+    each iteration). Returns theta, the Fisher information F and the pairs kept."""
+    bound = chi2.ppf(TRIM, d)
+    keep = np.ones(len(r), bool)
+    F = np.eye(len(theta))
+    for _ in range(iters):
+        C = np.einsum("m,mpij->pij", theta, B)
+        Ci = np.linalg.inv(C)
+        y = np.einsum("pij,pj->pi", Ci, r)
+        keep = np.einsum("pi,pi->p", r, y) <= bound
+        A = np.einsum("pij,mpjk->mpik", Ci[keep], B[:, keep])
+        F = 0.5 * np.einsum("mpij,npji->mn", A, A)
+        q = 0.5 * np.einsum("pi,mpij,pj->m", y[keep], B[:, keep], y[keep])
+        new = np.clip(np.linalg.lstsq(F, q, rcond=None)[0], lo, hi)
+        done = np.all(np.abs(new - theta) <= 1e-4 * np.abs(theta))
+        theta = new
+        if done:
+            break
+    return theta, F, keep
+
+
+def _class_component(c: np.ndarray, labels: np.ndarray, ii: np.ndarray, jj: np.ndarray, group: list[int]) -> np.ndarray:
+    """d(cov of w_j - w_i) / d(variance scale of the classes in `group`)."""
+    gi = np.isin(labels[ii], group)[:, None, None]
+    gj = np.isin(labels[jj], group)[:, None, None]
+    return np.asarray(c[ii] * gi + c[jj] * gj)
+
+
+def _drift_components(pos: np.ndarray, a: np.ndarray, b: np.ndarray, l: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """d(cov) / d(v_xy) = (b - a) I and d(cov) / d(v_theta) = sum_{k=a}^{b-1} |v_k|^2 I - v_k v_k^T, v_k = l - p_k,
+    from prefix sums of p_k, |p_k|^2 and p_k p_k^T."""
+    d = pos.shape[1]
+    z = np.zeros((1, d))
+    s1 = np.vstack([z, np.cumsum(pos, axis=0)])
+    s2 = np.concatenate([[0.0], np.cumsum((pos**2).sum(axis=1))])
+    spp = np.concatenate([np.zeros((1, d, d)), np.cumsum(pos[:, :, None] * pos[:, None, :], axis=0)])
+    n = (b - a).astype(float)
+    S1 = s1[b] - s1[a]
+    sq = n * (l**2).sum(axis=1) - 2.0 * (l * S1).sum(axis=1) + (s2[b] - s2[a])
+    outer = (n[:, None, None] * l[:, :, None] * l[:, None, :] - l[:, :, None] * S1[:, None, :] - S1[:, :, None] * l[:, None, :]
+             + spp[b] - spp[a])
+    eye = np.eye(d)[None]
+    return n[:, None, None] * eye, sq[:, None, None] * eye - outer
+
+
+def _median_sigma(p: Problem, mask: np.ndarray | None = None) -> float:
+    """The median over measurements of sqrt(trace(C) / d) (the isotropic sigma a covariance amounts to)."""
+    d = p.dim
+    cov = p.cov if mask is None else p.cov[mask]
+    if not len(cov):
+        return float("nan")
+    return float(np.median(np.sqrt(np.trace(cov[:, :d, :d], axis1=1, axis2=2) / d)))
+
+
+def estimate_noise(p: Problem, poses: np.ndarray, ev: np.ndarray, alpha: np.ndarray, cfg: OptimizeConfig,
+                   log_p0: float, rounds: int = 5) -> tuple[Problem, NoiseEstimate, Tracklets]:
+    """Tracklets and the noise estimated from them, iterated until they agree (module docstring): the problem
+    with the estimated noise, the estimate, and the tracklets built with it."""
+    def tracklets(q: Problem) -> Tracklets:
+        return build_tracklets(q, poses, ev, alpha, cfg.dp_concentration, log_p0, cfg.gate_chi2, cfg.pass_gap,
+                               cfg.soft_counts)
+
+    tr = tracklets(p)
+    est: NoiseEstimate | None = None
+    cur = p
+    for r in range(1, rounds + 1):
+        ii, jj = tracklet_pairs(tr.members)
+        new = fit_noise(p, poses, ii, jj, cfg.noise.estimate_bound, len(tr))
+        if not new.estimated:
+            return p, new, tracklets(p) if cur is not p else tr
+        converged = est is not None and agree(new, est)
+        est = replace(new, rounds=r)
+        cur = with_noise(p, est)
+        tr = tracklets(cur)
+        if converged:
+            break
+    assert est is not None
+    return cur, est, tr
+
+
+def agree(a: NoiseEstimate, b: NoiseEstimate, tol: float = 0.03) -> bool:
+    """Two estimates within `tol` (relative) in every sigma."""
+    pairs = [(a.odom_sigma_xy, b.odom_sigma_xy), (a.odom_sigma_theta, b.odom_sigma_theta)]
+    pairs += [(np.sqrt(a.class_scale.get(k, 1.0)), np.sqrt(b.class_scale.get(k, 1.0))) for k in set(a.class_scale) | set(b.class_scale)]
+    return all(abs(x - y) <= tol * max(abs(y), 1e-300) for x, y in pairs)

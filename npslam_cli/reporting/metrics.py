@@ -160,5 +160,22 @@ def evaluate(result: MapResult, log: MeasurementLog, gate: float = 0.5, rpe_delt
         out.update(association_scores(result.associations, log.measurements))
     else:
         skipped["association"] = "no gt_object column in measurements.parquet"
+    out.update(noise_metrics(result, log))
     out["skipped"] = skipped
+    return out
+
+
+def noise_metrics(result: MapResult, log: MeasurementLog) -> dict[str, Any]:
+    """The noise a method estimated beside what the log stated (`noise_*`, `stated_*`), and where a simulation
+    says what it drew (dataset.json `drawn_noise`), each estimate over the drawn sigma (`noise_ratio_*`)."""
+    if not result.noise or not result.noise.get("estimated"):
+        return {}
+    est, stated = result.noise["estimate"], result.noise["stated"]
+    out: dict[str, Any] = {}
+    drawn = log.dataset.get("drawn_noise") or {}
+    for k in ("meas_sigma", "odom_sigma_xy", "odom_sigma_theta"):
+        out[f"noise_{k}"] = float(est[k])
+        out[f"stated_{k}"] = float(stated[k])
+        if k in drawn:
+            out[f"noise_ratio_{k}"] = float(est[k]) / float(drawn[k])
     return out

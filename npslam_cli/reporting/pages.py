@@ -310,6 +310,11 @@ def graph_error_lines(results: dict[str, MapResult]) -> list[str]:
     return lines
 
 
+def noise_lines(results: dict[str, MapResult]) -> list[str]:
+    """Per method that estimated its noise (np-graph): what it found beside what the log states."""
+    return [f"{name}: {r.noise['summary']}" for name, r in results.items() if r.noise and r.noise.get("summary")]
+
+
 def markdown(rep: Report) -> str:
     """report.md: the same tables as the HTML page, figures linked."""
     head, rows = table_rows(rep.metrics)
@@ -320,6 +325,7 @@ def markdown(rep: Report) -> str:
     out += ["| " + " | ".join(r) + " |" for r in rows]
     rpe = _rpe_sentence(rep.metrics)
     out += ["", rpe] if rpe else []
+    out += ["", "## Noise", ""] + [f"- {line}" for line in noise_lines(rep.results)] if noise_lines(rep.results) else []
     out += ["", "## Objects per iteration", ""]
     for name, r in rep.results.items():
         if r.iterations is not None:
@@ -357,6 +363,8 @@ def html_page(rep: Report, figure_dir: Path) -> str:
     rpe = _rpe_sentence(rep.metrics)
     if rpe:
         parts.append(f"<p>{e(rpe)}</p>")
+    if noise_lines(rep.results):
+        parts.append("<h2>Noise</h2><ul>" + "".join(f"<li>{e(line)}</li>" for line in noise_lines(rep.results)) + "</ul>")
     its = [(n, r) for n, r in rep.results.items() if r.iterations is not None]
     if its:
         parts.append("<h2>Objects per iteration</h2><ul>")

@@ -32,6 +32,9 @@ def print_map_summary(console: Console, results: dict[str, MapResult], out: Path
         n_it = str(int(its["iteration"].max())) if its is not None else "-"
         t.add_row(name, str(len(r.objects)), str(int((r.associations["object"] >= 0).sum())), n_it, path)
     console.print(t)
+    for name, r in results.items():
+        if r.noise and r.noise.get("summary"):
+            console.print(f"{name} {r.noise['summary']}", markup=False, highlight=False)
 
 
 def print_metrics(console: Console, metrics: dict[str, dict[str, Any]], out: Path,
@@ -51,6 +54,11 @@ def print_metrics(console: Console, metrics: dict[str, dict[str, Any]], out: Pat
     console.print(t)
     for what, why in (skipped or {}).items():
         console.print(f"[dim]left out {what}: {why}[/dim]")
+    for name, m in metrics.items():
+        if "noise_meas_sigma" in m:
+            console.print(f"{name} noise: centroids scatter {m['noise_meas_sigma']:.3g} m (the log says {m['stated_meas_sigma']:.3g}), "
+                          f"odometry {m['noise_odom_sigma_xy']:.3g} m / {m['noise_odom_sigma_theta']:.3g} rad per step (the log "
+                          f"says {m['stated_odom_sigma_xy']:.3g} / {m['stated_odom_sigma_theta']:.3g})", markup=False, highlight=False)
 
 
 def print_ingest_summary(console: Console, summary: dict[str, Any], out: Path) -> None:

@@ -303,14 +303,15 @@ def _simulate_mu2016(cfg: SimulateConfig) -> MeasurementLog:
 
 
 def _describe_lies(log: MeasurementLog, cfg: SimulateConfig) -> None:
-    """dataset.json says what the simulation drew beyond what it states (the solver never reads this)."""
+    """dataset.json says what the simulation drew (`drawn_noise`; the solver never reads it) and, in `source`,
+    how it lies."""
     lies = {"meas_noise_scale": cfg.meas_noise_scale, "odom_noise_scale": cfg.odom_noise_scale,
             "detection_offset": cfg.detection_offset}
     lies = {k: v for k, v in lies.items() if v != (0 if k == "detection_offset" else 1.0)}
     if lies:
         log.dataset["source"] += " " + " ".join(f"{k}={v}" for k, v in lies.items())
-        log.dataset["drawn_noise"] = {k: float(v) * (cfg.meas_noise_scale if k == "meas_sigma" else cfg.odom_noise_scale)
-                                      for k, v in log.dataset["noise"].items()}
+    log.dataset["drawn_noise"] = {k: float(v) * (cfg.meas_noise_scale if k == "meas_sigma" else cfg.odom_noise_scale)
+                                  for k, v in log.dataset["noise"].items()}
 
 
 def offset_detections(log: MeasurementLog, offset: int) -> MeasurementLog:

@@ -34,6 +34,7 @@ from npslam_cli.core.optimize.tracklets import Tracklets, build_tracklets
 MIN_PAIRS = 30  # fewer than this and the stated noise is kept
 MIN_CLASS_PAIRS = 60  # a class with fewer pairs shares the pooled measurement scale
 TRIM = 0.999  # pairs beyond this chi-square bound are left out of a fit (wrong pairings)
+CONVERGED = 0.05  # tracklets built with a noise this close (relative, every sigma) to their estimate are kept
 MAX_RSE = 0.35  # an odometry component whose relative standard error exceeds this is not supported by the data
 
 
@@ -64,7 +65,8 @@ class NoiseEstimate:
                 "estimate": {"meas_sigma": self.meas_sigma, "odom_sigma_xy": self.odom_sigma_xy,
                              "odom_sigma_theta": self.odom_sigma_theta},
                 "meas_sigma_per_class": dict(self.class_meas_sigma), "n_pairs": self.n_pairs,
-                "n_tracklets": self.n_tracklets, "rounds": self.rounds, "at_bound": list(self.at_bound)}
+                "n_tracklets": self.n_tracklets, "rounds": self.rounds, "at_bound": list(self.at_bound),
+                "summary": self.sentence()}
 
     def sentence(self) -> str:
         """One line for the summary: what was estimated against what the log says."""
@@ -157,6 +159,17 @@ def fit_noise(p: Problem, poses: np.ndarray, ii: np.ndarray, jj: np.ndarray, bou
     class_scale = {p.classes[k - 1]: float(theta[n]) for n, grp in enumerate(groups) for k in grp}
     sxy = float(np.sqrt(theta[g])) if rse[g] <= MAX_RSE else p.sigma_xy
     sth = float(np.sqrt(theta[g + 1])) if rse[g + 1] <= MAX_RSE else p.sigma_theta
+    odometry_scale = None
+    if max(rse[g], rse[g + 1]) > MAX_RSE:
+        # the data cannot separate translation from rotation drift: one scale for both, in the stated ratio
+        B1 = np.concatenate([np.stack(B[:g]), (p.sigma_xy**2 * odo_xy + p.sigma_theta**2 * odo_th)[None]])
+        t1, F1, keep1 = _fisher_scoring(r, B1, np.append(theta[:g], 1.0), np.append(lo[:g], 1.0 / bound**2),
+                                        np.append(hi[:g], bound**2), d)
+        rse1 = np.sqrt(max(np.linalg.pinv(F1)[g, g], 0.0)) * 2.0 / max(t1[g], 1e-300)
+        if rse1 <= MAX_RSE:
+            theta, keep, odometry_scale = np.concatenate([t1[:g], [p.sigma_xy**2 * t1[g], p.sigma_theta**2 * t1[g]]]), keep1, t1[g]
+            sxy, sth = p.sigma_xy * float(np.sqrt(t1[g])), p.sigma_theta * float(np.sqrt(t1[g]))
+            rse[g] = rse[g + 1] = rse1
     at = [f"meas_sigma[{', '.join(p.classes[k - 1] for k in grp)}]" for n, grp in enumerate(groups)
           if np.isclose(theta[n], lo[n]) or np.isclose(theta[n], hi[n])]
     at += [n for n, v, i in (("odom_sigma_xy", sxy, g), ("odom_sigma_theta", sth, g + 1))
@@ -170,7 +183,10 @@ def fit_noise(p: Problem, poses: np.ndarray, ii: np.ndarray, jj: np.ndarray, bou
     if len(groups) > 1:
         per_class = {n: float(np.sqrt(class_scale[n]) * _median_sigma(p, p.label == p.classes.index(n) + 1)) for n in names
                      if len(next(grp for grp in groups if p.classes.index(n) + 1 in grp)) == 1}
+    unsupported = [n for n, i in (("odom_sigma_xy", g), ("odom_sigma_theta", g + 1)) if rse[i] > MAX_RSE]
     note = f"{int(keep.sum())} of {len(r)} pairs"
+    if odometry_scale is not None:
+        note += "; odometry translation and rotation scaled together (the data does not separate them)"
     if unsupported:
         note += f"; the data does not determine {', '.join(unsupported)}: stated value kept"
     return NoiseEstimate(stated, float(np.median(np.sqrt(scale)) * stated), per_class, p.sigma_xy, p.sigma_theta,
@@ -237,27 +253,24 @@ def _median_sigma(p: Problem, mask: np.ndarray | None = None) -> float:
 def estimate_noise(p: Problem, poses: np.ndarray, ev: np.ndarray, alpha: np.ndarray, cfg: OptimizeConfig,
                    log_p0: float, rounds: int = 5) -> tuple[Problem, NoiseEstimate, Tracklets]:
     """Tracklets and the noise estimated from them, iterated until they agree (module docstring): the problem
-    with the estimated noise, the estimate, and the tracklets built with it."""
+    with the estimated noise, the estimate, and the tracklets built with a noise within `CONVERGED` of it."""
     def tracklets(q: Problem) -> Tracklets:
         return build_tracklets(q, poses, ev, alpha, cfg.dp_concentration, log_p0, cfg.gate_chi2, cfg.pass_gap,
                                cfg.soft_counts)
 
     tr = tracklets(p)
-    est: NoiseEstimate | None = None
-    cur = p
+    used = stated_noise(p)
     for r in range(1, rounds + 1):
         ii, jj = tracklet_pairs(tr.members)
-        new = fit_noise(p, poses, ii, jj, cfg.noise.estimate_bound, len(tr))
-        if not new.estimated:
-            return p, new, tracklets(p) if cur is not p else tr
-        converged = est is not None and agree(new, est)
-        est = replace(new, rounds=r)
-        cur = with_noise(p, est)
-        tr = tracklets(cur)
-        if converged:
+        est = fit_noise(p, poses, ii, jj, cfg.noise.estimate_bound, len(tr))
+        if not est.estimated:
+            return (p, est, tr) if not used.estimated else (p, est, tracklets(p))
+        est = replace(est, rounds=r)
+        if agree(est, used, CONVERGED) or r == rounds:
             break
-    assert est is not None
-    return cur, est, tr
+        used = est
+        tr = tracklets(with_noise(p, est))
+    return with_noise(p, est), est, tr
 
 
 def agree(a: NoiseEstimate, b: NoiseEstimate, tol: float = 0.03) -> bool:
@@ -265,3 +278,13 @@ def agree(a: NoiseEstimate, b: NoiseEstimate, tol: float = 0.03) -> bool:
     pairs = [(a.odom_sigma_xy, b.odom_sigma_xy), (a.odom_sigma_theta, b.odom_sigma_theta)]
     pairs += [(np.sqrt(a.class_scale.get(k, 1.0)), np.sqrt(b.class_scale.get(k, 1.0))) for k in set(a.class_scale) | set(b.class_scale)]
     return all(abs(x - y) <= tol * max(abs(y), 1e-300) for x, y in pairs)
+
+
+def estimate_with_closures(p: Problem, poses: np.ndarray, tr: Tracklets, assign: np.ndarray,
+                           cfg: OptimizeConfig) -> NoiseEstimate:
+    """The estimate again with the loop closures of an association too: the last detection of each pass of an
+    object paired with the first of its next pass, under dead reckoning (`poses`), adds the drift over every
+    loop, which is what determines the odometry's noise (within a pass it is small beside the measurements')."""
+    ii, jj = tracklet_pairs(tr.members)
+    ci, cj = closure_pairs(assign, tr.of, p.frame_index)
+    return fit_noise(p, poses, np.concatenate([ii, ci]), np.concatenate([jj, cj]), cfg.noise.estimate_bound, len(tr))

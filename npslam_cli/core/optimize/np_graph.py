@@ -19,6 +19,7 @@ The final map is the Gaussian MAP given the final association.
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 
 import numpy as np
 
@@ -27,13 +28,17 @@ from npslam_cli.core.class_model import dirichlet_prior, label_evidence
 from npslam_cli.core.optimize.associate import AssociationInput, associate, n_moved, same_partition
 from npslam_cli.core.optimize.baselines import fbf_objects
 from npslam_cli.core.optimize.incremental import associate_incremental
-from npslam_cli.core.optimize.noise import estimate_noise, stated_noise
+from npslam_cli.core.optimize.noise import agree, estimate_noise, estimate_with_closures, stated_noise, with_noise
 from npslam_cli.core.optimize.problem import Problem, Solution, base_log_density, solve
 from npslam_cli.core.optimize.refine import keep_flags, merge_duplicates
 from npslam_cli.core.optimize.tables import finish, iteration_frames, record, tables
 from npslam_cli.core.optimize.tracklets import build_tracklets
 from npslam_cli.io.artifacts import MapResult
 from npslam_cli.progress import Progress
+
+
+ASSOCIATION_ROUNDS = 2  # the incremental association is made again at most this often with a corrected noise
+REASSOCIATE = 0.2  # ... when the noise its loop closures show differs from the one it was made with by more
 
 
 class _History:
@@ -83,6 +88,7 @@ def run_np_graph(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: P
     log_p0 = base_log_density(w0, cfg.base_margin)
     # 1. tracklets (and the noise they show, iterated with them: noise.estimate_noise)
     t0 = time.perf_counter()
+    stated = p
     if cfg.noise.estimate:
         p, noise, tr = estimate_noise(p, poses, ev, alpha, cfg, log_p0)
     else:
@@ -91,9 +97,20 @@ def run_np_graph(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: P
     assign = tr.of.copy()
     keep = keep_flags(assign, ev, alpha, cfg)
     hist.add(poses, assign, _locations(p, poses, assign, {}), keep, 0.0, time.perf_counter() - t0, n_moved(np.arange(n), assign))
-    # 2. tracklets to objects, incrementally
+    # 2. tracklets to objects, incrementally (with the noise its loop closures show, when it differs: again)
     t0 = time.perf_counter()
     inc = associate_incremental(p, poses, tr, ev, alpha, cfg, log_p0, progress)
+    for _ in range(ASSOCIATION_ROUNDS if noise.estimated else 0):
+        again = estimate_with_closures(stated, poses, tr, inc.assign, cfg)
+        if not again.estimated:
+            break
+        settled = agree(again, noise, REASSOCIATE)
+        noise = replace(again, rounds=noise.rounds + 1)
+        p = with_noise(stated, noise)
+        if settled:
+            break
+        tr = build_tracklets(p, poses, ev, alpha, cfg.dp_concentration, log_p0, cfg.gate_chi2, cfg.pass_gap, cfg.soft_counts)
+        inc = associate_incremental(p, poses, tr, ev, alpha, cfg, log_p0, progress)
     assign, poses = inc.assign, inc.poses
     keep = keep_flags(assign, ev, alpha, cfg)
     hist.add(poses, assign, _locations(p, poses, assign, inc.locations), keep, 0.0, time.perf_counter() - t0,

@@ -35,11 +35,14 @@ class SimulateConfig(_Section):
         # three laps of the office loop (32.34 m), dead reckoning drifting ~1.4 m RMS (seeds 0-9)
         "aliasing": {"n_poses": 970, "odom_sigma_xy": 0.015, "odom_sigma_theta": 0.0075, "meas_sigma": 0.1,
                      "p_detect": 0.9, "p_confuse": 0.1, "p_false_positive": 0.1, "fp_score_max": 0.4},
+        # a hand-held RGB-D camera, two laps of a room (SE(3), per-measurement cov; meas_sigma at 1 m range)
+        "office3d": {"n_poses": 560, "step": 0.05, "odom_sigma_xy": 0.005, "odom_sigma_theta": 0.004, "meas_sigma": 0.03,
+                     "max_range": 4.0, "fov_deg": 60.0, "p_detect": 0.9},
         # the noise the authors add to their file (main_simulation.m)
         "mu2016": {"odom_sigma_xy": 0.02, "odom_sigma_theta": 0.01, "meas_sigma": 0.1},
     }
 
-    preset: Literal["paper", "hard", "aliasing", "tiles", "mu2016"] = "paper"
+    preset: Literal["paper", "hard", "aliasing", "tiles", "mu2016", "office3d"] = "paper"
     seed: int = Field(0, ge=0, description="random seed (numpy's generators take non-negative seeds)")
     n_classes: int = Field(5, ge=1)
     objects_per_class: int = Field(3, ge=1)
@@ -116,6 +119,8 @@ class OptimizeConfig(_Section):
                                    "in a frame (default: dataset.json sensor.p_detect; without it no negative evidence): a "
                                    "loop closure that leaves a mapped object in view undetected, or puts a new one where "
                                    "earlier frames looked and saw nothing, is that much less likely (planar logs)")
+    undo_p: float = Field(1e-4, ge=0, lt=1, description="after each batch solve, a pass (tracklet) whose mean misses its "
+                          "object at this significance is detached and decided again (0: decisions are never undone)")
     local_sigma: float = Field(0.05, ge=0, description="local noise of a tracklet-object pairing beyond their means' (m)")
     isam_extra_steps: int = Field(0, ge=0, description="extra ISAM2 iterations after a chunk with loop closures")
     merge_gate: float = Field(0.9999, gt=0, lt=1, description="chi-square gate on two objects' marginals for a merge")

@@ -173,9 +173,12 @@ def noise_metrics(result: MapResult, log: MeasurementLog) -> dict[str, Any]:
     est, stated = result.noise["estimate"], result.noise["stated"]
     out: dict[str, Any] = {}
     drawn = log.dataset.get("drawn_noise") or {}
+    said = log.dataset.get("noise") or {}
     for k in ("meas_sigma", "odom_sigma_xy", "odom_sigma_theta"):
         out[f"noise_{k}"] = float(est[k])
         out[f"stated_{k}"] = float(stated[k])
-        if k in drawn:
-            out[f"noise_ratio_{k}"] = float(est[k]) / float(drawn[k])
+        if k in drawn and k in said:
+            # estimated over stated (as the method states it: per-measurement covariances where the log has them),
+            # over drawn over stated (as dataset.json states it)
+            out[f"noise_ratio_{k}"] = (float(est[k]) / float(stated[k])) / (float(drawn[k]) / float(said[k]))
     return out

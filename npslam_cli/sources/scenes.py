@@ -139,3 +139,37 @@ def tiles_path(area: float, n_tiles: int, step: float) -> np.ndarray:
     curve = np.vstack(parts)
     length = float(np.linalg.norm(np.diff(curve, axis=0), axis=1).sum())
     return sample_curve(curve, int(np.floor(length / step + 1e-9)) + 1, step)
+
+
+# The hand-held office (office3d preset): 28 objects of 7 classes on the walls' shelves and tables of a room,
+# seen from a camera walked in laps of a circle at chest height.
+OFFICE3D_CLASSES = ["chair", "monitor", "keyboard", "cup", "book", "plant", "bottle"]
+OFFICE3D_RADIUS = 1.2  # the camera's circle (m)
+OFFICE3D_WALL = 3.2  # the objects' distance from the room's centre (m)
+
+
+def office3d_objects(rng: np.random.Generator) -> pd.DataFrame:
+    """28 objects (4 of each class), evenly around the walls at jittered angles, at the heights of a floor, a
+    table and a shelf by class."""
+    heights = {"chair": 0.45, "monitor": 1.1, "keyboard": 0.75, "cup": 0.8, "book": 1.5, "plant": 0.3, "bottle": 0.9}
+    labels = [c for _ in range(4) for c in OFFICE3D_CLASSES]
+    a = np.linspace(0.0, 2.0 * np.pi, len(labels), endpoint=False) + rng.uniform(-0.06, 0.06, len(labels))
+    r = OFFICE3D_WALL + rng.uniform(-0.3, 0.3, len(labels))
+    z = np.array([heights[c] for c in labels]) + rng.uniform(-0.1, 0.1, len(labels))
+    return pd.DataFrame({"object": np.arange(len(labels), dtype=np.int64), "label": labels,
+                         "x": r * np.cos(a), "y": r * np.sin(a), "z": z})
+
+
+def handheld_path(n: int, step: float) -> np.ndarray:
+    """(n, 7) poses x y z qx qy qz qw: counter-clockwise laps of a circle at about 1.4 m, the camera (x forward,
+    z up) looking outward, 30 degrees ahead of the radius, with a slow wobble of height, pitch and roll."""
+    from scipy.spatial.transform import Rotation
+
+    s = np.arange(n) * step
+    a = s / OFFICE3D_RADIUS
+    xyz = np.column_stack([OFFICE3D_RADIUS * np.cos(a), OFFICE3D_RADIUS * np.sin(a), 1.4 + 0.05 * np.sin(0.7 * s)])
+    yaw = a + np.radians(30.0)
+    pitch = np.radians(8.0) * np.sin(0.45 * s)
+    roll = np.radians(4.0) * np.sin(0.9 * s + 1.0)
+    q = Rotation.from_euler("ZYX", np.column_stack([yaw, pitch, roll])).as_quat()
+    return np.column_stack([xyz, q])

@@ -12,7 +12,7 @@ import numpy as np
 import pandas as pd
 
 from npslam_cli.config import SimulateConfig
-from npslam_cli.core.geometry import planar
+from npslam_cli.core.geometry import from_matrices, planar, to_matrices
 from npslam_cli.errors import ConfigError, InputError
 from npslam_cli.io.artifacts import MeasurementLog
 from npslam_cli.sources import scenes
@@ -279,6 +279,8 @@ def simulate(cfg: SimulateConfig) -> MeasurementLog:
         log = simulate_tiles(drawn)
     elif cfg.preset == "mu2016":
         log = _simulate_mu2016(cfg)
+    elif cfg.preset == "office3d":
+        log = simulate_office3d(drawn.model_copy(update={"meas_sigma": cfg.meas_sigma}))  # the scale is drawn per covariance
     else:
         log = simulate_paper(drawn)
     if cfg.preset != "mu2016":
@@ -328,3 +330,77 @@ def offset_detections(log: MeasurementLog, offset: int) -> MeasurementLog:
     m = m.sort_values(["frame", "det"], kind="stable").reset_index(drop=True)
     m["det"] = np.arange(len(m), dtype=np.int64)
     return MeasurementLog(m, log.odometry, log.dataset, log.gt_poses, log.gt_objects, source=log.source)
+
+
+def simulate_office3d(cfg: SimulateConfig) -> MeasurementLog:
+    """Preset `office3d`: a hand-held RGB-D camera in SE(3) (`scenes.handheld_path`: laps of a circle in a
+    room at chest height, looking out at the walls, with pitch, roll and height wobble) and 28 objects of 7
+    classes on shelves and tables along the walls (`scenes.office3d_objects`). Each detection is a 3D centroid
+    with its own covariance, written as `cov`: along the ray it grows with the square of the range, across it
+    with the range (as a depth camera's), `meas_sigma` at 1 m. Odometry noise per step: `odom_sigma_xy` on each
+    axis, `odom_sigma_theta` on each rotation axis. Used: seed, n_poses, step, odom_sigma_*, max_range, fov_deg
+    (horizontal; vertical 3/4 of it), meas_sigma, p_detect, and the noise lies of every preset."""
+    rng = np.random.default_rng(cfg.seed)
+    objects = scenes.office3d_objects(rng)
+    truth = scenes.handheld_path(cfg.n_poses, cfg.step)
+    T = to_matrices(truth)
+    rel = np.linalg.inv(T[:-1]) @ T[1:]
+    noise = rng.normal(0.0, 1.0, (len(rel), 6)) * ([cfg.odom_sigma_theta] * 3 + [cfg.odom_sigma_xy] * 3)
+    odo = [T[0]]
+    for r, e in zip(rel, noise, strict=True):
+        odo.append(odo[-1] @ r @ se3_exp(e))
+    obj_xyz = objects[["x", "y", "z"]].to_numpy()
+    rows: list[tuple[int, str, float, np.ndarray, np.ndarray, int]] = []
+    half_h, half_v = np.radians(cfg.fov_deg) / 2.0, np.radians(cfg.fov_deg) * 0.375
+    for t, Tt in enumerate(T):
+        local = (obj_xyz - Tt[:3, 3]) @ Tt[:3, :3]  # x forward, y left, z up
+        rng_ = np.linalg.norm(local, axis=1)
+        vis = (rng_ <= cfg.max_range) & (rng_ > 0.3) & (local[:, 0] > 0)
+        vis &= (np.abs(np.arctan2(local[:, 1], local[:, 0])) <= half_h) & (np.abs(np.arctan2(local[:, 2], local[:, 0])) <= half_v)
+        for k in np.flatnonzero(vis):
+            if rng.random() >= cfg.p_detect:
+                continue
+            C = depth_covariance(local[k], cfg.meas_sigma)
+            o = local[k] + np.linalg.cholesky(C) @ rng.normal(0.0, 1.0, 3) * cfg.meas_noise_scale
+            rows.append((t, str(objects["label"].iloc[k]), float(rng.uniform(0.6, 1.0)), o, C, int(objects["object"].iloc[k])))
+    n = len(truth)
+    stamps = np.arange(n) * 0.1
+    frame = np.array([r[0] for r in rows], dtype=np.int64)
+    xyz = np.array([r[3] for r in rows]).reshape(-1, 3)
+    meas = pd.DataFrame({"det": np.arange(len(rows), dtype=np.int64), "frame": frame, "stamp": stamps[frame],
+                         "label": [r[1] for r in rows], "score": np.array([r[2] for r in rows]),
+                         "x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2],
+                         "cov": [r[4].ravel().tolist() for r in rows],
+                         "gt_object": np.array([r[5] for r in rows], dtype=np.int64)})
+
+    def pose_table(M: np.ndarray) -> pd.DataFrame:
+        df = pd.DataFrame(from_matrices(M), columns=["x", "y", "z", "qx", "qy", "qz", "qw"])
+        df.insert(0, "stamp", stamps)
+        df.insert(0, "frame", np.arange(n, dtype=np.int64))
+        return df
+
+    dataset = {"planar": False, "classes": list(scenes.OFFICE3D_CLASSES),
+               "sensor": {"max_range": cfg.max_range, "fov_deg": cfg.fov_deg, "p_detect": cfg.p_detect},
+               "noise": {"odom_sigma_xy": cfg.odom_sigma_xy, "odom_sigma_theta": cfg.odom_sigma_theta,
+                         "meas_sigma": cfg.meas_sigma},
+               "source": f"npslam simulate --preset office3d --seed {cfg.seed}", "frame_id": "base_link"}
+    return MeasurementLog(meas, pose_table(np.stack(odo)), dataset, pose_table(T), objects)
+
+
+def depth_covariance(o: np.ndarray, sigma_1m: float) -> np.ndarray:
+    """A depth camera's centroid covariance at sensor-frame position o: sigma_1m r^2 along the ray, sigma_1m r
+    across it (r = range in m)."""
+    r = float(np.linalg.norm(o))
+    u = o / r
+    along, across = (sigma_1m * r**2) ** 2, (sigma_1m * r) ** 2
+    return np.asarray(across * np.eye(3) + (along - across) * np.outer(u, u))
+
+
+def se3_exp(e: np.ndarray) -> np.ndarray:
+    """4x4 of a small motion (rotation vector e[:3], translation e[3:]), gtsam's Pose3 tangent order."""
+    from scipy.spatial.transform import Rotation
+
+    M = np.eye(4)
+    M[:3, :3] = Rotation.from_rotvec(e[:3]).as_matrix()
+    M[:3, 3] = e[3:]
+    return M

@@ -41,7 +41,15 @@ def _single_solve(p: Problem, poses: np.ndarray, assign: np.ndarray, cfg: Optimi
     alpha = dirichlet_prior(len(p.classes), cfg.alpha_false, cfg.alpha_class)
     ev = label_evidence(p.label, p.score, len(p.classes), cfg.soft_counts)
     t0 = time.perf_counter()
-    sol = solve_incremental(p, poses, assign, cfg) if incremental else solve(p, poses, assign, cfg, robust)
+    if incremental:
+        # the incremental start, and batch LM from the initial poses: the same association and noise, so the
+        # lower graph error is the better basin (either can land in a worse one)
+        sol = solve_incremental(p, poses, assign, cfg)
+        batch = solve(p, poses, assign, cfg)
+        sol = batch if batch.error < sol.error else sol
+        p.last_solution = sol
+    else:
+        sol = solve(p, poses, assign, cfg, robust)
     poses, locs, err = sol.poses, sol.locations, sol.error
     history: list[dict[str, float]] = []
     pose_df, obj_df, assoc = tables(p, poses, assign, locs, {}, alpha, ev)

@@ -34,7 +34,8 @@ from npslam_cli.core.optimize.tracklets import Tracklets, build_tracklets
 MIN_PAIRS = 30  # fewer than this and the stated noise is kept
 MIN_CLASS_PAIRS = 60  # a class with fewer pairs shares the pooled measurement scale
 TRIM = 0.999  # pairs beyond this chi-square bound are left out of a fit (wrong pairings)
-CONVERGED = 0.05  # tracklets built with a noise this close (relative, every sigma) to their estimate are kept
+CONVERGED = 0.15  # tracklets built with a noise this close (relative, every sigma) to their estimate are kept: the
+# 0.999 gate then cuts at most a chi-square 0.995 of the true noise (a 15 % wider noise moves 13.8 to 10.4)
 MAX_RSE = 0.35  # an odometry component whose relative standard error exceeds this is not supported by the data
 
 
@@ -202,13 +203,16 @@ def _fisher_scoring(r: np.ndarray, B: np.ndarray, theta: np.ndarray, lo: np.ndar
     keep = np.ones(len(r), bool)
     F = np.eye(len(theta))
     for _ in range(iters):
-        C = np.einsum("m,mpij->pij", theta, B)
+        C = np.tensordot(theta, B, axes=1)
         Ci = np.linalg.inv(C)
-        y = np.einsum("pij,pj->pi", Ci, r)
-        keep = np.einsum("pi,pi->p", r, y) <= bound
-        A = np.einsum("pij,mpjk->mpik", Ci[keep], B[:, keep])
-        F = 0.5 * np.einsum("mpij,npji->mn", A, A)
-        q = 0.5 * np.einsum("pi,mpij,pj->m", y[keep], B[:, keep], y[keep])
+        y = (Ci @ r[:, :, None])[:, :, 0]
+        keep = (r * y).sum(axis=1) <= bound
+        Bk = B[:, keep]
+        A = Ci[keep][None] @ Bk  # (M, P, d, d)
+        M = len(theta)
+        F = 0.5 * A.reshape(M, -1) @ np.swapaxes(A, 2, 3).reshape(M, -1).T  # tr(A_m A_n) summed over pairs
+        yy = y[keep][:, :, None] * y[keep][:, None, :]
+        q = 0.5 * Bk.reshape(M, -1) @ yy.ravel()
         new = np.clip(np.linalg.lstsq(F, q, rcond=None)[0], lo, hi)
         done = np.all(np.abs(new - theta) <= 1e-4 * np.abs(theta))
         theta = new

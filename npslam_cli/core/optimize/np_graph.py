@@ -10,7 +10,8 @@ each one a named step below and recorded as one iteration:
 2. associate_incremental    tracklets to objects in time order on an ISAM2 graph, gated by the
                             relative (joint-marginal) uncertainty, loop closures taken only as
                             jointly consistent groups (closures.decide)
-3+. refine                  the paper's alternation on the whole log: solve, merge_duplicates,
+3+. refine                  the paper's alternation on the whole log: solve, undo_inconsistent (a pass that
+                            no longer fits its object after the solve is detached), merge_duplicates,
                             associate (single-detection CRP sweeps), class_posterior,
                             prune_false_positives; until no assignment changes
 The final map is the Gaussian MAP given the final association.
@@ -33,6 +34,7 @@ from npslam_cli.core.optimize.problem import Problem, Solution, base_log_density
 from npslam_cli.core.optimize.refine import keep_flags, merge_duplicates
 from npslam_cli.core.optimize.tables import finish, iteration_frames, record, tables
 from npslam_cli.core.optimize.tracklets import build_tracklets
+from npslam_cli.core.optimize.verify import undo_inconsistent
 from npslam_cli.io.artifacts import MapResult
 from npslam_cli.progress import Progress
 
@@ -125,6 +127,8 @@ def run_np_graph(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: P
         sol = solve(p, poses, prune_false_positives(assign, keep), cfg)
         poses = sol.poses
         prev, prev_keep = assign.copy(), keep
+        assign, _ = undo_inconsistent(p, sol, assign, tr.of, cfg.local_sigma, cfg.undo_p,
+                                      prune_false_positives(assign, keep) >= 0)
         assign, _ = merge_duplicates(p, sol, assign, keep, ev, alpha, cfg, log_p0, tr.of)
         w, c = p.world(poses)
         inp = AssociationInput(w, c, p.label, p.score, ev, alpha, cfg.dp_concentration, log_p0, cfg.gate_chi2,

@@ -1,0 +1,185 @@
+"""Noise that is not what the log says: simulations that lie about it, np-graph's estimate of it
+(core/optimize/noise.py), decisions undone after the solve (verify.py), and the oracle's better basin."""
+
+from __future__ import annotations
+
+from functools import cache
+
+import numpy as np
+import pytest
+
+from npslam_cli.config import OptimizeConfig, SimulateConfig
+from npslam_cli.core.class_model import dirichlet_prior, label_evidence
+from npslam_cli.core.optimize import optimize, prepare
+from npslam_cli.core.optimize.noise import closure_pairs, estimate_noise, fit_noise, tracklet_pairs, with_noise
+from npslam_cli.core.optimize.problem import Solution, base_log_density, solve
+from npslam_cli.core.optimize.verify import undo_inconsistent
+from npslam_cli.io.artifacts import MapResult
+from npslam_cli.reporting.metrics import evaluate
+from npslam_cli.sources.simulate import simulate
+
+
+@cache
+def _log(**kw):
+    return simulate(SimulateConfig(**kw))
+
+
+def _estimate(log, cfg: OptimizeConfig | None = None):
+    cfg = cfg or OptimizeConfig()
+    p = prepare(log, cfg)
+    poses = p.odometry.copy()
+    alpha = dirichlet_prior(len(p.classes), cfg.alpha_false, cfg.alpha_class)
+    ev = label_evidence(p.label, p.score, len(p.classes), cfg.soft_counts)
+    w, _ = p.world(poses)
+    return p, *estimate_noise(p, poses, ev, alpha, cfg, base_log_density(w, cfg.base_margin))
+
+
+# -- simulations that lie -----------------------------------------------------------------------------------
+
+
+def test_simulation_states_the_noise_and_draws_a_multiple():
+    """meas_noise_scale / odom_noise_scale draw at that multiple while dataset.json states the sigmas; the
+    detections of an offset log sit at the frame after their pose (every detection kept but the last frame's)."""
+    honest, lying = _log(seed=3), _log(seed=3, meas_noise_scale=2.0, odom_noise_scale=1.5)
+    assert lying.dataset["noise"] == honest.dataset["noise"]
+    assert lying.dataset["drawn_noise"] == pytest.approx({"meas_sigma": 0.2, "odom_sigma_xy": 0.03, "odom_sigma_theta": 0.015})
+    gt = honest.gt_poses[["x", "y"]].to_numpy()
+    drift = [np.linalg.norm(log.odometry[["x", "y"]].to_numpy()[-1] - gt[-1]) for log in (honest, lying)]
+    assert drift[0] != drift[1]
+    off = _log(seed=3, detection_offset=1)
+    last = int(honest.odometry["frame"].max())
+    kept = honest.measurements[honest.measurements["frame"] < last]
+    assert len(off.measurements) == len(kept)
+    np.testing.assert_array_equal(off.measurements["frame"].to_numpy(), kept["frame"].to_numpy() + 1)
+    np.testing.assert_array_equal(off.measurements["x"].to_numpy(), kept["x"].to_numpy())
+
+
+def test_mu2016_scale_is_of_the_whole_noise(shared_data):
+    """The authors' file holds a noise draw already: a scale makes the total noise that multiple of the stated."""
+    log = _log(preset="mu2016", seed=0, meas_noise_scale=1.5)
+    assert log.dataset["drawn_noise"]["meas_sigma"] == pytest.approx(1.5 * log.dataset["noise"]["meas_sigma"])
+
+
+# -- the estimate ----------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(("scale", "odom"), [(1.0, 1.0), (2.0, 1.0), (1.0, 2.0)])
+def test_estimate_finds_the_drawn_noise(scale, odom):
+    """From tracklets alone (iterated with them), the paper preset's measurement and odometry noise within 25 %
+    of what was drawn, whatever the log states."""
+    log = _log(seed=0, meas_noise_scale=scale, odom_noise_scale=odom)
+    _, _, est, _ = _estimate(log)
+    drawn = log.dataset["drawn_noise"]
+    assert est.estimated
+    assert est.meas_sigma == pytest.approx(drawn["meas_sigma"], rel=0.1)
+    assert est.odom_sigma_theta == pytest.approx(drawn["odom_sigma_theta"], rel=0.25)
+    assert est.odom_sigma_xy == pytest.approx(drawn["odom_sigma_xy"], rel=0.25)
+    assert f"the log says {log.dataset['noise']['meas_sigma']:.3g} m" in est.sentence()
+
+
+def test_with_noise_scales_each_class():
+    """The estimated problem carries each class's variance scale on its measurements and the odometry sigmas."""
+    log = _log(seed=0, meas_noise_scale=2.0)
+    p, q, est, _ = _estimate(log)
+    assert q.sigma_theta == est.odom_sigma_theta and p.sigma_theta == 0.01
+    for c, s in est.class_scale.items():
+        rows = p.label == p.classes.index(c) + 1
+        np.testing.assert_allclose(q.cov[rows, :2, :2], p.cov[rows, :2, :2] * s)
+    np.testing.assert_array_equal(q.cov[:, 2, 2], 1.0)
+
+
+def test_too_short_a_log_keeps_the_stated_noise():
+    """No tracklet of 3 detections: the stated noise is kept, and the sentence says why."""
+    log = _log(seed=0, n_poses=2)
+    p, q, est, _ = _estimate(log)
+    assert not est.estimated and q is p
+    assert "too little to estimate" in est.sentence()
+
+
+def test_an_estimate_at_the_bound_is_reported():
+    """Measurements 20x noisier than stated, bound 10x: the estimate stops at the bound and says so."""
+    log = _log(seed=0, meas_noise_scale=20.0)
+    cfg = OptimizeConfig(noise={"estimate_bound": 4.0})
+    p = prepare(log, cfg)
+    members = [np.flatnonzero(log.measurements["gt_object"].to_numpy() == k) for k in range(15)]
+    ii, jj = tracklet_pairs([m[:6] for m in members])  # first few detections of each object: one pass
+    est = fit_noise(p, p.odometry, ii, jj, 4.0)
+    assert any(b.startswith("meas_sigma") for b in est.at_bound)
+    assert "at the bound" in est.sentence()
+    assert est.meas_sigma == pytest.approx(0.4, rel=1e-6)
+
+
+def test_closure_pairs_join_consecutive_passes_of_one_object():
+    """The last detection of a pass pairs with the first of the object's next pass, never within a pass."""
+    assign = np.array([0, 0, 0, 0, 1, 1, -1])
+    passes = np.array([0, 0, 1, 1, 2, 2, 3])
+    frames = np.array([0, 1, 5, 6, 2, 3, 4])
+    ii, jj = closure_pairs(assign, passes, frames)
+    assert list(zip(ii.tolist(), jj.tolist(), strict=True)) == [(1, 2)]
+
+
+def test_np_graph_writes_its_estimate_and_the_metrics_compare_it():
+    """np-graph's MapResult carries the estimate; the metrics give it beside the stated and the drawn noise."""
+    log = _log(seed=1, meas_noise_scale=1.5)
+    res = optimize(log, log.odometry, OptimizeConfig())
+    assert res.noise is not None and res.noise["estimated"]
+    met = evaluate(res, log)
+    assert met["stated_meas_sigma"] == pytest.approx(0.1)
+    assert met["noise_ratio_meas_sigma"] == pytest.approx(1.0, abs=0.1)
+    assert met["n_objects"] == 15 and met["matched"] == 15
+    off = optimize(log, log.odometry, OptimizeConfig(noise={"estimate": False}))
+    assert not off.noise["estimated"] and "noise_meas_sigma" not in evaluate(off, log)
+
+
+# -- decisions undone after the solve -----------------------------------------------------------------------
+
+
+def test_a_pass_that_misses_its_object_is_detached():
+    """Two passes of one object agree; a third, put on it 1 m away, is detached into an object of its own."""
+    log = _log(seed=0)
+    cfg = OptimizeConfig()
+    p = prepare(log, cfg)
+    gt = p.gt_object
+    obj = int(np.bincount(gt[gt >= 0]).argmax())
+    mine = np.flatnonzero(gt == obj)
+    other = np.flatnonzero(gt == (obj + 1) % 15)[:8]
+    assign = np.full(len(gt), -1)
+    assign[mine] = 0
+    passes = np.zeros(len(gt), dtype=np.int64)
+    passes[mine[len(mine) // 2:]] = 1
+    passes[other] = 2
+    sol0 = solve(p, p.odometry, assign, cfg)
+    kept, n0 = undo_inconsistent(p, sol0, assign, passes, cfg.local_sigma, 1e-4)
+    assert n0 == 0
+    np.testing.assert_array_equal(kept, assign)
+    wrong = assign.copy()
+    wrong[other] = 0
+    sol = Solution(sol0.poses, {0: sol0.locations[0]}, 0.0, sol0.graph)
+    out, n = undo_inconsistent(p, sol, wrong, passes, cfg.local_sigma, 1e-4)
+    assert n == 1 and len(np.unique(out[other])) == 1 and out[other][0] not in (0, -1)
+    np.testing.assert_array_equal(out[mine], 0)
+    assert undo_inconsistent(p, sol, wrong, passes, cfg.local_sigma, 0.0)[1] == 0
+
+
+# -- the oracle -----------------------------------------------------------------------------------------------
+
+
+def test_oracle_keeps_the_better_basin():
+    """The oracle's graph error is at most batch LM's from dead reckoning on the same association and noise."""
+    log = _log(seed=1, detection_offset=1, meas_noise_scale=1.5, odom_noise_scale=1.5)
+    cfg = OptimizeConfig(method="oracle")
+    res: MapResult = optimize(log, log.odometry, cfg)
+    p = prepare(log, cfg)
+    batch = solve(p, p.odometry, p.gt_object.astype(np.int64), cfg)
+    assert float(res.iterations["graph_error"].iloc[-1]) <= batch.error * (1 + 1e-9)
+
+
+def test_with_noise_leaves_the_stated_problem_alone():
+    """A problem with another noise shares nothing mutable with the stated one (its factor cache is its own)."""
+    log = _log(seed=0, n_poses=200)
+    p = prepare(log, OptimizeConfig())
+    p.odometry_step(1)
+    from npslam_cli.core.optimize.noise import stated_noise
+
+    q = with_noise(p, stated_noise(p))
+    assert q._factors == {} and p._factors

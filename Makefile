@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 SHARED ?= ../shared/data
 
-.PHONY: install run test lint bench reproduce-sim reproduce-paper reproduce-office reproduce-cabinet clean
+.PHONY: install run test lint bench reproduce-sim reproduce-paper reproduce-office reproduce-cabinet reproduce-mismatch clean
 
 $(STAMP): pyproject.toml
 	@if ! ldconfig -p 2>/dev/null | grep -q libusb-1.0.so.0; then \
@@ -46,6 +46,12 @@ reproduce-sim: $(STAMP)
 reproduce-paper: $(STAMP)
 	$(VENV)/bin/npslam sweep examples/reproduce-paper.yaml --out runs/reproduce-paper/sweep
 	for s in 0 1 2; do $(VENV)/bin/npslam run --out runs/reproduce-paper/seed$$s --preset mu2016 --seed $$s --force || exit 1; done
+
+# logs that lie about their noise (examples/mismatch.yaml: 11 true/stated settings x every preset, np-graph / oracle /
+# ol, 1,485 cells on Dask), then the acceptance table of the README's "Noise that is not what the log says"
+reproduce-mismatch: $(STAMP)
+	$(VENV)/bin/npslam sweep examples/mismatch.yaml --out runs/reproduce-mismatch
+	$(PY) -m npslam_cli.mismatch runs/reproduce-mismatch/cells.parquet --markdown
 
 # the authors' Stata office log (no ground truth: the metrics that need none); report under runs/reproduce-office/report
 reproduce-office: $(STAMP)

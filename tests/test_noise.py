@@ -84,8 +84,19 @@ def test_with_noise_scales_each_class():
     assert q.sigma_theta == est.odom_sigma_theta and p.sigma_theta == 0.01
     for c, s in est.class_scale.items():
         rows = p.label == p.classes.index(c) + 1
-        np.testing.assert_allclose(q.cov[rows, :2, :2], p.cov[rows, :2, :2] * s)
+        np.testing.assert_allclose(q.cov[rows, :2, :2], p.cov[rows, :2, :2] * max(s, 1.0))
+        assert s > 2.0  # drawn at 2x the stated sigma: 4x the variance
     np.testing.assert_array_equal(q.cov[:, 2, 2], 1.0)
+
+
+def test_a_scatter_below_the_stated_is_reported_not_trusted():
+    """Measurements half as noisy as stated: the estimate says so, the model keeps the stated covariance."""
+    log = _log(seed=0, meas_noise_scale=0.5)
+    p, q, est, _ = _estimate(log)
+    assert est.meas_sigma == pytest.approx(0.05, rel=0.15)
+    assert set(est.floored()) == set(p.classes)
+    np.testing.assert_allclose(q.cov, p.cov)
+    assert "the model keeps the stated" in est.sentence()
 
 
 def test_too_short_a_log_keeps_the_stated_noise():

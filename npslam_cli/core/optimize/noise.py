@@ -58,6 +58,16 @@ class NoiseEstimate:
     note: str = ""
     class_scale: dict[str, float] = field(default_factory=dict, repr=False)  # variance scales s_c
 
+    def model_scale(self) -> dict[str, float]:
+        """The measurement variance scales the model uses: the estimate, never below the stated (1). A scatter
+        within passes smaller than stated does not show that the measurements are better than stated: an error
+        that a pass shares (the same partial view of an object, frame after frame) is not in it."""
+        return {c: max(s, 1.0) for c, s in self.class_scale.items()}
+
+    def floored(self) -> list[str]:
+        """The classes whose estimate is below the stated noise (the model keeps the stated)."""
+        return [c for c, s in self.class_scale.items() if s < 1.0]
+
     def as_dict(self) -> dict[str, Any]:
         """For metrics.json and the report."""
         return {"estimated": self.estimated, "note": self.note,
@@ -67,13 +77,16 @@ class NoiseEstimate:
                              "odom_sigma_theta": self.odom_sigma_theta},
                 "meas_sigma_per_class": dict(self.class_meas_sigma), "n_pairs": self.n_pairs,
                 "n_tracklets": self.n_tracklets, "rounds": self.rounds, "at_bound": list(self.at_bound),
-                "summary": self.sentence()}
+                "meas_floored": self.floored(), "summary": self.sentence()}
 
     def sentence(self) -> str:
         """One line for the summary: what was estimated against what the log says."""
         if not self.estimated:
             return f"noise: the stated noise is kept ({self.note})"
         bound = f"; at the bound: {', '.join(self.at_bound)}" if self.at_bound else ""
+        if self.floored():
+            bound += (f"; below the stated for {', '.join(self.floored())}: the model keeps the stated there (errors a "
+                      "pass shares are not in the scatter within it)")
         return (f"noise: centroids scatter {self.meas_sigma:.3g} m, the log says {self.stated_meas_sigma:.3g} m; odometry "
                 f"{self.odom_sigma_xy:.3g} m / {self.odom_sigma_theta:.3g} rad per step, the log says "
                 f"{self.stated_odom_sigma_xy:.3g} m / {self.stated_odom_sigma_theta:.3g} rad{bound}")
@@ -88,7 +101,7 @@ def stated_noise(p: Problem, note: str = "not estimated") -> NoiseEstimate:
 def with_noise(p: Problem, est: NoiseEstimate) -> Problem:
     """The problem with the estimated noise (each measurement's covariance scaled by its class's variance scale)."""
     scale = np.ones(len(p.det))
-    for c, s in est.class_scale.items():
+    for c, s in est.model_scale().items():
         scale[p.label == p.classes.index(c) + 1] = s
     cov = p.cov * scale[:, None, None]
     if p.planar:
@@ -228,8 +241,8 @@ def _class_component(c: np.ndarray, labels: np.ndarray, ii: np.ndarray, jj: np.n
     return np.asarray(c[ii] * gi + c[jj] * gj)
 
 
-def _drift_components(pos: np.ndarray, a: np.ndarray, b: np.ndarray, l: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """d(cov) / d(v_xy) = (b - a) I and d(cov) / d(v_theta) = sum_{k=a}^{b-1} |v_k|^2 I - v_k v_k^T, v_k = l - p_k,
+def _drift_components(pos: np.ndarray, a: np.ndarray, b: np.ndarray, obj: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """d(cov) / d(v_xy) = (b - a) I and d(cov) / d(v_theta) = sum_{k=a}^{b-1} |v_k|^2 I - v_k v_k^T, v_k = obj - p_k,
     from prefix sums of p_k, |p_k|^2 and p_k p_k^T."""
     d = pos.shape[1]
     z = np.zeros((1, d))
@@ -238,8 +251,8 @@ def _drift_components(pos: np.ndarray, a: np.ndarray, b: np.ndarray, l: np.ndarr
     spp = np.concatenate([np.zeros((1, d, d)), np.cumsum(pos[:, :, None] * pos[:, None, :], axis=0)])
     n = (b - a).astype(float)
     S1 = s1[b] - s1[a]
-    sq = n * (l**2).sum(axis=1) - 2.0 * (l * S1).sum(axis=1) + (s2[b] - s2[a])
-    outer = (n[:, None, None] * l[:, :, None] * l[:, None, :] - l[:, :, None] * S1[:, None, :] - S1[:, :, None] * l[:, None, :]
+    sq = n * (obj**2).sum(axis=1) - 2.0 * (obj * S1).sum(axis=1) + (s2[b] - s2[a])
+    outer = (n[:, None, None] * obj[:, :, None] * obj[:, None, :] - obj[:, :, None] * S1[:, None, :] - S1[:, :, None] * obj[:, None, :]
              + spp[b] - spp[a])
     eye = np.eye(d)[None]
     return n[:, None, None] * eye, sq[:, None, None] * eye - outer
@@ -280,7 +293,8 @@ def estimate_noise(p: Problem, poses: np.ndarray, ev: np.ndarray, alpha: np.ndar
 def agree(a: NoiseEstimate, b: NoiseEstimate, tol: float = 0.03) -> bool:
     """Two estimates within `tol` (relative) in every sigma."""
     pairs = [(a.odom_sigma_xy, b.odom_sigma_xy), (a.odom_sigma_theta, b.odom_sigma_theta)]
-    pairs += [(np.sqrt(a.class_scale.get(k, 1.0)), np.sqrt(b.class_scale.get(k, 1.0))) for k in set(a.class_scale) | set(b.class_scale)]
+    sa, sb = a.model_scale(), b.model_scale()
+    pairs += [(np.sqrt(sa.get(k, 1.0)), np.sqrt(sb.get(k, 1.0))) for k in set(sa) | set(sb)]
     return all(abs(x - y) <= tol * max(abs(y), 1e-300) for x, y in pairs)
 
 

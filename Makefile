@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 SHARED ?= ../shared/data
 
-.PHONY: install run test lint bench reproduce-sim reproduce-paper reproduce-office reproduce-cabinet reproduce-mismatch clean
+.PHONY: install run test lint bench reproduce-sim reproduce-paper reproduce-office reproduce-cabinet reproduce-mismatch reproduce-mismatch-quick clean
 
 $(STAMP): pyproject.toml
 	@if ! ldconfig -p 2>/dev/null | grep -q libusb-1.0.so.0; then \
@@ -52,6 +52,11 @@ reproduce-paper: $(STAMP)
 reproduce-mismatch: $(STAMP)
 	$(VENV)/bin/npslam sweep examples/mismatch.yaml --out runs/reproduce-mismatch
 	$(PY) -m npslam_cli.mismatch runs/reproduce-mismatch/cells.parquet --markdown
+
+# the same on seeds 0-1 (tiles: seed 0), 297 cells: the README's table
+reproduce-mismatch-quick: $(STAMP)
+	$(VENV)/bin/npslam sweep examples/mismatch-quick.yaml --out runs/reproduce-mismatch-quick
+	$(PY) -m npslam_cli.mismatch runs/reproduce-mismatch-quick/cells.parquet --markdown
 
 # the authors' Stata office log (no ground truth: the metrics that need none); report under runs/reproduce-office/report
 reproduce-office: $(STAMP)

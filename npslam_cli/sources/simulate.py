@@ -302,6 +302,8 @@ def _simulate_mu2016(cfg: SimulateConfig) -> MeasurementLog:
     log = load_mu2016(mu2016_source(cfg), seed=cfg.seed, odom_sigma_xy=drawn["odom_sigma_xy"],
                       odom_sigma_theta=drawn["odom_sigma_theta"], meas_sigma=drawn["meas_sigma"])
     log.dataset["noise"] = {k: float(np.hypot(FILE_NOISE[k], v)) for k, v in stated.items()}
+    # what the log really holds: the file's draw cannot be taken out (a scale below 1 stops at the file's noise)
+    log.dataset["drawn_noise"] = {k: float(np.hypot(FILE_NOISE[k], v)) for k, v in drawn.items()}
     return log
 
 
@@ -313,8 +315,9 @@ def _describe_lies(log: MeasurementLog, cfg: SimulateConfig) -> None:
     lies = {k: v for k, v in lies.items() if v != (0 if k == "detection_offset" else 1.0)}
     if lies:
         log.dataset["source"] += " " + " ".join(f"{k}={v}" for k, v in lies.items())
-    log.dataset["drawn_noise"] = {k: float(v) * (cfg.meas_noise_scale if k == "meas_sigma" else cfg.odom_noise_scale)
-                                  for k, v in log.dataset["noise"].items()}
+    if "drawn_noise" not in log.dataset:
+        log.dataset["drawn_noise"] = {k: float(v) * (cfg.meas_noise_scale if k == "meas_sigma" else cfg.odom_noise_scale)
+                                      for k, v in log.dataset["noise"].items()}
 
 
 def offset_detections(log: MeasurementLog, offset: int) -> MeasurementLog:

@@ -167,7 +167,8 @@ def fit_noise(p: Problem, poses: np.ndarray, ii: np.ndarray, jj: np.ndarray, bou
     hi = np.array([bound**2] * len(groups) + [(p.sigma_xy * bound) ** 2, (p.sigma_theta * bound) ** 2])
     theta0 = np.array([1.0] * len(groups) + [p.sigma_xy**2, p.sigma_theta**2])
     theta, F, keep = _fisher_scoring(r, np.stack(B), theta0, lo, hi, d)
-    rse = np.sqrt(np.maximum(np.diag(np.linalg.pinv(F)), 0.0)) * 2.0 / np.maximum(theta, 1e-300)  # x2: pairs overlap
+    # relative standard error of each sigma: se(v) / (2 v), doubled because the pairs overlap
+    rse = np.sqrt(np.maximum(np.diag(np.linalg.pinv(F)), 0.0)) / np.maximum(theta, 1e-300)
     g = len(groups)
     names = [p.classes[k - 1] for grp in groups for k in grp]
     class_scale = {p.classes[k - 1]: float(theta[n]) for n, grp in enumerate(groups) for k in grp}
@@ -179,7 +180,7 @@ def fit_noise(p: Problem, poses: np.ndarray, ii: np.ndarray, jj: np.ndarray, bou
         B1 = np.concatenate([np.stack(B[:g]), (p.sigma_xy**2 * odo_xy + p.sigma_theta**2 * odo_th)[None]])
         t1, F1, keep1 = _fisher_scoring(r, B1, np.append(theta[:g], 1.0), np.append(lo[:g], 1.0 / bound**2),
                                         np.append(hi[:g], bound**2), d)
-        rse1 = np.sqrt(max(np.linalg.pinv(F1)[g, g], 0.0)) * 2.0 / max(t1[g], 1e-300)
+        rse1 = np.sqrt(max(np.linalg.pinv(F1)[g, g], 0.0)) / max(t1[g], 1e-300)
         if rse1 <= MAX_RSE:
             theta, keep, odometry_scale = np.concatenate([t1[:g], [p.sigma_xy**2 * t1[g], p.sigma_theta**2 * t1[g]]]), keep1, t1[g]
             sxy, sth = p.sigma_xy * float(np.sqrt(t1[g])), p.sigma_theta * float(np.sqrt(t1[g]))

@@ -1,0 +1,61 @@
+# make reproduce-mismatch-quick: examples/mismatch.yaml on seeds 0-1 (tiles K = 10: seed 0), 297 cells: the README's
+# table "Noise that is not what the log says" (the full spec, 1,485 cells, did not fit the session that made it).
+# `python -m npslam_cli.mismatch DIR/cells.parquet` prints the acceptance table.
+# input names: PRESET m=MEAS_SCALE o=ODOM_SCALE off=OFFSET (true / stated)
+inputs:
+  - {name: 'paper m=1 o=1 off=0', simulate: {preset: paper, seeds: 0-1}}
+  - {name: 'paper m=0.5 o=1 off=0', simulate: {preset: paper, seeds: 0-1, meas_noise_scale: 0.5}}
+  - {name: 'paper m=1.5 o=1 off=0', simulate: {preset: paper, seeds: 0-1, meas_noise_scale: 1.5}}
+  - {name: 'paper m=2 o=1 off=0', simulate: {preset: paper, seeds: 0-1, meas_noise_scale: 2}}
+  - {name: 'paper m=1 o=0.5 off=0', simulate: {preset: paper, seeds: 0-1, odom_noise_scale: 0.5}}
+  - {name: 'paper m=1 o=1.5 off=0', simulate: {preset: paper, seeds: 0-1, odom_noise_scale: 1.5}}
+  - {name: 'paper m=1 o=2 off=0', simulate: {preset: paper, seeds: 0-1, odom_noise_scale: 2}}
+  - {name: 'paper m=1.5 o=1.5 off=0', simulate: {preset: paper, seeds: 0-1, meas_noise_scale: 1.5, odom_noise_scale: 1.5}}
+  - {name: 'paper m=2 o=2 off=0', simulate: {preset: paper, seeds: 0-1, meas_noise_scale: 2, odom_noise_scale: 2}}
+  - {name: 'paper m=1 o=1 off=1', simulate: {preset: paper, seeds: 0-1, detection_offset: 1}}
+  - {name: 'paper m=1.5 o=1.5 off=1', simulate: {preset: paper, seeds: 0-1, meas_noise_scale: 1.5, odom_noise_scale: 1.5, detection_offset: 1}}
+  - {name: 'hard m=1 o=1 off=0', simulate: {preset: hard, seeds: 0-1}}
+  - {name: 'hard m=0.5 o=1 off=0', simulate: {preset: hard, seeds: 0-1, meas_noise_scale: 0.5}}
+  - {name: 'hard m=1.5 o=1 off=0', simulate: {preset: hard, seeds: 0-1, meas_noise_scale: 1.5}}
+  - {name: 'hard m=2 o=1 off=0', simulate: {preset: hard, seeds: 0-1, meas_noise_scale: 2}}
+  - {name: 'hard m=1 o=0.5 off=0', simulate: {preset: hard, seeds: 0-1, odom_noise_scale: 0.5}}
+  - {name: 'hard m=1 o=1.5 off=0', simulate: {preset: hard, seeds: 0-1, odom_noise_scale: 1.5}}
+  - {name: 'hard m=1 o=2 off=0', simulate: {preset: hard, seeds: 0-1, odom_noise_scale: 2}}
+  - {name: 'hard m=1.5 o=1.5 off=0', simulate: {preset: hard, seeds: 0-1, meas_noise_scale: 1.5, odom_noise_scale: 1.5}}
+  - {name: 'hard m=2 o=2 off=0', simulate: {preset: hard, seeds: 0-1, meas_noise_scale: 2, odom_noise_scale: 2}}
+  - {name: 'hard m=1 o=1 off=1', simulate: {preset: hard, seeds: 0-1, detection_offset: 1}}
+  - {name: 'hard m=1.5 o=1.5 off=1', simulate: {preset: hard, seeds: 0-1, meas_noise_scale: 1.5, odom_noise_scale: 1.5, detection_offset: 1}}
+  - {name: 'aliasing m=1 o=1 off=0', simulate: {preset: aliasing, seeds: 0-1}}
+  - {name: 'aliasing m=0.5 o=1 off=0', simulate: {preset: aliasing, seeds: 0-1, meas_noise_scale: 0.5}}
+  - {name: 'aliasing m=1.5 o=1 off=0', simulate: {preset: aliasing, seeds: 0-1, meas_noise_scale: 1.5}}
+  - {name: 'aliasing m=2 o=1 off=0', simulate: {preset: aliasing, seeds: 0-1, meas_noise_scale: 2}}
+  - {name: 'aliasing m=1 o=0.5 off=0', simulate: {preset: aliasing, seeds: 0-1, odom_noise_scale: 0.5}}
+  - {name: 'aliasing m=1 o=1.5 off=0', simulate: {preset: aliasing, seeds: 0-1, odom_noise_scale: 1.5}}
+  - {name: 'aliasing m=1 o=2 off=0', simulate: {preset: aliasing, seeds: 0-1, odom_noise_scale: 2}}
+  - {name: 'aliasing m=1.5 o=1.5 off=0', simulate: {preset: aliasing, seeds: 0-1, meas_noise_scale: 1.5, odom_noise_scale: 1.5}}
+  - {name: 'aliasing m=2 o=2 off=0', simulate: {preset: aliasing, seeds: 0-1, meas_noise_scale: 2, odom_noise_scale: 2}}
+  - {name: 'aliasing m=1 o=1 off=1', simulate: {preset: aliasing, seeds: 0-1, detection_offset: 1}}
+  - {name: 'aliasing m=1.5 o=1.5 off=1', simulate: {preset: aliasing, seeds: 0-1, meas_noise_scale: 1.5, odom_noise_scale: 1.5, detection_offset: 1}}
+  - {name: 'mu2016 m=1 o=1 off=0', simulate: {preset: mu2016, seeds: 0-1}}
+  - {name: 'mu2016 m=0.5 o=1 off=0', simulate: {preset: mu2016, seeds: 0-1, meas_noise_scale: 0.5}}
+  - {name: 'mu2016 m=1.5 o=1 off=0', simulate: {preset: mu2016, seeds: 0-1, meas_noise_scale: 1.5}}
+  - {name: 'mu2016 m=2 o=1 off=0', simulate: {preset: mu2016, seeds: 0-1, meas_noise_scale: 2}}
+  - {name: 'mu2016 m=1 o=0.5 off=0', simulate: {preset: mu2016, seeds: 0-1, odom_noise_scale: 0.5}}
+  - {name: 'mu2016 m=1 o=1.5 off=0', simulate: {preset: mu2016, seeds: 0-1, odom_noise_scale: 1.5}}
+  - {name: 'mu2016 m=1 o=2 off=0', simulate: {preset: mu2016, seeds: 0-1, odom_noise_scale: 2}}
+  - {name: 'mu2016 m=1.5 o=1.5 off=0', simulate: {preset: mu2016, seeds: 0-1, meas_noise_scale: 1.5, odom_noise_scale: 1.5}}
+  - {name: 'mu2016 m=2 o=2 off=0', simulate: {preset: mu2016, seeds: 0-1, meas_noise_scale: 2, odom_noise_scale: 2}}
+  - {name: 'mu2016 m=1 o=1 off=1', simulate: {preset: mu2016, seeds: 0-1, detection_offset: 1}}
+  - {name: 'mu2016 m=1.5 o=1.5 off=1', simulate: {preset: mu2016, seeds: 0-1, meas_noise_scale: 1.5, odom_noise_scale: 1.5, detection_offset: 1}}
+  - {name: 'tiles m=1 o=1 off=0', simulate: {preset: tiles, seeds: 0, tiles: 10}}
+  - {name: 'tiles m=0.5 o=1 off=0', simulate: {preset: tiles, seeds: 0, tiles: 10, meas_noise_scale: 0.5}}
+  - {name: 'tiles m=1.5 o=1 off=0', simulate: {preset: tiles, seeds: 0, tiles: 10, meas_noise_scale: 1.5}}
+  - {name: 'tiles m=2 o=1 off=0', simulate: {preset: tiles, seeds: 0, tiles: 10, meas_noise_scale: 2}}
+  - {name: 'tiles m=1 o=0.5 off=0', simulate: {preset: tiles, seeds: 0, tiles: 10, odom_noise_scale: 0.5}}
+  - {name: 'tiles m=1 o=1.5 off=0', simulate: {preset: tiles, seeds: 0, tiles: 10, odom_noise_scale: 1.5}}
+  - {name: 'tiles m=1 o=2 off=0', simulate: {preset: tiles, seeds: 0, tiles: 10, odom_noise_scale: 2}}
+  - {name: 'tiles m=1.5 o=1.5 off=0', simulate: {preset: tiles, seeds: 0, tiles: 10, meas_noise_scale: 1.5, odom_noise_scale: 1.5}}
+  - {name: 'tiles m=2 o=2 off=0', simulate: {preset: tiles, seeds: 0, tiles: 10, meas_noise_scale: 2, odom_noise_scale: 2}}
+  - {name: 'tiles m=1 o=1 off=1', simulate: {preset: tiles, seeds: 0, tiles: 10, detection_offset: 1}}
+  - {name: 'tiles m=1.5 o=1.5 off=1', simulate: {preset: tiles, seeds: 0, tiles: 10, meas_noise_scale: 1.5, odom_noise_scale: 1.5, detection_offset: 1}}
+methods: [ol, np-graph, oracle]

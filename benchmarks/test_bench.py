@@ -45,10 +45,13 @@ def test_bench_solve_oracle(benchmark, bench_record, log):
     bench_record("LM solve of the true association, paper seed 0")
 
 
-def test_bench_np_graph(benchmark, bench_record, log):
-    """The whole np-graph optimization."""
-    res = benchmark.pedantic(optimize, args=(log, log.odometry, OptimizeConfig()), rounds=1, iterations=1)
-    bench_record("np-graph in-process, paper seed 0")
+@pytest.mark.parametrize("estimate", [True, False], ids=["noise-estimated", "noise-stated"])
+def test_bench_np_graph(benchmark, bench_record, log, estimate):
+    """The whole np-graph optimization, with the noise estimated from the data (the default) and with the stated
+    noise trusted (target: the estimate costs at most 1.5x)."""
+    cfg = OptimizeConfig(noise={"estimate": estimate})
+    res = benchmark.pedantic(optimize, args=(log, log.odometry, cfg), rounds=3, iterations=1)
+    bench_record(f"np-graph in-process, paper seed 0, noise {'estimated' if estimate else 'stated'}")
     assert len(res.objects) == 15
 
 

@@ -213,6 +213,7 @@ def test_example_specs_plan(monkeypatch):
     assert {"reproduce-sim.yaml", "reproduce-paper.yaml"} <= {p.name for p in specs}
     sizes = {p.name: len(plan(load_spec(p), root / "runs" / "plan-only")) for p in specs}
     assert sizes["reproduce-sim.yaml"] == 4 * 10 * 6 and sizes["reproduce-paper.yaml"] == 10 * 6
+    assert sizes["mismatch.yaml"] == (4 * 10 + 5) * 11 * 3 and sizes["mismatch-quick.yaml"] == (4 * 2 + 1) * 11 * 3
     assert not (root / "runs" / "plan-only").exists()  # planning writes nothing
 
 

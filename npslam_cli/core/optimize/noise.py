@@ -170,11 +170,9 @@ def fit_noise(p: Problem, poses: np.ndarray, ii: np.ndarray, jj: np.ndarray, bou
     # relative standard error of each sigma: se(v) / (2 v), doubled because the pairs overlap
     rse = np.sqrt(np.maximum(np.diag(np.linalg.pinv(F)), 0.0)) / np.maximum(theta, 1e-300)
     g = len(groups)
-    names = [p.classes[k - 1] for grp in groups for k in grp]
-    class_scale = {p.classes[k - 1]: float(theta[n]) for n, grp in enumerate(groups) for k in grp}
     sxy = float(np.sqrt(theta[g])) if rse[g] <= MAX_RSE else p.sigma_xy
     sth = float(np.sqrt(theta[g + 1])) if rse[g + 1] <= MAX_RSE else p.sigma_theta
-    odometry_scale = None
+    together = False
     if max(rse[g], rse[g + 1]) > MAX_RSE:
         # the data cannot separate translation from rotation drift: one scale for both, in the stated ratio
         B1 = np.concatenate([np.stack(B[:g]), (p.sigma_xy**2 * odo_xy + p.sigma_theta**2 * odo_th)[None]])
@@ -182,29 +180,28 @@ def fit_noise(p: Problem, poses: np.ndarray, ii: np.ndarray, jj: np.ndarray, bou
                                         np.append(hi[:g], bound**2), d)
         rse1 = np.sqrt(max(np.linalg.pinv(F1)[g, g], 0.0)) / max(t1[g], 1e-300)
         if rse1 <= MAX_RSE:
-            theta, keep, odometry_scale = np.concatenate([t1[:g], [p.sigma_xy**2 * t1[g], p.sigma_theta**2 * t1[g]]]), keep1, t1[g]
+            theta, keep, together = np.concatenate([t1[:g], [p.sigma_xy**2 * t1[g], p.sigma_theta**2 * t1[g]]]), keep1, True
             sxy, sth = p.sigma_xy * float(np.sqrt(t1[g])), p.sigma_theta * float(np.sqrt(t1[g]))
             rse[g] = rse[g + 1] = rse1
+    class_scale = {p.classes[k - 1]: float(theta[n]) for n, grp in enumerate(groups) for k in grp}
     at = [f"meas_sigma[{', '.join(p.classes[k - 1] for k in grp)}]" for n, grp in enumerate(groups)
           if np.isclose(theta[n], lo[n]) or np.isclose(theta[n], hi[n])]
     at += [n for n, v, i in (("odom_sigma_xy", sxy, g), ("odom_sigma_theta", sth, g + 1))
            if np.isclose(v**2, lo[i]) or np.isclose(v**2, hi[i])]
-    unsupported = [n for n, i in (("odom_sigma_xy", g), ("odom_sigma_theta", g + 1)) if rse[i] > MAX_RSE]
-    stated = _median_sigma(p)
     scale = np.ones(len(p.det))
-    for k_name, s in class_scale.items():
-        scale[p.label == p.classes.index(k_name) + 1] = s
+    for name, v in class_scale.items():
+        scale[p.label == p.classes.index(name) + 1] = v
     per_class = {}
-    if len(groups) > 1:
-        per_class = {n: float(np.sqrt(class_scale[n]) * _median_sigma(p, p.label == p.classes.index(n) + 1)) for n in names
-                     if len(next(grp for grp in groups if p.classes.index(n) + 1 in grp)) == 1}
+    if g > 1:  # the classes with a scale of their own
+        per_class = {p.classes[grp[0] - 1]: float(np.sqrt(theta[n]) * _median_sigma(p, p.label == grp[0]))
+                     for n, grp in enumerate(groups) if len(grp) == 1}
     unsupported = [n for n, i in (("odom_sigma_xy", g), ("odom_sigma_theta", g + 1)) if rse[i] > MAX_RSE]
     note = f"{int(keep.sum())} of {len(r)} pairs"
-    if odometry_scale is not None:
+    if together:
         note += "; odometry translation and rotation scaled together (the data does not separate them)"
     if unsupported:
         note += f"; the data does not determine {', '.join(unsupported)}: stated value kept"
-    return NoiseEstimate(stated, float(np.median(np.sqrt(scale)) * stated), per_class, p.sigma_xy, p.sigma_theta,
+    return NoiseEstimate(_median_sigma(p), _median_sigma(p, scale=scale), per_class, p.sigma_xy, p.sigma_theta,
                          sxy, sth, True, n_pairs=int(keep.sum()), n_tracklets=n_tracklets, at_bound=tuple(at),
                          note=note, class_scale=class_scale)
 
@@ -259,13 +256,13 @@ def _drift_components(pos: np.ndarray, a: np.ndarray, b: np.ndarray, obj: np.nda
     return n[:, None, None] * eye, sq[:, None, None] * eye - outer
 
 
-def _median_sigma(p: Problem, mask: np.ndarray | None = None) -> float:
-    """The median over measurements of sqrt(trace(C) / d) (the isotropic sigma a covariance amounts to)."""
+def _median_sigma(p: Problem, mask: np.ndarray | None = None, scale: np.ndarray | None = None) -> float:
+    """The median over measurements (`mask`) of sqrt(trace(C) / d), the isotropic sigma a covariance amounts to,
+    each C times its variance `scale`."""
     d = p.dim
-    cov = p.cov if mask is None else p.cov[mask]
-    if not len(cov):
-        return float("nan")
-    return float(np.median(np.sqrt(np.trace(cov[:, :d, :d], axis1=1, axis2=2) / d)))
+    sig = np.sqrt(np.trace(p.cov[:, :d, :d], axis1=1, axis2=2) / d) * (1.0 if scale is None else np.sqrt(scale))
+    sig = sig if mask is None else sig[mask]
+    return float(np.median(sig)) if len(sig) else float("nan")
 
 
 def estimate_noise(p: Problem, poses: np.ndarray, ev: np.ndarray, alpha: np.ndarray, cfg: OptimizeConfig,

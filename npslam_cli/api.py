@@ -17,24 +17,49 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from npslam_cli.config import NpslamConfig
-from npslam_cli.io.artifacts import MapResult, MeasurementLog
+from npslam_cli.config import NpslamConfig, validate_config
+from npslam_cli.errors import InputError, UsageError
+from npslam_cli.io.artifacts import MapResult, MeasurementLog, log_digest
 
 
-def _cfg(config: NpslamConfig | None, section: str, settings: dict[str, Any]) -> NpslamConfig:
+def _cfg(config: NpslamConfig | None, section: str, settings: dict[str, Any], where: str) -> NpslamConfig:
+    """The config of a call: `config` (or the defaults) with the keyword `settings` of `section`, checked as the
+    CLI checks --set (a ConfigError naming the setting, with the hint of a close name)."""
+    if config is not None and not isinstance(config, NpslamConfig):
+        raise UsageError(f"npslam.{where}: config must be an NpslamConfig, not {type(config).__name__}")
     cfg = config or NpslamConfig()
     if not settings:
         return cfg
     data = cfg.model_dump(exclude_unset=True)  # unset keys stay unset, so a preset's own defaults apply
     data[section] = {**data.get(section, {}), **settings}
-    return NpslamConfig.model_validate(data)
+    return validate_config(data, f"npslam.{where}")
+
+
+def _checked_log(log: Any, where: str) -> MeasurementLog:
+    """`log`, checked as a log folder's reader checks it (unit quaternions, covariances, labels, dataset.json...)."""
+    from npslam_cli.io.checks import check_log
+
+    if not isinstance(log, MeasurementLog):
+        raise UsageError(f"npslam.{where}: log must be a MeasurementLog (npslam.load(folder) reads one), "
+                         f"not {type(log).__name__}")
+    return check_log(log, Path("log"))
+
+
+def _of_log(result: Any, digest: str, what: str, where: str) -> MapResult:
+    """`result`, a map made from the log of `digest` (or one whose log is not known: read from a folder)."""
+    if not isinstance(result, MapResult):
+        raise UsageError(f"npslam.{where}: {what} must be a MapResult (what fbf_init or optimize return), "
+                         f"not {type(result).__name__}")
+    if result.log_digest is not None and result.log_digest != digest:
+        raise InputError(what, "made from another measurement log than this one: pass the log it was made from")
+    return result
 
 
 def simulate(config: NpslamConfig | None = None, **settings: Any) -> MeasurementLog:
     """A simulated measurement log (`settings`: simulate.*, e.g. preset="tiles", tiles=10, seed=3)."""
     from npslam_cli.sources.simulate import simulate as run
 
-    return run(_cfg(config, "simulate", settings).simulate)
+    return run(_cfg(config, "simulate", settings, "simulate").simulate)
 
 
 def load(folder: Path | str) -> MeasurementLog:
@@ -48,9 +73,12 @@ def fbf_init(log: MeasurementLog, config: NpslamConfig | None = None, **settings
     """Frame-by-frame initialization: dead-reckoned poses, one object per detection."""
     from npslam_cli.core.optimize import prepare, run_ol
 
-    cfg = _cfg(config, "optimize", settings)
+    cfg = _cfg(config, "optimize", settings, "fbf_init")
+    log = _checked_log(log, "fbf_init")
     p = prepare(log, cfg.optimize)
-    return run_ol(p, p.odometry, cfg.optimize)
+    result = run_ol(p, p.odometry, cfg.optimize)
+    result.log_digest = log_digest(log)
+    return result
 
 
 def optimize(log: MeasurementLog, init: MapResult | None = None, method: str = "np-graph",
@@ -58,15 +86,25 @@ def optimize(log: MeasurementLog, init: MapResult | None = None, method: str = "
     """One method (np-graph or a baseline) from an initialization (default: fbf_init's dead reckoning)."""
     from npslam_cli.core.optimize import optimize as run
 
-    cfg = _cfg(config, "optimize", {**settings, "method": method})
-    poses = init.poses if init is not None else log.odometry
-    return run(log, poses, cfg.optimize)
+    cfg = _cfg(config, "optimize", {**settings, "method": method}, "optimize")
+    log = _checked_log(log, "optimize")
+    digest = log_digest(log)
+    poses = _of_log(init, digest, "init", "optimize").poses if init is not None else log.odometry
+    result = run(log, poses, cfg.optimize)
+    result.log_digest = digest
+    return result
 
 
 def report(log: MeasurementLog, results: dict[str, MapResult], out: Path | str | None = None,
            config: NpslamConfig | None = None, **settings: Any) -> dict[str, dict[str, Any]]:
     """Every metric per method; with `out`, also the report folder (figures, report.html, map.mcap)."""
-    cfg = _cfg(config, "report", settings)
+    cfg = _cfg(config, "report", settings, "report")
+    log = _checked_log(log, "report")
+    if not isinstance(results, dict):
+        raise UsageError(f"npslam.report: results must be a dict of name -> MapResult, not {type(results).__name__}")
+    digest = log_digest(log)
+    for name, res in results.items():
+        _of_log(res, digest, f"results[{name!r}]", "report")
     if out is None:
         from npslam_cli.reporting.metrics import evaluate
 

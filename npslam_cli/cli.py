@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
+import typer.core
 from rich.console import Console
 
 from npslam_cli import __version__
@@ -19,7 +20,34 @@ if TYPE_CHECKING:
     from npslam_cli.config import NpslamConfig
     from npslam_cli.progress import Progress
 
+class _OneLineGroup(typer.core.TyperGroup):
+    """npslam's command group: a usage error (an unknown option, a missing argument, a bad value) is one line
+    on stderr and exit code 1, as every other error, instead of click's box; the rest as click does it."""
+
+    def main(self, args: Any = None, prog_name: str | None = None, complete_var: str | None = None,
+             standalone_mode: bool = True, **extra: Any) -> Any:
+        # click's exceptions, wherever this typer takes click from (its own copy since typer 0.22)
+        click = sys.modules[typer.BadParameter.__module__]
+        if not standalone_mode:
+            return super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        try:
+            code = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        except click.ClickException as exc:
+            if type(exc).__name__ == "NoArgsIsHelpError":  # `npslam` alone: its help, as before
+                exc.show()
+                sys.exit(exc.exit_code)
+            ctx = getattr(exc, "ctx", None)
+            where = ctx.command_path if ctx is not None else "npslam"
+            _say("error", f"{where}: {exc.format_message()} (see {where} --help)")
+            sys.exit(1)
+        except typer.Abort:
+            _say("error", "aborted")
+            sys.exit(1)
+        sys.exit(code if isinstance(code, int) else 0)
+
+
 app = typer.Typer(
+    cls=_OneLineGroup,
     name="npslam",
     help="Object-level SLAM over recorded data with a nonparametric pose graph (Mu et al., IROS 2016).\n\n"
     "Example: [bold]npslam run --out runs/demo[/bold] simulates the paper's scene and runs every stage.",
@@ -166,8 +194,9 @@ def config_cmd(
     with error_boundary():
         cfg = _config(config, sets)
         if not dump:
-            _say("error", "nothing to do: pass --dump to print the settings")
-            raise typer.Exit(2)
+            from npslam_cli.errors import ConfigError
+
+            raise ConfigError("npslam config: nothing to do: pass --dump to print the settings")
         typer.echo(dump_config_commented(cfg), nl=False)
 
 
@@ -344,6 +373,11 @@ def run_cmd(
     from npslam_cli.reporting.tables import print_metrics
 
     with error_boundary():
+        if log is not None and (seed is not None or preset is not None):
+            from npslam_cli.errors import ConfigError
+
+            raise ConfigError(f"--seed and --preset choose a simulation: with the log {log} nothing is simulated "
+                              "(drop them, or drop the log)")
         cfg = _config(config, sets, simulate={"seed": seed, "preset": preset}, run={"methods": methods})
         with _progress() as progress:
             summary = pipeline.run(cfg, out, log, force=force, progress=progress)

@@ -20,6 +20,11 @@ Method = Literal["ol", "r-slam", "nn", "mu2016", "np-graph", "oracle"]
 METHOD_NAMES: tuple[Method, ...] = get_args(Method)
 
 
+# bounds on every noise sigma (m or rad) a config or dataset.json gives: variances in [1e-10, 1e6], as io.checks
+# bounds a measurement's covariance (beyond them the solver's covariances overflow or become singular)
+SIGMA_MIN, SIGMA_MAX = 1e-5, 1e3
+
+
 class _Section(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
@@ -43,16 +48,16 @@ class SimulateConfig(_Section):
     seed: int = Field(0, ge=0, description="random seed (numpy's generators take non-negative seeds)")
     n_classes: int = Field(5, ge=1)
     objects_per_class: int = Field(3, ge=1)
-    area: float = Field(10.0, gt=0, description="side of the square area (m)")
+    area: float = Field(10.0, gt=0, le=1e5, description="side of the square area (m; coordinates are bounded to ±1e6 m)")
     min_object_separation: float = Field(1.0, ge=0, description="objects are at least this far apart (m)")
     n_poses: int = Field(850, ge=2)
     step: float = Field(0.1, gt=0, description="distance between poses (m)")
     # these three go into dataset.json, whose schema needs them positive (a zero sigma is a singular noise model)
-    odom_sigma_xy: float = Field(0.02, gt=0, description="odometry noise per step (m)")
-    odom_sigma_theta: float = Field(0.01, gt=0, description="odometry noise per step (rad)")
+    odom_sigma_xy: float = Field(0.02, ge=SIGMA_MIN, le=SIGMA_MAX, description="odometry noise per step (m)")
+    odom_sigma_theta: float = Field(0.01, ge=SIGMA_MIN, le=SIGMA_MAX, description="odometry noise per step (rad)")
     max_range: float = Field(4.5, gt=0)
     fov_deg: float = Field(70.0, gt=0, le=360)
-    meas_sigma: float = Field(0.1, gt=0, description="position measurement noise (m)")
+    meas_sigma: float = Field(0.1, ge=SIGMA_MIN, le=SIGMA_MAX, description="position measurement noise (m)")
     p_detect: float = Field(0.95, ge=0, le=1, description="chance a visible object is detected")
     # hard and aliasing presets only
     p_confuse: float = Field(0.15, ge=0, le=1, description="chance a label is replaced (hard, aliasing)")
@@ -67,16 +72,21 @@ class SimulateConfig(_Section):
         for name, value in self.PRESET_DEFAULTS.get(self.preset, {}).items():
             if name not in self.model_fields_set:
                 setattr(self, name, value)
+        # a step beyond the rows' spacing is no path over the area (and the path to sample grows with
+        # n_poses * step / area: a 1e5 m step ran for minutes)
+        if self.step > self.area / 8.0:
+            raise ValueError(f"simulate.step {self.step:g} m is longer than the rows' spacing, area/8 = {self.area / 8.0:g} m "
+                             "(lower step, or enlarge area)")
         return self
 
 
 class NoiseConfig(_Section):
     """Noise sigmas used by the solver when the log does not give them."""
 
-    odom_sigma_xy: float | None = Field(None, gt=0, description="default: the log's dataset.json")
-    odom_sigma_theta: float | None = Field(None, gt=0)
-    meas_sigma: float | None = Field(None, gt=0, description="used when a measurement has no cov")
-    prior_sigma: float = Field(1e-3, gt=0, description="prior on the first pose")
+    odom_sigma_xy: float | None = Field(None, ge=SIGMA_MIN, le=SIGMA_MAX, description="default: the log's dataset.json")
+    odom_sigma_theta: float | None = Field(None, ge=SIGMA_MIN, le=SIGMA_MAX)
+    meas_sigma: float | None = Field(None, ge=SIGMA_MIN, le=SIGMA_MAX, description="used when a measurement has no cov")
+    prior_sigma: float = Field(1e-3, ge=SIGMA_MIN, le=SIGMA_MAX, description="prior on the first pose")
 
 
 class OptimizeConfig(_Section):
@@ -189,11 +199,11 @@ class IngestConfig(_Section):
     min_score: float = Field(0.0, ge=0, le=1, description="drop detections scored below")
     center_offset: float = Field(1.0, ge=0, description="push the surface centroid back along the ray by this x half "
                                  "the cloud's lateral radius (0 = plain centroid)")
-    centroid_sigma: float = Field(0.1, gt=0, description="centroid noise (m), isotropic: partial views move it")
+    centroid_sigma: float = Field(0.1, ge=SIGMA_MIN, le=SIGMA_MAX, description="centroid noise (m), isotropic: partial views move it")
     odometry: str | None = Field(None, description="TUM file | rgbd | groundtruth | recording (default: the "
                                                    "recording's own, else rgbd)")
-    odom_sigma_xy: float = Field(0.02, gt=0, description="odometry noise per frame written to dataset.json (m)")
-    odom_sigma_theta: float = Field(0.02, gt=0, description="(rad)")
+    odom_sigma_xy: float = Field(0.02, ge=SIGMA_MIN, le=SIGMA_MAX, description="odometry noise per frame written to dataset.json (m)")
+    odom_sigma_theta: float = Field(0.02, ge=SIGMA_MIN, le=SIGMA_MAX, description="(rad)")
     rgbd_max_depth_diff: float = Field(0.07, gt=0, description="open3d RGB-D odometry: max depth difference (m)")
     workers: int = Field(0, ge=0, description="workers over frames: forked processes on Linux, threads elsewhere (0 = one per core)")
     topics: dict[str, str] = Field(default_factory=dict, description="MCAP topics by role (color, depth, "
@@ -274,6 +284,8 @@ def parse_sets(items: Iterable[str], into: dict[str, dict[str, Any]] | None = No
         parts = [p.strip() for p in key.split(".")]
         if not eq or len(parts) < 2 or not all(parts):
             raise ConfigError(f"--set {item}: expected section.key=value (e.g. optimize.tau=0.6)")
+        if not value.strip():
+            raise ConfigError(f"--set {item}: no value after '=' (e.g. {key.strip()}=0.6)")
         try:
             parsed = yaml.safe_load(value)
         except yaml.YAMLError as exc:
@@ -387,6 +399,10 @@ def dump_config(config: NpslamConfig, sections: Iterable[str] | None = None, fol
     return yaml.safe_dump(config_data(config, sections, folder), sort_keys=False)
 
 
+# the simulate settings a preset gives its own default (SimulateConfig.PRESET_DEFAULTS): a dump leaves them unset
+PRESET_FIELDS = frozenset(k for d in SimulateConfig.PRESET_DEFAULTS.values() for k in d)
+
+
 def dump_config_commented(config: NpslamConfig | None = None) -> str:
     """Every setting (the defaults, or `config`'s values) as YAML, each section and key under its description
     as a comment: a starting config.yaml that --config loads back as the same config."""
@@ -411,7 +427,12 @@ def dump_config_commented(config: NpslamConfig | None = None) -> str:
                 text = f"{text} (one of: {' | '.join(map(str, choices))})" if text else f"one of: {' | '.join(map(str, choices))}"
             lines += comment(text, indent)
             flow = yaml.safe_dump(values[name], default_flow_style=True, width=10**6)
-            lines.append(f"{indent}{name}: {flow.removesuffix(chr(10) + '...' + chr(10)).strip()}")
+            line = f"{indent}{name}: {flow.removesuffix(chr(10) + '...' + chr(10)).strip()}"
+            if isinstance(model, SimulateConfig) and name in PRESET_FIELDS and name not in model.model_fields_set:
+                # commented out: a preset given later (--preset, --set) keeps its own value of it
+                others = ", ".join(f"{p} {d[name]}" for p, d in SimulateConfig.PRESET_DEFAULTS.items() if name in d)
+                line = f"{indent}# {line.strip()}  # the preset's own value unless set ({others}): uncomment to set it"
+            lines.append(line)
         return lines
 
     cfg = config if config is not None else NpslamConfig()

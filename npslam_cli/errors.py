@@ -52,6 +52,10 @@ class OutputBusyError(NpslamError):
                          "(wait for it to finish, or choose another output)")
 
 
+class UsageError(NpslamError, TypeError):
+    """A Python API call with an argument of the wrong type (a TypeError too)."""
+
+
 class StaleInputError(InputError):
     """An artifact made from inputs that have changed since (pass --allow-stale to use it anyway)."""
 

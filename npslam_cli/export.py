@@ -26,7 +26,7 @@ import pandas as pd
 
 from npslam_cli.errors import ConfigError, InputError
 from npslam_cli.io.artifacts import COV_COLUMNS, read_map
-from npslam_cli.stage import EXPORTED, check_output, read_manifest, sha256, write_atomic
+from npslam_cli.stage import EXPORTED, check_output, read_manifest, sha256, upstream_inputs, write_atomic
 
 FORMATS = ("csv", "json", "ply", "mcap")
 FRAME_ID = "map"
@@ -217,8 +217,10 @@ def export(run: Path, fmt: str | None = None, out: Path | None = None, force: bo
     run = Path(run)
     kind = resolve_format(fmt, out)
     target = Path(out) if out is not None else run / f"objects.{kind}"
-    # every file of the run is an input (never replaced, --force or not); earlier exports are not
+    # every file of the run is an input (never replaced, --force or not), and so is whatever its manifest lists
+    # (the log, the fbf-init it started from, theirs in turn); earlier exports are not
     inputs = sorted(f for f in run.iterdir() if f.is_file() and not EXPORTED.fullmatch(f.name)) if run.is_dir() else []
+    inputs += [p for p in upstream_inputs(run) if p not in inputs]
     check_output(target, inputs, force)  # before reading anything: a mistake costs nothing
     m = read_object_map(run)
     if kind == "json":

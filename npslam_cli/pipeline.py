@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING, Any
 
 from npslam_cli.config import IngestConfig, NpslamConfig, OptimizeConfig
 from npslam_cli.core.optimize import optimize, prepare, run_ol
-from npslam_cli.errors import ConfigError, InputError, SolverError
+from npslam_cli.errors import ConfigError, InputError, MethodError, SolverError
 from npslam_cli.io.artifacts import (
     LOG_FILES,
     MapResult,
@@ -242,15 +242,21 @@ def run(cfg: NpslamConfig, out: Path, log_dir: Path | None = None, methods: Sequ
         else:
             log = load_log(log_dir)
             src = Path(log_dir)
+        no_truth = "oracle" in cfg.run.methods and "gt_object" not in log.measurements.columns
+        if no_truth and (methods is not None or "methods" in cfg.run.model_fields_set):
+            raise MethodError(f"{log_dir}: the oracle needs a log with a gt_object column (true object of each "
+                              "measurement): drop it from --methods")
         init = fbf_init(cfg, src, tmp / "fbf")
         results: dict[str, MapResult] = {}
         for m in cfg.run.methods:
-            if m == "oracle" and "gt_object" not in log.measurements.columns:
+            if m == "oracle" and no_truth:  # of every method (the default): the ones the log allows, and say so
                 continue
             mcfg = cfg.model_copy(update={"optimize": cfg.optimize.model_copy(update={"method": m})})
             results[m] = optimize_run(mcfg, tmp / "fbf", tmp / f"optimize-{m}", log_dir=src, progress=progress)
         (tmp / "report").mkdir()
         rep = build_report(cfg, log, results, tmp / "report", init)
+        if no_truth:
+            rep.skipped["oracle"] = "the log has no gt_object column (true object of each measurement)"
         write_manifest(tmp / "report", "report", [tmp / f"optimize-{m}" for m in results] + [tmp / "fbf"], cfg, log=src,
                        sections=SECTIONS["report"])
         write_json({"methods": rep.metrics, "skipped": rep.skipped}, tmp / "metrics.json")

@@ -5,6 +5,7 @@ inputs its manifest hashed are unchanged, and a --log is the log it was made fro
 
 from __future__ import annotations
 
+import errno
 import fcntl
 import hashlib
 import os
@@ -97,6 +98,56 @@ def check_output(out: Path, inputs: Iterable[Path] = (), force: bool = False) ->
         raise OutputExistsError(out)
 
 
+# what an OSError while writing says of the output's file system (the hint of its one line)
+_WRITE_ERRORS = {errno.ENOSPC: "free some space, or choose an output on another file system",
+                 errno.EDQUOT: "free some space, or choose an output on another file system",
+                 errno.EROFS: "choose an output on a writable file system"}
+_ERRNO_TEXT = re.compile(r"\[errno (\d+)\]", re.IGNORECASE)
+
+
+def write_failure(out: Path, exc: OSError, setup: bool = False) -> OutputError | None:
+    """The OutputError for an OSError met while writing `out` (a full or read-only file system: pyarrow gives
+    the errno only in its text), or None for another OSError (a reader's, which says so itself). `setup`:
+    creating the output's folder, lock or temporary folder, where every OSError is the output's."""
+    code = exc.errno
+    if code is None:
+        m = _ERRNO_TEXT.search(str(exc))
+        code = int(m.group(1)) if m else None
+    if code in _WRITE_ERRORS:
+        return OutputError(out, f"cannot be written: {os.strerror(code)} ({_WRITE_ERRORS[code]}); nothing was written "
+                           "and an earlier output is kept")
+    if setup:
+        why = os.strerror(code) if code is not None else str(exc)
+        return OutputError(out, f"cannot be written: {why} (choose an output where you may write)")
+    return None
+
+
+@contextmanager
+def writing(out: Path, setup: bool = False) -> Iterator[None]:
+    """OSErrors of writing `out` (see `write_failure`) as the project's OutputError."""
+    try:
+        yield
+    except OSError as exc:
+        err = write_failure(out, exc, setup)
+        if err is None:
+            raise
+        raise err from exc
+
+
+@contextmanager
+def output_lock(out: Path) -> Iterator[None]:
+    """Hold the output's lock (`.NAME.lock` beside it) for the block: OutputBusyError when another npslam
+    process holds it (one writer of an output at a time, also for a sweep's folder that many steps write)."""
+    out = Path(out)
+    with writing(out, setup=True):
+        out.parent.mkdir(parents=True, exist_ok=True)
+        fd = _lock(out)
+    try:
+        yield
+    finally:
+        _unlock(out, fd)
+
+
 def _lock(out: Path) -> int | None:
     """An exclusive lock on `.NAME.lock` beside the output (released by the kernel if the process dies);
     OutputBusyError when another process holds it; None where the file system has no locks."""
@@ -186,20 +237,21 @@ def write_atomic(out: Path, inputs: list[Path], force: bool, write: Callable[[Pa
         raise OutputError(out, f"cannot create its folder ({exc.strerror})") from exc
     tmp = out.parent / f".{out.name}.partial-{os.getpid()}-{uuid.uuid4().hex[:8]}"
     try:
-        write(tmp)
-        if force:
-            os.replace(tmp, out)
-            return
-        try:
-            os.link(tmp, out)  # atomic, and fails when out appeared meanwhile
-        except FileExistsError:
-            raise OutputExistsError(out) from None
-        except OSError:  # a file system without hard links
-            if out.exists():
+        with writing(out, setup=True):  # `write` only writes: every OSError is the output's
+            write(tmp)
+            if force:
+                os.replace(tmp, out)
+                return
+            try:
+                os.link(tmp, out)  # atomic, and fails when out appeared meanwhile
+            except FileExistsError:
                 raise OutputExistsError(out) from None
-            os.replace(tmp, out)
+            except OSError:  # a file system without hard links
+                if out.exists():
+                    raise OutputExistsError(out) from None
+                os.replace(tmp, out)
     finally:
-        with suppress(FileNotFoundError):
+        with suppress(OSError):  # not there (renamed, or never made: a read-only file system refuses even the unlink)
             tmp.unlink()
 
 
@@ -218,18 +270,21 @@ def output_folder(out: Path, force: bool = False, inputs: Iterable[Path] = ()) -
         out.parent.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise OutputError(out, f"cannot create its folder ({exc.strerror})") from exc
-    fd = _lock(out)
+    with writing(out, setup=True):  # a read-only file system fails here, at the lock file
+        fd = _lock(out)
     try:
         for p in stale_temporaries(out):
             _remove(p)
         check_output(out, inputs, force)  # again, under the lock: another writer may have finished meanwhile
         tmp = out.parent / f".{out.name}.partial-{os.getpid()}-{uuid.uuid4().hex[:8]}"
-        tmp.mkdir()
+        with writing(out, setup=True):
+            tmp.mkdir()
         try:
-            yield tmp
+            with writing(out):  # a full disk while the stage writes: one line, and the temporary folder goes
+                yield tmp
             if (out.exists() or out.is_symlink()) and not force:
                 raise OutputExistsError(out)  # appeared while we worked (a writer that took no lock): keep it, say so
-            with _signals_blocked():  # no interrupt between moving the old output away and the new one in
+            with _signals_blocked(), writing(out, setup=True):  # no interrupt between moving the old output away and the new one in
                 if out.exists() or out.is_symlink():
                     old = out.parent / f".{out.name}.old-{os.getpid()}-{uuid.uuid4().hex[:8]}"
                     os.replace(out, old)
@@ -293,6 +348,29 @@ def changed_inputs(folder: Path) -> list[Path]:
         elif p.parent.is_dir():
             changed.append(p)
     return changed
+
+
+def upstream_inputs(folder: Path) -> list[Path]:
+    """Every input `folder`'s manifest records (each file it hashed, and its measurement log), and theirs in turn
+    (an optimize output's fbf-init, the fbf-init's log, ...): what no command may replace, --force or not."""
+    found: set[Path] = set()
+    todo, seen = [Path(folder)], set()
+    while todo:
+        f = todo.pop()
+        key = Path(os.path.realpath(f))
+        if key in seen:
+            continue
+        seen.add(key)
+        meta = read_manifest(f) if f.is_dir() else None
+        if meta is None:
+            continue
+        recorded = [resolve_recorded(str(k), f) for k in meta["inputs"]]
+        if "log" in meta:
+            recorded.append(resolve_recorded(str(meta["log"]), f))
+        for p in recorded:
+            found.add(p)
+            todo.append(p if p.is_dir() else p.parent)  # the stage folder the input lies in has a manifest too
+    return sorted(found)
 
 
 def check_provenance(folder: Path, allow_stale: bool = False) -> None:

@@ -381,12 +381,33 @@ def make_fbf(job: FbfJob, log_dir: str) -> str:
 
 
 def read_cell(folder: Path, key: str) -> dict[str, Any] | None:
-    """What a finished cell folder holds (cell.json), or None when there is none for this key."""
+    """What a finished cell folder holds (cell.json), or None when there is none for this key, or the folder is
+    broken: its manifest gone, or a file cell.json hashed (`files`: the map, its manifest...) missing or changed,
+    so the sweep computes the cell again rather than reuse a result it no longer has."""
+    from npslam_cli.stage import sha256
+
+    folder = Path(folder)
     try:
-        stored = json.loads((Path(folder) / CELL_FILE).read_text())
+        stored = json.loads((folder / CELL_FILE).read_text())
     except (OSError, ValueError):
         return None
-    return stored if isinstance(stored, dict) and stored.get("cell") == key and "status" in stored else None
+    if not (isinstance(stored, dict) and stored.get("cell") == key and "status" in stored):
+        return None
+    files = stored.get("files")
+    if not isinstance(files, dict) or not (folder / "manifest.json").is_file():
+        return None
+    for rel, digest in files.items():
+        f = folder / str(rel)
+        if not f.is_file() or sha256(f) != digest:
+            return None
+    return stored
+
+
+def _file_hashes(folder: Path) -> dict[str, str]:
+    """sha256 of every file under a cell's temporary folder (what `read_cell` checks before reusing it)."""
+    from npslam_cli.stage import sha256
+
+    return {p.relative_to(folder).as_posix(): sha256(p) for p in sorted(folder.rglob("*")) if p.is_file()}
 
 
 def canonical(row: dict[str, Any]) -> dict[str, Any]:
@@ -423,6 +444,7 @@ def run_cell(cell: Cell, log_dir: str, fbf_dir: str) -> dict[str, Any]:
                 stored = canonical({"cell": cell.key, "status": "ok", "error": None,
                                     "metrics": {"n_detections": len(log.measurements), **metrics.iloc[0].to_dict()},
                                     "optimize_seconds": round(t_opt, 3), "seconds": round(time.perf_counter() - t0, 3)})
+            stored["files"] = _file_hashes(tmp)
             write_json(stored, tmp / CELL_FILE)
             write_manifest(tmp, "sweep-cell", [Path(log_dir), Path(fbf_dir)], cfg, log=Path(log_dir), sections=CELL_SECTIONS)
     except NpslamError as exc:
@@ -487,9 +509,41 @@ def run_sweep(spec: SweepSpec, out: Path, base: dict[str, Any] | None = None, sc
               announce: Callable[[str], None] | None = None, source: str = "spec", force: bool = False) -> SweepResult:
     """Plan the cells, reuse the finished ones (unless `recompute`), run the others as Dask tasks, then write
     DIR/cells.parquet, DIR/spec.yaml and DIR/report/."""
+    from npslam_cli.stage import output_lock
+
     out = Path(out)
+    check_out_of_inputs(out, spec)
+    with output_lock(out):  # one sweep per folder at a time: a second one is refused, not mixed in
+        return _run_locked(spec, out, base, scheduler, workers, recompute, progress, announce, source, force)
+
+
+def check_out_of_inputs(out: Path, spec: SweepSpec) -> None:
+    """Refuse a sweep folder that is, or lies inside, one of its inputs (a `log:` folder, an ingest recording),
+    before anything is written there."""
+    from npslam_cli.errors import OutputError
+
+    real = Path(os.path.realpath(out))
+    for n, inp in enumerate(spec.inputs):
+        src = inp.log if inp.log is not None else inp.ingest.dataset if inp.ingest is not None else None
+        if src is None:
+            continue
+        folder = Path(os.path.realpath(src))
+        if real == folder or real.is_relative_to(folder):
+            raise OutputError(out, f"lies inside the input {src} (inputs.{n}): choose a sweep folder outside it")
+
+
+def _run_locked(spec: SweepSpec, out: Path, base: dict[str, Any] | None, scheduler: str | None, workers: int | None,
+                recompute: bool, progress: Progress | None, announce: Callable[[str], None] | None, source: str,
+                force: bool) -> SweepResult:
+    from npslam_cli.stage import write_atomic, writing
+
     check_sweep_folder(out, spec, force)
     cells = plan(spec, out, base, source)
+    with writing(out, setup=True):
+        out.mkdir(parents=True, exist_ok=True)
+    # spec.yaml first: a sweep interrupted (SIGTERM, SIGKILL) before its table is still this spec's, resumable
+    text = yaml.safe_dump(spec.model_dump(mode="json"), sort_keys=False)
+    write_atomic(out / SPEC_FILE, [], True, lambda p: None if p.write_text(text) else None)
     todo = []
     for c in cells:
         stored = None if recompute else read_cell(Path(c.folder), c.key)
@@ -567,14 +621,11 @@ def cell_table(cells: list[Cell], params: list[str]) -> pd.DataFrame:
 
 
 def _write_outputs(out: Path, spec: SweepSpec, table: pd.DataFrame, params: list[str]) -> None:
-    """cells.parquet, spec.yaml and report/ of this spec (each replaced atomically; the cells stay)."""
+    """cells.parquet and report/ of this spec (each replaced atomically; the cells stay; spec.yaml came first)."""
     from npslam_cli.reporting.sweep import build_sweep_report
     from npslam_cli.stage import output_folder, write_atomic
 
-    out.mkdir(parents=True, exist_ok=True)
     write_atomic(out / "cells.parquet", [], True, lambda p: table.to_parquet(p, index=False))
-    text = yaml.safe_dump(spec.model_dump(mode="json"), sort_keys=False)
-    write_atomic(out / SPEC_FILE, [], True, lambda p: None if p.write_text(text) else None)
     with output_folder(out / "report", True) as rep:
         build_sweep_report(table, params, rep, spec.heatmap.x, spec.heatmap.y)
 

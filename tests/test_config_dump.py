@@ -7,7 +7,7 @@ from typer.testing import CliRunner
 
 from npslam_cli import __version__
 from npslam_cli.cli import app
-from npslam_cli.config import NpslamConfig, load_config
+from npslam_cli.config import PRESET_FIELDS, NpslamConfig, load_config
 
 runner = CliRunner()
 
@@ -18,7 +18,11 @@ def test_dump_loads_back_as_the_defaults(tmp_path):
     assert r.exit_code == 0, r.output
     path = tmp_path / "config.yaml"
     path.write_text(r.stdout)
-    assert yaml.safe_load(r.stdout) == NpslamConfig().model_dump(mode="json")
+    # every setting, but those a simulate preset gives its own value: commented out, so a --preset keeps its own
+    expected = NpslamConfig().model_dump(mode="json")
+    expected["simulate"] = {k: v for k, v in expected["simulate"].items() if k not in PRESET_FIELDS}
+    assert yaml.safe_load(r.stdout) == expected
+    assert all(f"  # {k}: " in r.stdout for k in PRESET_FIELDS)
     assert load_config(path) == NpslamConfig()
     again = runner.invoke(app, ["config", "--dump", "--config", str(path)])
     assert again.exit_code == 0, again.output
@@ -39,7 +43,8 @@ def test_dump_applies_sets():
     """--set values appear in the dump; without --dump the command says what to pass."""
     r = runner.invoke(app, ["config", "--dump", "--set", "optimize.tau=0.6"])
     assert r.exit_code == 0 and "  tau: 0.6" in r.stdout.splitlines()
-    assert runner.invoke(app, ["config"]).exit_code == 2
+    bare = runner.invoke(app, ["config"])
+    assert bare.exit_code == 1 and bare.stderr.strip().startswith("npslam: error: ") and "--dump" in bare.stderr
 
 
 def test_short_version_flag():

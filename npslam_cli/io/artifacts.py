@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import re
 from dataclasses import dataclass, field
 from functools import cache
@@ -139,12 +140,33 @@ def read_json(path: Path, name: str) -> dict[str, Any]:
         data = json.loads(path.read_bytes().decode("utf-8"))
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise InputError(path, f"not valid JSON ({exc})") from exc
+    check_document(data, path, name)
+    return dict(data)
+
+
+def _not_finite(data: Any, where: tuple[str, ...] = ()) -> tuple[tuple[str, ...], float] | None:
+    """The first NaN or infinite number in a JSON document (Python's json reads NaN, Infinity and 1e999)."""
+    if isinstance(data, float) and not math.isfinite(data):
+        return where, data
+    items = data.items() if isinstance(data, dict) else enumerate(data) if isinstance(data, list) else ()
+    for k, v in items:
+        hit = _not_finite(v, (*where, str(k)))
+        if hit is not None:
+            return hit
+    return None
+
+
+def check_document(data: Any, path: Path, name: str) -> None:
+    """A JSON document against its schema, with finite numbers only (a schema's bounds let NaN through); an
+    InputError naming `path` and the entry."""
+    bad = _not_finite(data)
+    if bad is not None:
+        raise InputError(path, f"{'/'.join(bad[0]) or 'top level'}: {bad[1]} is not a finite number")
     try:
         jsonschema.validate(data, schema(name))
     except jsonschema.ValidationError as exc:
         where = "/".join(str(p) for p in exc.absolute_path) or "top level"
         raise InputError(path, f"{where}: {exc.message}") from exc
-    return dict(data)
 
 
 def write_json(data: dict[str, Any], path: Path, name: str | None = None) -> None:
@@ -231,6 +253,20 @@ class MapResult:
     method: str = "ol"
     iteration_poses: pd.DataFrame | None = None
     timing: dict[str, Any] | None = None  # wall seconds per part and per iteration (timing.json, never hashed)
+    log_digest: str | None = None  # the API's: `log_digest` of the in-memory log it was made from (a folder: its manifest)
+
+
+def log_digest(log: MeasurementLog) -> str:
+    """A fingerprint of a log's measurements (their scalar columns) and frames, so the API can tell a map made from
+    another log, as the CLI tells it by its manifest's hashes (not the poses: checking a log renormalises them)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for df in (log.measurements, log.odometry[["frame", "stamp"]]):
+        cols = [c for c in df.columns if c != "cov"]
+        h.update(",".join(map(str, cols)).encode())
+        h.update(pd.util.hash_pandas_object(df[cols], index=False).to_numpy().tobytes())
+    return h.hexdigest()
 
 
 def write_map(result: MapResult, folder: Path) -> list[Path]:
@@ -272,7 +308,7 @@ def read_map(folder: Path) -> MapResult:
     if bad.any():
         row = int(np.flatnonzero(bad.to_numpy())[0])
         raise InputError(folder / "associations.parquet", f"row {row}: unknown object {assoc['object'].iloc[row]}")
-    method = "ol"
+    method = "unknown"  # without a manifest nothing says which method made the map
     manifest = folder / "manifest.json"
     if manifest.exists():
         meta = read_json(manifest, "manifest")

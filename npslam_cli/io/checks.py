@@ -10,7 +10,7 @@ import numpy as np
 import pandas as pd
 
 from npslam_cli.errors import InputError
-from npslam_cli.io.artifacts import QUAT_TOL, MeasurementLog
+from npslam_cli.io.artifacts import QUAT_TOL, MeasurementLog, check_document
 
 MIN_VARIANCE = 1e-10  # m^2: bounds on a measurement covariance's eigenvalues (10 um .. 1 km sigma)
 MAX_VARIANCE = 1e6
@@ -83,6 +83,7 @@ def check_log(log: MeasurementLog, folder: Path) -> MeasurementLog:
     """Cross-check a measurement log (a folder's or a dataset loader's; `folder` names it in errors): poses
     (`check_poses`), measurements (`check_measurements`), frames, labels and ground-truth object ids that
     exist. Returns the log with its poses sorted by frame and quaternions normalised."""
+    check_document(log.dataset, _where(folder, "dataset.json")[0], "dataset")  # an in-memory or loader's log too
     log.odometry = check_poses(log.odometry, folder)
     if log.gt_poses is not None:
         log.gt_poses = check_poses(log.gt_poses, folder, "ground_truth/poses.parquet")
@@ -101,6 +102,13 @@ def check_log(log: MeasurementLog, folder: Path) -> MeasurementLog:
     if len(set(classes)) != len(classes):
         dup = next(c for c in classes if classes.count(c) > 1)
         raise InputError(_where(folder, "dataset.json")[0], f"classes: {dup!r} is listed twice (class names must be unique)")
+    if log.gt_objects is not None:
+        odd = ~log.gt_objects["label"].isin(classes)
+        if odd.any():
+            row = int(np.flatnonzero(odd.to_numpy())[0])
+            gt_path, gt_pre = _where(folder, "ground_truth/objects.parquet")
+            raise InputError(gt_path, f"{gt_pre}row {row} (object {int(log.gt_objects['object'].iloc[row])}), column label: "
+                             f"{log.gt_objects['label'].iloc[row]!r} is not among dataset.json classes")
     if "gt_object" in meas.columns and log.gt_objects is not None:
         stray = (meas["gt_object"] >= 0) & ~meas["gt_object"].isin(log.gt_objects["object"])
         if stray.any():

@@ -56,16 +56,19 @@ def alignment(est: pd.DataFrame, ref: pd.DataFrame, align: str = "auto",
     return kind, T
 
 
+MIN_COVERAGE = 0.5  # share of a map's poses the ground truth must cover for trajectory (and aligned object) metrics
+
 RPE_UNITS = {"frames": "frames", "m": "meters", "deg": "degrees", "rad": "radians"}  # report.rpe_unit: evo's Unit
 
 
 def trajectory_errors(est: pd.DataFrame, ref: pd.DataFrame, align: str = "auto", rpe_delta: float = 10,
                       planar: bool = False, aligned: tuple[str, np.ndarray | None] | None = None,
-                      rpe_unit: str = "frames") -> dict[str, Any]:
+                      rpe_unit: str = "frames", skipped: dict[str, str] | None = None) -> dict[str, Any]:
     """ATE RMSE and RPE (translation) with evo, after `alignment` (see there for `align`; pass
-    `aligned`, alignment's result, when the caller has it already). The RPE compares pose pairs
-    `rpe_delta` apart in `rpe_unit` (frames, m travelled, deg or rad turned: evo's --delta_unit); it is
-    left out when no pair is that far apart."""
+    `aligned`, alignment's result, when the caller has it already), and `ate_poses`, the poses compared
+    (those with a ground-truth stamp). The RPE compares pose pairs `rpe_delta` apart in `rpe_unit`
+    (frames, m travelled, deg or rad turned: evo's --delta_unit); it is left out when no pair is that far
+    apart, and `skipped` (when given) says so."""
     from evo.core import filters, metrics, sync
 
     e, r = _evo_traj(est), _evo_traj(ref)
@@ -78,15 +81,19 @@ def trajectory_errors(est: pd.DataFrame, ref: pd.DataFrame, align: str = "auto",
     ape.process_data((r, e))
     out: dict[str, Any] = {"ate_rmse": float(ape.get_statistic(metrics.StatisticsType.rmse)),
                            "ate_max": float(ape.get_statistic(metrics.StatisticsType.max)),
-                           "aligned": kind, "rpe_delta": rpe_delta, "rpe_unit": rpe_unit}
+                           "ate_poses": int(r.num_poses), "aligned": kind, "rpe_delta": rpe_delta, "rpe_unit": rpe_unit}
+    why = f"no pose pair report.rpe_delta = {rpe_delta:g} {rpe_unit} apart among the {r.num_poses} poses compared"
     if rpe_unit != "frames" or r.num_poses > rpe_delta:
         rpe = metrics.RPE(metrics.PoseRelation.translation_part, delta=rpe_delta,
                           delta_unit=metrics.Unit[RPE_UNITS[rpe_unit]], all_pairs=False)
         try:
             rpe.process_data((r, e))
         except filters.FilterException:  # no pose pair rpe_delta apart (a short or straight trajectory)
-            return out
-        out["rpe_rmse"] = float(rpe.get_statistic(metrics.StatisticsType.rmse))
+            pass
+        else:
+            out["rpe_rmse"] = float(rpe.get_statistic(metrics.StatisticsType.rmse))
+    if "rpe_rmse" not in out and skipped is not None:
+        skipped["rpe"] = f"{why} (lower report.rpe_delta)"
     return out
 
 
@@ -142,17 +149,30 @@ def evaluate(result: MapResult, log: MeasurementLog, gate: float = 0.5, rpe_delt
     out: dict[str, Any] = {"method": result.method, **map_statistics(result)}
     skipped: dict[str, str] = {}
     objects = result.objects
+    partial = None  # why the objects cannot be compared: an alignment resting on too few poses
     if log.gt_poses is not None:
         kind, T = alignment(result.poses, log.gt_poses, align, log.planar)
-        out.update(trajectory_errors(result.poses, log.gt_poses, rpe_delta=rpe_delta, planar=log.planar, aligned=(kind, T),
-                                     rpe_unit=rpe_unit))
+        traj = trajectory_errors(result.poses, log.gt_poses, rpe_delta=rpe_delta, planar=log.planar, aligned=(kind, T),
+                                 rpe_unit=rpe_unit, skipped=skipped)
+        out["n_poses"] = len(result.poses)
+        if traj["ate_poses"] < MIN_COVERAGE * len(result.poses):
+            why = (f"the ground truth covers {traj['ate_poses']} of the {len(result.poses)} poses (below "
+                   f"{MIN_COVERAGE:.0%}): an error over that part would not be the map's")
+            skipped.pop("rpe", None)
+            skipped["trajectory"] = why
+            out["ate_poses"] = traj["ate_poses"]
+            partial = why if T is not None else None
+        else:
+            out.update(traj)
         if T is not None:  # objects live in the estimate's frame: compare them in the reference's
             objects = objects.copy()
             xyz = objects[["x", "y", "z"]].to_numpy(dtype=float)
             objects[["x", "y", "z"]] = xyz @ T[:3, :3].T + T[:3, 3]
     else:
         skipped["trajectory"] = "no ground_truth/poses.parquet in the log"
-    if log.gt_objects is not None:
+    if partial is not None:
+        skipped["objects"] = f"aligned to the ground truth on too few poses: {partial}"
+    elif log.gt_objects is not None:
         out.update(object_errors(objects, log.gt_objects, gate, log.planar))
     else:
         skipped["objects"] = "no ground_truth/objects.parquet in the log"

@@ -45,7 +45,7 @@ FIGURE_NOTES = {
 }
 
 COLUMNS = [("n_objects", "objects"), ("n_inliers", "inliers"), ("iterations", "iters"),
-           ("ate_rmse", "ATE [m]"), ("rpe_rmse", "RPE [m]"), ("aligned", "aligned"),
+           ("ate_rmse", "ATE [m]"), ("ate_poses", "ATE poses"), ("rpe_rmse", "RPE [m]"), ("aligned", "aligned"),
            ("matched", "matched"), ("mean_matched_distance", "obj err [m]"), ("false_objects", "false"),
            ("missed_objects", "missed"), ("count_error", "count err"), ("class_accuracy", "class acc"),
            ("ari", "ARI"), ("nmi", "NMI"), ("purity", "purity"), ("mean_object_variance", "obj var [m²]")]

@@ -154,9 +154,24 @@ class _Failed:
     problem: str
 
 
-def _worker_init() -> None:
-    """In a forked worker: no console (a thread of the parent may have held its lock at the fork) and
-    Ctrl-C is the parent's to handle (it cancels the frames not started yet)."""
+def die_with_parent(parent: int) -> None:
+    """Linux: the kernel kills this process when its parent dies (SIGKILL included), so a killed stage leaves no
+    worker holding memory and its output's lock; the parent may be gone already (then exit now)."""
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, signal.SIGKILL, 0, 0, 0)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):  # not Linux: the pool's own shutdown is all there is
+        return
+    if os.getppid() != parent:
+        os._exit(1)
+
+
+def _worker_init(parent: int) -> None:
+    """In a forked worker: dies with its parent (`die_with_parent`), no console (a thread of the parent may
+    have held its lock at the fork) and Ctrl-C is the parent's to handle (it cancels the frames not started yet)."""
+    die_with_parent(parent)
     sys.stdout = sys.stderr = open(os.devnull, "w")  # noqa: SIM115 - lives as long as the worker
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     for sig in ("SIGTERM", "SIGHUP"):
@@ -182,7 +197,7 @@ def _in_processes(rec: Recording, groups: dict[int, pd.DataFrame], cfg: IngestCo
 
     try:
         pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("fork"),
-                                   initializer=_worker_init)
+                                   initializer=_worker_init, initargs=(os.getpid(),))
     except (OSError, ImportError, NotImplementedError, ValueError):
         return False
     token = next(_TOKENS)

@@ -352,7 +352,8 @@ def changed_inputs(folder: Path) -> list[Path]:
 
 def upstream_inputs(folder: Path) -> list[Path]:
     """Every input `folder`'s manifest records (each file it hashed, and its measurement log), and theirs in turn
-    (an optimize output's fbf-init, the fbf-init's log, ...): what no command may replace, --force or not."""
+    (an optimize output's fbf-init, the fbf-init's log, ...), with the stage folders they lie in (their
+    manifest.json and config.yaml too): what no command may replace or write into, --force or not."""
     found: set[Path] = set()
     todo, seen = [Path(folder)], set()
     while todo:
@@ -364,6 +365,8 @@ def upstream_inputs(folder: Path) -> list[Path]:
         meta = read_manifest(f) if f.is_dir() else None
         if meta is None:
             continue
+        if f != Path(folder):
+            found.add(f)
         recorded = [resolve_recorded(str(k), f) for k in meta["inputs"]]
         if "log" in meta:
             recorded.append(resolve_recorded(str(meta["log"]), f))

@@ -39,7 +39,7 @@ CELL_FILE = "cell.json"
 # one fbf-init serves every method and grid point that agree on these
 FBF_SETTINGS = ("noise", "alpha_false", "alpha_class", "soft_counts")
 # the metrics that count (with the n_* ones): integers in cells.parquet
-COUNTS = ("seed", "matched", "iterations", "count_error", "false_objects", "missed_objects", "entry")
+COUNTS = ("seed", "matched", "iterations", "count_error", "false_objects", "missed_objects", "entry", "ate_poses")
 # the sections a cell's result depends on (simulate only through its log, which is hashed on its own)
 CELL_SECTIONS = ("optimize", "report")
 

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+import pytest
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
@@ -224,3 +225,93 @@ def test_association_is_a_partition(scene):
     for obj, f in zip(a.tolist(), frames.tolist(), strict=True):
         assert (obj, f) not in pairs
         pairs.add((obj, f))
+
+
+# --- export and sweep never write over (or into) what a run was made from -----------------------------------
+
+
+@pytest.fixture(scope="module")
+def export_runs(stage_dirs, tmp_path_factory) -> Path:
+    """sim, fbf and np (an nn optimize of fbf) side by side, made once for the export properties."""
+    import shutil
+
+    from npslam_cli import pipeline
+    from npslam_cli.config import NpslamConfig
+
+    root = tmp_path_factory.mktemp("export-props")
+    for name in ("sim", "fbf"):
+        shutil.copytree(stage_dirs / name, root / name)
+    pipeline.optimize_run(NpslamConfig.model_validate({"optimize": {"method": "nn"}}), root / "fbf", root / "np")
+    return root
+
+
+def _tree(root: Path, *names: str) -> dict[str, bytes]:
+    return {str(p): p.read_bytes() for n in names for p in sorted((root / n).rglob("*")) if p.is_file()}
+
+
+@settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.data(), fmt=st.sampled_from(["csv", "json", "ply", "mcap", None]), force=st.booleans(),
+       run=st.sampled_from(["np", "fbf"]))
+def test_export_never_writes_over_or_into_an_input(export_runs, data, fmt, force, run):
+    """`npslam export RUN --out T [--force]`, T any file of the log, the fbf-init or the run, or a new file inside
+    or outside them: the log and fbf-init (and the run's own artifacts) stay byte-identical; T inside them is an
+    OutputError (or the format's ConfigError); elsewhere the export is written (or refused as existing without force)."""
+    from npslam_cli.errors import NpslamError, OutputError
+    from npslam_cli.export import export
+    from npslam_cli.stage import EXPORTED
+
+    root = export_runs
+    files = sorted(p for n in ("sim", "fbf", "np") for p in (root / n).rglob("*") if p.is_file()
+                   and not EXPORTED.fullmatch(p.name))
+    new_name = data.draw(st.sampled_from(["x.csv", "objects.json", "m.ply", "o.mcap", "deep/er/x.csv"]))
+    target = data.draw(st.one_of(st.sampled_from(files), st.sampled_from(["sim", "fbf", "sim/ground_truth"]).map(
+        lambda d: root / d / new_name), st.just(root / "outside" / new_name)))
+    protected = ("sim", "fbf") if run == "np" else ("sim",)
+    inside = any(Path(target).is_relative_to(root / n) for n in protected) or target in files and target.parent == root / run
+    before = _tree(root, "sim", "fbf", "np")
+    try:
+        path, _ = export(root / run, fmt, target, force)
+    except NpslamError as exc:  # inside an input: OutputError, unless the format was refused first
+        assert not inside or isinstance(exc, OutputError | ConfigError), exc
+        written = None
+    else:
+        assert not inside, f"exported over the input {target}"
+        written = path
+    if written is not None and Path(written).is_relative_to(root / "outside"):
+        Path(written).unlink()
+    assert _tree(root, "sim", "fbf", "np") == before
+
+
+@FAST
+@given(parts=st.lists(st.sampled_from(["a", "b", "..", ".", "sweep", "cells"]), max_size=4),
+       via_link=st.booleans())
+def test_sweep_refuses_a_folder_inside_a_log_input_before_writing(tmp_path_factory, parts, via_link):
+    """`npslam sweep` with `--out` any path around its `log:` input (through a symlink too): inside the log (or the
+    log itself) is an OutputError before anything is written; outside it, no refusal of this kind."""
+    import os
+
+    import yaml
+
+    from npslam_cli.errors import OutputError
+    from npslam_cli.sweep import check_out_of_inputs, load_spec, run_sweep
+
+    root = tmp_path_factory.mktemp("sweep-out")
+    log = root / "logs" / "sim"
+    log.mkdir(parents=True)
+    (log / "measurements.parquet").write_bytes(b"not read")
+    spec_path = root / "spec.yaml"
+    spec_path.write_text(yaml.safe_dump({"inputs": [{"log": str(log)}], "methods": ["ol"]}))
+    spec = load_spec(spec_path)
+    base = log
+    if via_link:
+        (root / "link").symlink_to(log, target_is_directory=True)
+        base = root / "link"
+    out = base.joinpath(*parts) if parts else base
+    inside = Path(os.path.realpath(out)).is_relative_to(log)
+    before = sorted(p.name for p in root.rglob("*"))
+    if inside:
+        with pytest.raises(OutputError, match="lies inside the input"):
+            run_sweep(spec, out)
+        assert sorted(p.name for p in root.rglob("*")) == before
+    else:
+        check_out_of_inputs(out, spec)

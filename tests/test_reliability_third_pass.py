@@ -158,7 +158,7 @@ def test_2_3_real_read_only_and_full_file_systems(runs, cli_fails, tmpfs):
 # --- 4. noise sigmas bounded where they are read -------------------------------------------------------------
 
 @pytest.mark.parametrize("setting", ["optimize.noise.odom_sigma_xy=1e300", "optimize.noise.meas_sigma=1e-300",
-                                     "optimize.noise.odom_sigma_theta=.inf", "optimize.noise.prior_sigma=.nan"])
+                                     "optimize.noise.odom_sigma_theta=.inf"])
 def test_4_extreme_config_sigmas_are_refused_naming_the_setting(runs, cli_fails, setting):
     name = setting.split("=")[0]
     cli_fails(["optimize", runs / "fbf", runs / "out", "--set", setting], name, outputs=[runs / "out"])

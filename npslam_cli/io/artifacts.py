@@ -312,8 +312,7 @@ def read_map(folder: Path) -> MapResult:
     manifest = folder / "manifest.json"
     if manifest.exists():
         meta = read_json(manifest, "manifest")
-        if meta["stage"] != "fbf-init":
-            method = str(meta["config"].get("optimize", {}).get("method", "ol"))
+        method = "ol" if meta["stage"] == "fbf-init" else str(meta["config"].get("optimize", {}).get("method", "ol"))
     return MapResult(poses, objects, assoc, opt["iterations"], opt["iteration_associations"],
                      opt["iteration_objects"], method, opt["iteration_poses"])
 

@@ -507,8 +507,10 @@ def check_sweep_folder(out: Path, spec: SweepSpec, force: bool) -> None:
 def run_sweep(spec: SweepSpec, out: Path, base: dict[str, Any] | None = None, scheduler: str | None = None,
               workers: int | None = None, recompute: bool = False, progress: Progress | None = None,
               announce: Callable[[str], None] | None = None, source: str = "spec", force: bool = False) -> SweepResult:
-    """Plan the cells, reuse the finished ones (unless `recompute`), run the others as Dask tasks, then write
-    DIR/cells.parquet, DIR/spec.yaml and DIR/report/."""
+    """Plan the cells, reuse the finished ones (unless `recompute`; a broken one is computed again), run the others
+    as Dask tasks, then write DIR/cells.parquet and DIR/report/. Refused before anything is written: a DIR inside an
+    input, or one another sweep holds (its lock, for the whole run); DIR/spec.yaml comes first, so an interrupted
+    sweep resumes by running it again."""
     from npslam_cli.stage import output_lock
 
     out = Path(out)

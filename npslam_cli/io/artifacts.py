@@ -253,6 +253,7 @@ class MapResult:
     method: str = "ol"
     iteration_poses: pd.DataFrame | None = None
     timing: dict[str, Any] | None = None  # wall seconds per part and per iteration (timing.json, never hashed)
+    noise: dict[str, Any] | None = None  # the noise the method estimated, beside the stated (noise.json; np-graph)
     log_digest: str | None = None  # the API's: `log_digest` of the in-memory log it was made from (a folder: its manifest)
 
 
@@ -287,6 +288,9 @@ def write_map(result: MapResult, folder: Path) -> list[Path]:
             written.append(folder / fname)
     write_tum(result.poses, folder / "trajectory.tum")
     written.append(folder / "trajectory.tum")
+    if result.noise is not None:
+        (folder / "noise.json").write_text(json.dumps(result.noise, indent=2, sort_keys=True, allow_nan=False) + "\n")
+        written.append(folder / "noise.json")
     return written
 
 
@@ -313,8 +317,9 @@ def read_map(folder: Path) -> MapResult:
     if manifest.exists():
         meta = read_json(manifest, "manifest")
         method = "ol" if meta["stage"] == "fbf-init" else str(meta["config"].get("optimize", {}).get("method", "ol"))
+    noise = read_json(folder / "noise.json", "noise") if (folder / "noise.json").exists() else None
     return MapResult(poses, objects, assoc, opt["iterations"], opt["iteration_associations"],
-                     opt["iteration_objects"], method, opt["iteration_poses"])
+                     opt["iteration_objects"], method, opt["iteration_poses"], noise=noise)
 
 
 def write_tum(poses: pd.DataFrame, path: Path) -> None:

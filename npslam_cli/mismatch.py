@@ -54,7 +54,8 @@ def cell_checks(cells: pd.DataFrame) -> pd.DataFrame:
 def acceptance(checks: pd.DataFrame) -> pd.DataFrame:
     """Per preset and setting, then per preset over every setting: cells passing each criterion (of n)."""
     out = []
-    for keys, g in list(checks.groupby(["preset", "setting"], sort=False)) + [((p, "all"), g) for p, g in checks.groupby("preset", sort=False)]:
+    per_setting = list(checks.groupby(["preset", "setting"], sort=False))
+    for keys, g in per_setting + [((p, "all"), g) for p, g in checks.groupby("preset", sort=False)]:
         row = {"preset": keys[0], "setting": keys[1], "cells": len(g)}
         for c in CRITERIA:
             v = g[c].dropna()

@@ -228,7 +228,7 @@ def _class_component(c: np.ndarray, labels: np.ndarray, ii: np.ndarray, jj: np.n
     return np.asarray(c[ii] * gi + c[jj] * gj)
 
 
-def _drift_components(pos: np.ndarray, a: np.ndarray, b: np.ndarray, l: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _drift_components(pos: np.ndarray, a: np.ndarray, b: np.ndarray, l: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # noqa: E741 - l, the landmark, as in the derivation
     """d(cov) / d(v_xy) = (b - a) I and d(cov) / d(v_theta) = sum_{k=a}^{b-1} |v_k|^2 I - v_k v_k^T, v_k = l - p_k,
     from prefix sums of p_k, |p_k|^2 and p_k p_k^T."""
     d = pos.shape[1]

@@ -38,7 +38,6 @@ from npslam_cli.core.optimize.verify import undo_inconsistent
 from npslam_cli.io.artifacts import MapResult
 from npslam_cli.progress import Progress
 
-
 ASSOCIATION_ROUNDS = 2  # the incremental association is made again at most this often with a corrected noise
 REASSOCIATE = 0.2  # ... when the noise its loop closures show differs from the one it was made with by more
 

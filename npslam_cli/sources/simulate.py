@@ -299,7 +299,8 @@ def _simulate_mu2016(cfg: SimulateConfig) -> MeasurementLog:
     scale = {"odom_sigma_xy": cfg.odom_noise_scale, "odom_sigma_theta": cfg.odom_noise_scale, "meas_sigma": cfg.meas_noise_scale}
     drawn = {k: float(np.sqrt(max(scale[k] ** 2 * (FILE_NOISE[k] ** 2 + v**2) - FILE_NOISE[k] ** 2, 0.0)))
              for k, v in stated.items()}
-    log = load_mu2016(mu2016_source(cfg), seed=cfg.seed, **drawn)
+    log = load_mu2016(mu2016_source(cfg), seed=cfg.seed, odom_sigma_xy=drawn["odom_sigma_xy"],
+                      odom_sigma_theta=drawn["odom_sigma_theta"], meas_sigma=drawn["meas_sigma"])
     log.dataset["noise"] = {k: float(np.hypot(FILE_NOISE[k], v)) for k, v in stated.items()}
     return log
 

@@ -89,12 +89,12 @@ def error_boundary() -> Iterator[None]:
     import signal
     import warnings
 
-    from npslam_cli.errors import Interrupted, NpslamError, StaleInputWarning
+    from npslam_cli.errors import Interrupted, NpslamError, NpslamWarning
 
     shown = warnings.showwarning
 
     def show(message: Warning | str, category: type[Warning], *args: Any, **kwargs: Any) -> None:
-        if issubclass(category, StaleInputWarning):
+        if issubclass(category, NpslamWarning):
             _say("warning", str(message))
         else:
             shown(message, category, *args, **kwargs)
@@ -102,7 +102,7 @@ def error_boundary() -> Iterator[None]:
     try:
         with warnings.catch_warnings(), _signals_as_interrupts():
             warnings.showwarning = show
-            warnings.simplefilter("always", StaleInputWarning)
+            warnings.simplefilter("always", NpslamWarning)
             yield
     except NpslamError as exc:
         _say("error", str(exc))

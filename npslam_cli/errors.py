@@ -60,7 +60,15 @@ class SolverError(MethodError):
     """The factor graph cannot be solved (a pose or object that its factors do not determine)."""
 
 
-class StaleInputWarning(UserWarning):
+class NpslamWarning(UserWarning):
+    """Base class of the warnings the CLI prints as one line each (the run goes on)."""
+
+
+class SolverWarning(NpslamWarning):
+    """A variable gtsam found indeterminate, held with a weak prior so that the run could go on (it names it)."""
+
+
+class StaleInputWarning(NpslamWarning):
     """What StaleInputError says, when the user allowed stale inputs (--allow-stale); the CLI prints it."""
 
 

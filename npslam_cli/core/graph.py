@@ -8,8 +8,12 @@ BearingRangeFactor with the covariance carried into bearing/range by first-order
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
-from typing import Any
+import re
+from collections.abc import Callable, Iterable, Iterator
+from contextlib import contextmanager
+from contextvars import ContextVar
+from dataclasses import dataclass
+from typing import Any, TypeVar
 
 import gtsam
 import numpy as np
@@ -29,6 +33,55 @@ def pose2_matrices(xyt: np.ndarray) -> np.ndarray:
 X = gtsam.symbol_shorthand.X
 L = gtsam.symbol_shorthand.L
 
+# --- variables gtsam finds indeterminate: held with a weak prior where it happens ----------------------------
+#
+# gtsam raises IndeterminantLinearSystemException ("... (Symbol: l437)") when one variable's factors are too poorly
+# conditioned to eliminate. One such object (or pose) must not end a run of thousands: the graph holds that
+# variable with a weak prior at its current estimate (HOLD_SIGMA: a position known only to a few metres, so the
+# factors that determine it still decide where it is) and tries again; each hold is recorded (`held`). A graph
+# where more than MAX_HOLDS variables fail is broken as a whole (odometry too weak, every covariance
+# near-singular): the first error is raised, for the CLI to explain.
+
+HOLD_SIGMA = 10.0  # m (and rad for a pose's heading): far weaker than any measurement, strong enough to factor
+MAX_HOLDS = 8  # per graph
+_INDETERMINATE = re.compile(r"Indeterminate linear system.*?\(Symbol: ([A-Za-z])(\d+)\)", re.DOTALL)
+
+
+def indeterminate_variable(exc: BaseException) -> tuple[str, int] | None:
+    """('x', pose) or ('l', object) that gtsam's indeterminate-system error names; None for any other error."""
+    m = _INDETERMINATE.search(str(exc))
+    return (m.group(1).lower(), int(m.group(2))) if m else None
+
+
+@dataclass
+class Held:
+    """A variable a graph held with a weak prior: 'x' (pose row) or 'l' (object id of the graph), where gtsam found
+    it indeterminate (`batch solve`, `marginals`, `ISAM2 update`), and the measurements of that object (rows of
+    the problem, when the caller knows them)."""
+
+    kind: str
+    index: int
+    where: str
+    rows: np.ndarray | None = None
+
+
+_HELD: ContextVar[list[Held] | None] = ContextVar("npslam_held", default=None)
+
+
+@contextmanager
+def collect_held() -> Iterator[list[Held]]:
+    """Collect the variables held by the graphs built inside the block."""
+    out: list[Held] = []
+    token = _HELD.set(out)
+    try:
+        yield out
+    finally:
+        _HELD.reset(token)
+
+
+_T = TypeVar("_T")
+
+
 _KERNELS: dict[str, Any] = {
     "cauchy": gtsam.noiseModel.mEstimator.Cauchy,
     "huber": gtsam.noiseModel.mEstimator.Huber,
@@ -47,6 +100,8 @@ class PoseGraph:
         self.pose_ids: list[int] = []
         self.object_ids: list[int] = []
         self._marginals: gtsam.Marginals | None = None
+        self.held: list[Held] = []
+        self.rows_of: Callable[[int], np.ndarray] | None = None  # an object's measurements (rows), for `held`
 
     # -- variables -------------------------------------------------------------------------
     def add_pose(self, i: int, pose: np.ndarray) -> None:
@@ -117,6 +172,51 @@ class PoseGraph:
             noise = gtsam.noiseModel.Robust.Create(_KERNELS[robust].Create(robust_k), noise)
         self.graph.add((gtsam.BearingRangeFactor2D if self.planar else gtsam.BearingRangeFactor3D)(X(i), L(k), bearing, r, noise))
 
+    # -- variables gtsam finds indeterminate -------------------------------------------------
+    def _hold_prior(self, kind: str, index: int, value: Any) -> Any:
+        """The weak prior that holds variable (kind, index) at `value`."""
+        if kind == "l":
+            noise = gtsam.noiseModel.Isotropic.Sigma(2 if self.planar else 3, HOLD_SIGMA)
+            return (gtsam.PriorFactorPoint2 if self.planar else gtsam.PriorFactorPoint3)(L(index), value, noise)
+        noise = gtsam.noiseModel.Isotropic.Sigma(3 if self.planar else 6, HOLD_SIGMA)
+        return (gtsam.PriorFactorPose2 if self.planar else gtsam.PriorFactorPose3)(X(index), value, noise)
+
+    def _value(self, values: Any, kind: str, index: int) -> Any:
+        key = L(index) if kind == "l" else X(index)
+        if kind == "l":
+            return values.atPoint2(key) if self.planar else values.atPoint3(key)
+        return values.atPose2(key) if self.planar else values.atPose3(key)
+
+    def _held(self, exc: RuntimeError, where: str, first: RuntimeError | None) -> tuple[str, int]:
+        """The variable to hold for gtsam's error `exc`, or the first error again when holding cannot help."""
+        var = indeterminate_variable(exc)
+        done = {(h.kind, h.index) for h in self.held}
+        if var is None or var in done or len(self.held) >= MAX_HOLDS:
+            raise first or exc
+        h = Held(var[0], var[1], where, self.rows_of(var[1]) if var[0] == "l" and self.rows_of is not None else None)
+        self.held.append(h)
+        log = _HELD.get()
+        if log is not None:
+            log.append(h)
+        return var
+
+    def _retrying(self, where: str, run: Callable[[], _T]) -> _T:
+        """`run()`, holding each variable gtsam finds indeterminate with a weak prior (in this graph) and trying again."""
+        first: RuntimeError | None = None
+        while True:
+            try:
+                return run()
+            except RuntimeError as exc:
+                kind, index = self._held(exc, where, first)
+                first = first or exc
+                self.graph.add(self._hold_prior(kind, index, self._value(self.values, kind, index)))
+                self._marginals = None
+
+    def _marginals_now(self) -> Any:
+        if self._marginals is None:
+            self._marginals = self._retrying("marginals", lambda: gtsam.Marginals(self.graph, self.values))
+        return self._marginals
+
     # -- solving ---------------------------------------------------------------------------
     def error(self) -> float:
         return float(self.graph.error(self.values))
@@ -128,7 +228,8 @@ class PoseGraph:
         params.setRelativeErrorTol(1e-7)
         params.setAbsoluteErrorTol(1e-9)
         with part("solve"):
-            self.values = gtsam.LevenbergMarquardtOptimizer(self.graph, self.values, params).optimize()
+            self.values = self._retrying("batch solve", lambda: gtsam.LevenbergMarquardtOptimizer(
+                self.graph, self.values, params).optimize())
         self._marginals = None
         return self.error()
 
@@ -151,17 +252,13 @@ class PoseGraph:
     def marginal_covariances(self, poses: Iterable[int], objects: Iterable[int]) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray]]:
         """Marginal covariances of the asked poses (tangent space) and objects (position)."""
         with part("marginals"):
-            if self._marginals is None:
-                self._marginals = gtsam.Marginals(self.graph, self.values)
-            m = self._marginals
+            m = self._marginals_now()
             return ({i: m.marginalCovariance(X(i)) for i in poses}, {k: m.marginalCovariance(L(k)) for k in objects})
 
     def relative_object_covariance(self, a: int, b: int) -> np.ndarray:
         """Covariance of the difference of objects a and b (from their joint marginal)."""
         with part("marginals"):
-            if self._marginals is None:
-                self._marginals = gtsam.Marginals(self.graph, self.values)
-            jm = self._marginals.jointMarginalCovariance(gtsam.KeyVector([L(a), L(b)]))
+            jm = self._marginals_now().jointMarginalCovariance(gtsam.KeyVector([L(a), L(b)]))
         return np.asarray(jm.at(L(a), L(a)) + jm.at(L(b), L(b)) - jm.at(L(a), L(b)) - jm.at(L(b), L(a)))
 
 
@@ -177,17 +274,45 @@ class IncrementalGraph(PoseGraph):
         super().__init__(planar)
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(relinearize_threshold)
+        self._params = params
         self.isam = gtsam.ISAM2(params)
         self.estimate = gtsam.Values()
 
-    def update(self, extra_steps: int = 0) -> None:
-        """Push the buffered factors and values into ISAM2 (the estimate is read lazily, by key)."""
-        with part("solve"):
-            self.isam.update(self.graph, self.values)
-            for _ in range(extra_steps):
-                self.isam.update()
+    def update(self, extra_steps: int = 0) -> list[Held]:
+        """Push the buffered factors and values into ISAM2 (the estimate is read lazily, by key); returns the
+        variables held on the way (a variable gtsam cannot eliminate: `_rebuild`)."""
+        values, n_held = self.values, len(self.held)
+        try:
+            with part("solve"):
+                self.isam.update(self.graph, values)
+                for _ in range(extra_steps):
+                    self.isam.update()
+        except RuntimeError as first:
+            exc = first
+            while True:
+                self._held(exc, "ISAM2 update", first)  # raises `first` where holding cannot help
+                try:
+                    self._rebuild(values)
+                    break
+                except RuntimeError as again:
+                    exc = again
         self.graph = gtsam.NonlinearFactorGraph()
         self.values = gtsam.Values()
+        return self.held[n_held:]
+
+    def _rebuild(self, new_values: Any) -> None:
+        """A new ISAM2 over every factor so far plus the weak priors of the variables held (`held`).
+        ISAM2 has taken the update's factors and values in before it failed, but its Bayes tree is left half
+        re-eliminated: it is refactored from scratch (one batch elimination of the whole graph, rare)."""
+        factors = gtsam.NonlinearFactorGraph(self.isam.getFactorsUnsafe())
+        theta = gtsam.Values(self.isam.getLinearizationPoint())
+        theta.insert_or_assign(new_values)  # in case the update failed before ISAM2 took its values in
+        for h in self.held:
+            factors.add(self._hold_prior(h.kind, h.index, self._value(theta, h.kind, h.index)))
+        with part("solve"):
+            isam = gtsam.ISAM2(self._params)
+            isam.update(factors, theta)
+        self.isam = isam
 
     def solved_pose_matrices(self, n: int) -> np.ndarray:
         """(n, 4, 4) the poses 0..n-1 of ISAM2's current estimate (one read of the whole estimate)."""
@@ -228,7 +353,23 @@ class IncrementalGraph(PoseGraph):
             return np.zeros((0, 0))
         # ISAM2's joint marginal lays its blocks out in the order the keys were asked in
         with part("marginals"):
-            return np.asarray(self.isam.jointMarginalCovariance(gtsam.KeyVector(keys)).fullMatrix())
+            return self._isam_retrying(lambda: np.asarray(self.isam.jointMarginalCovariance(gtsam.KeyVector(keys)).fullMatrix()))
+
+    def marginal(self, kind: str, index: int) -> np.ndarray:
+        """ISAM2's marginal covariance of pose ('x') or object ('l') `index`."""
+        key = X(index) if kind == "x" else L(index)
+        return self._isam_retrying(lambda: np.asarray(self.isam.marginalCovariance(key)))
+
+    def _isam_retrying(self, run: Callable[[], _T]) -> _T:
+        """`run()` on the Bayes tree, holding (and refactoring, `_rebuild`) a variable it finds indeterminate."""
+        first: RuntimeError | None = None
+        while True:
+            try:
+                return run()
+            except RuntimeError as exc:
+                self._held(exc, "marginals", first)
+                first = first or exc
+                self._rebuild(gtsam.Values())
 
     def add_tie(self, a: int, b: int, sigma: float = 0.01) -> None:
         """Objects a and b are one: a zero-offset factor between them (ISAM2 cannot merge variables)."""

@@ -231,6 +231,10 @@ class MapResult:
     method: str = "ol"
     iteration_poses: pd.DataFrame | None = None
     timing: dict[str, Any] | None = None  # wall seconds per part and per iteration (timing.json, never hashed)
+    notes: dict[str, Any] | None = None  # what the solver had to do to go on (solver_notes.json; core.optimize.held_notes)
+
+
+NOTES_FILE = "solver_notes.json"  # MapResult.notes, when the solver held a variable
 
 
 def write_map(result: MapResult, folder: Path) -> list[Path]:
@@ -251,6 +255,9 @@ def write_map(result: MapResult, folder: Path) -> list[Path]:
             written.append(folder / fname)
     write_tum(result.poses, folder / "trajectory.tum")
     written.append(folder / "trajectory.tum")
+    if result.notes:
+        write_json(result.notes, folder / NOTES_FILE)
+        written.append(folder / NOTES_FILE)
     return written
 
 
@@ -278,8 +285,9 @@ def read_map(folder: Path) -> MapResult:
         meta = read_json(manifest, "manifest")
         if meta["stage"] != "fbf-init":
             method = str(meta["config"].get("optimize", {}).get("method", "ol"))
+    notes = json.loads((folder / NOTES_FILE).read_text()) if (folder / NOTES_FILE).exists() else None
     return MapResult(poses, objects, assoc, opt["iterations"], opt["iteration_associations"],
-                     opt["iteration_objects"], method, opt["iteration_poses"])
+                     opt["iteration_objects"], method, opt["iteration_poses"], notes=notes)
 
 
 def write_tum(poses: pd.DataFrame, path: Path) -> None:

@@ -131,7 +131,17 @@ def map_statistics(result: MapResult) -> dict[str, Any]:
     return {"n_objects": len(objs), "n_inliers": int((result.associations["object"] >= 0).sum()),
             "n_measurements": len(result.associations),
             "mean_object_variance": float(var.mean()) if len(var) else float("nan"),
-            "iterations": int(result.iterations["iteration"].max()) if result.iterations is not None else 0}
+            "iterations": int(result.iterations["iteration"].max()) if result.iterations is not None else 0,
+            **held_counts(result)}
+
+
+def held_counts(result: MapResult) -> dict[str, int]:
+    """The variables gtsam found indeterminate that the solver held with a weak prior, in all and per place
+    (solver_notes.json); nothing when it held none."""
+    counts = (result.notes or {}).get("held_counts", {})
+    if not counts:
+        return {}
+    return {"n_held": int(sum(counts.values())), **{f"n_held ({where})": int(n) for where, n in counts.items()}}
 
 
 def evaluate(result: MapResult, log: MeasurementLog, gate: float = 0.5, rpe_delta: float = 10,

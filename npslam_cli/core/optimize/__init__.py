@@ -11,18 +11,21 @@
 from __future__ import annotations
 
 import time
+import warnings
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 import pandas as pd
 
 from npslam_cli.config import Method, OptimizeConfig
 from npslam_cli.core.geometry import POSE_COLUMNS
+from npslam_cli.core.graph import HOLD_SIGMA, Held, collect_held
 from npslam_cli.core.optimize.baselines import run_nn, run_ol, run_oracle, run_r_slam
 from npslam_cli.core.optimize.mu2016 import run_mu2016
 from npslam_cli.core.optimize.np_graph import run_np_graph
 from npslam_cli.core.optimize.problem import Problem, Solution, prepare, solve
-from npslam_cli.errors import MethodError
+from npslam_cli.errors import MethodError, SolverWarning
 from npslam_cli.io.artifacts import MapResult, MeasurementLog
 from npslam_cli.progress import Progress
 from npslam_cli.timing import collect, part
@@ -45,7 +48,7 @@ def optimize(log: MeasurementLog, init_poses: pd.DataFrame, cfg: OptimizeConfig,
     """Run one method on a log, starting from the initialization's poses (`result.timing`: wall
     seconds per part, see npslam_cli.timing)."""
     t0 = time.perf_counter()
-    with collect():
+    with collect(), collect_held() as held:
         with part("prepare"):
             p = prepare(log, cfg)
         poses = init_poses.sort_values("frame")[POSE_COLUMNS].to_numpy(dtype=float)
@@ -54,4 +57,43 @@ def optimize(log: MeasurementLog, init_poses: pd.DataFrame, cfg: OptimizeConfig,
         result = METHODS[cfg.method](p, poses, cfg, progress)
     if result.timing is not None:
         result.timing["seconds"] = round(time.perf_counter() - t0, 6)
+    if held:
+        result.notes = held_notes(p, result, held)
+        for n in result.notes["held"]:
+            warnings.warn(SolverWarning(n["message"]), stacklevel=2)
     return result
+
+
+def held_notes(p: Problem, result: MapResult, held: list[Held]) -> dict[str, Any]:
+    """What the run says of the variables its graphs held (`graph.Held`): one entry per hold (the variable, where
+    gtsam found it indeterminate, the measurements and frames it covers, the object of the final map they
+    belong to, -1 when they are outliers of it, and the warning's text) and the count per place."""
+    frames = p.frames["frame"].to_numpy()
+    final = pd.Series(result.associations["object"].to_numpy(), index=result.associations["det"].to_numpy())
+    out: list[dict[str, Any]] = []
+    for h in held:
+        entry: dict[str, Any] = {"variable": f"{h.kind}{h.index}", "where": h.where}
+        if h.kind == "x":
+            entry["frame"] = int(frames[h.index])
+            what = f"pose x{h.index} (log frame {entry['frame']})"
+            fate = "its estimate is the weak prior's and the odometry's"
+        else:
+            rows = h.rows if h.rows is not None else np.zeros(0, dtype=np.int64)
+            dets = p.det[rows]
+            objs = final.loc[dets].to_numpy() if len(dets) else np.zeros(0, dtype=np.int64)
+            objs = objs[objs >= 0]
+            entry["object"] = int(np.bincount(objs).argmax()) if len(objs) else -1
+            entry["n_measurements"] = len(dets)
+            seen = frames[p.frame_index[rows]] if len(rows) else np.zeros(0, dtype=np.int64)
+            entry["frames"] = [int(seen.min()), int(seen.max())] if len(seen) else []
+            span = f", frames {entry['frames'][0]}-{entry['frames'][1]}" if len(seen) else ""
+            what = f"object l{h.index} of {result.method}'s association ({len(dets)} measurement(s){span})"
+            fate = (f"it is object {entry['object']} of the map" if entry["object"] >= 0
+                    else "its measurements are outliers of the map")
+        entry["message"] = (f"{result.method}: gtsam found {what} indeterminate ({h.where}): held with a weak prior "
+                            f"({HOLD_SIGMA:g} m) and the run went on; {fate}")
+        out.append(entry)
+    counts: dict[str, int] = {}
+    for e in out:
+        counts[e["where"]] = counts.get(e["where"], 0) + 1
+    return {"held": out, "held_counts": counts}

@@ -13,9 +13,9 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial import cKDTree
-from scipy.stats import chi2
 
 from npslam_cli.core.class_model import log_predictive
+from npslam_cli.core.optimize.scores import chi2
 from npslam_cli.timing import timed
 
 

@@ -6,11 +6,11 @@ from __future__ import annotations
 import time
 
 import numpy as np
-from scipy.stats import chi2
 
 from npslam_cli.config import OptimizeConfig
 from npslam_cli.core.class_model import dirichlet_prior, label_evidence
 from npslam_cli.core.optimize.problem import Problem, solve, solve_incremental
+from npslam_cli.core.optimize.scores import chi2
 from npslam_cli.core.optimize.tables import finish, iteration_frames, record, tables
 from npslam_cli.errors import MethodError
 from npslam_cli.io.artifacts import MapResult

@@ -24,7 +24,6 @@ import numpy as np
 from scipy.sparse import csr_matrix
 
 from npslam_cli.core.class_model import class_posterior
-from npslam_cli.core.graph import X
 from npslam_cli.core.optimize.closures import Pending
 from npslam_cli.core.optimize.negative import log_missed
 from npslam_cli.core.optimize.scores import class_join, class_new, crp_join, crp_new
@@ -88,7 +87,7 @@ def look(rp: _Replay, t: int, upto: int) -> Look:
         ok = cj_all - cn > np.log(cfg.class_gate)
         ids, cj_all = ids[ok], cj_all[ok]
     if len(ids):
-        px = float(np.linalg.eigvalsh(rp.g.isam.marginalCovariance(X(rf)))[-1])
+        px = float(np.linalg.eigvalsh(rp.g.marginal("x", rf))[-1])
         lever = 1.0 + float(o @ o)
         # Two cheap upper bounds on the relative covariance: Var(a - b) <= 2 Var(a) + 2 Var(b) from the
         # absolute marginals, and the odometry drift since the object was last seen (more data only shrinks it)

@@ -144,6 +144,8 @@ def batch_solve(p: Problem, poses: np.ndarray, assign: np.ndarray, objs: ObjectS
                 max_iterations: int) -> tuple[np.ndarray, float]:
     """The published solve; poses are returned and the graph's objects' positions written back."""
     g = PoseGraph(p.planar)
+    rows = assign.copy()
+    g.rows_of = lambda k: np.flatnonzero(rows == k)
     for t, row in enumerate(poses):
         g.add_pose(t, row)
     g.add_prior(0, p.odometry[0], p.prior_sigma)

@@ -136,6 +136,8 @@ def solve(p: Problem, poses: np.ndarray, assign: np.ndarray, cfg: OptimizeConfig
           robust: str | None = None, robust_k: float | None = None) -> Solution:
     """Poses and object locations given the association (assign = -1 leaves a measurement out)."""
     g = PoseGraph(p.planar)
+    rows = assign.copy()
+    g.rows_of = lambda k: np.flatnonzero(rows == k)
     for t, row in enumerate(poses):
         g.add_pose(t, row)
     g.add_prior(0, p.odometry[0], p.prior_sigma)
@@ -176,6 +178,7 @@ def solve_incremental(p: Problem, poses: np.ndarray, assign: np.ndarray, cfg: Op
     from npslam_cli.core.graph import IncrementalGraph
 
     g = IncrementalGraph(p.planar)
+    g.rows_of = lambda k: np.flatnonzero(assign == k)
     rel = np.linalg.inv(to_matrices(p.odometry)[:-1]) @ to_matrices(p.odometry)[1:]
     g.add_pose(0, p.odometry[0])
     g.add_prior(0, p.odometry[0], p.prior_sigma)
@@ -263,6 +266,7 @@ def object_covariances(p: Problem, poses: np.ndarray, rows: np.ndarray, location
     out = np.zeros((K, d, d))
     if len(multi):
         g = PoseGraph(p.planar)
+        g.rows_of = lambda k: np.flatnonzero(rows == k)
         for t, row in enumerate(poses):
             g.add_pose(t, row)
         g.add_prior(0, p.odometry[0], p.prior_sigma)

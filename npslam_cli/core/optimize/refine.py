@@ -17,12 +17,11 @@ from __future__ import annotations
 
 import numpy as np
 from scipy.spatial import cKDTree
-from scipy.stats import chi2
 
 from npslam_cli.config import OptimizeConfig
 from npslam_cli.core.class_model import class_posterior
 from npslam_cli.core.optimize.problem import Problem, Solution
-from npslam_cli.core.optimize.scores import merge_log_odds
+from npslam_cli.core.optimize.scores import chi2, merge_log_odds
 from npslam_cli.timing import timed
 
 

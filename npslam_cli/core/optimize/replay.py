@@ -7,18 +7,17 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.stats import chi2
 
 from npslam_cli.config import OptimizeConfig
 from npslam_cli.core.class_model import class_posterior
 from npslam_cli.core.geometry import from_matrices, sensor_to_world, to_matrices
-from npslam_cli.core.graph import IncrementalGraph, L
+from npslam_cli.core.graph import IncrementalGraph
 from npslam_cli.core.optimize.candidates import group, look
 from npslam_cli.core.optimize.closures import NEW, decide
 from npslam_cli.core.optimize.negative import Evidence, View
 from npslam_cli.core.optimize.object_index import ObjectIndex
 from npslam_cli.core.optimize.problem import Problem
-from npslam_cli.core.optimize.scores import Drift
+from npslam_cli.core.optimize.scores import Drift, chi2
 from npslam_cli.core.optimize.tracklets import Tracklets
 
 RECENT = 500  # frames: solved objects seen this recently are read again after every update (positions)
@@ -57,6 +56,7 @@ class _Replay:
         self.p, self.tr, self.ev, self.alpha, self.cfg, self.log_p0 = p, tr, ev, alpha, cfg, log_p0
         self.d = p.dim
         self.g = IncrementalGraph(p.planar)
+        self.g.rows_of = lambda k: np.array(self.objects[k].members, dtype=np.int64)
         self.rel = np.linalg.inv(to_matrices(p.odometry)[:-1]) @ to_matrices(p.odometry)[1:]
         self.drift = Drift(poses0[:, : self.d], p.sigma_xy, p.sigma_theta)
         self.objects: list[MapObject] = []
@@ -245,7 +245,7 @@ class _Replay:
     def refresh(self, touched: set[int]) -> None:
         for k in touched:
             if self.solved(k) and self.alive(k):
-                self.objects[k].bound = float(np.linalg.eigvalsh(self.g.isam.marginalCovariance(L(k)))[-1])
+                self.objects[k].bound = float(np.linalg.eigvalsh(self.g.marginal("l", k))[-1])
                 self.ix.bound[k] = self.objects[k].bound
 
     # -- decisions ------------------------------------------------------------------------------

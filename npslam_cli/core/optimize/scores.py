@@ -4,7 +4,19 @@ Gaussian location evidence and the odometry drift that bounds relative uncertain
 from __future__ import annotations
 
 import numpy as np
-from scipy.special import gammaln
+from scipy.special import gammaincinv, gammaln
+
+
+class _Chi2:
+    """The chi-square quantiles the gates use: scipy.stats.chi2.ppf's own formula (2 P^-1(df/2, q), bit for bit)
+    without importing scipy.stats, which costs a process about half a second of its start."""
+
+    @staticmethod
+    def ppf(q: float, df: int) -> float:
+        return float(2.0 * gammaincinv(0.5 * df, q))
+
+
+chi2 = _Chi2()
 
 
 def log_mvbeta(a: np.ndarray) -> np.ndarray:

@@ -16,11 +16,10 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
-from scipy.stats import chi2
 
 from npslam_cli.core.class_model import log_predictive
 from npslam_cli.core.optimize.problem import Problem
-from npslam_cli.core.optimize.scores import Drift, log_gauss, mahalanobis2
+from npslam_cli.core.optimize.scores import Drift, chi2, log_gauss, mahalanobis2
 from npslam_cli.timing import timed
 
 RECENT = 5  # a tracklet's position is the mean of its last RECENT detections (the least drift)

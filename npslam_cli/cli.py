@@ -35,6 +35,8 @@ ConfigOpt = Annotated[Path | None, typer.Option("--config", "-c", help="YAML con
 SetOpt = Annotated[list[str] | None, typer.Option("--set", help="override one setting: section.key=value "
                                                   "(repeatable), e.g. --set optimize.tau=0.6", rich_help_panel="Config")]
 ForceOpt = Annotated[bool, typer.Option("--force", help="replace an existing output folder", rich_help_panel="Output")]
+ViewerOpt = Annotated[bool, typer.Option("--viewer/--no-viewer", help="write the MCAP viewer files (--no-viewer: "
+                                         "only the tables)", rich_help_panel="Output")]
 StaleOpt = Annotated[bool, typer.Option("--allow-stale", help="use inputs made from files that changed since (warn, "
                                         "do not stop)", rich_help_panel="Input")]
 # config.Method's names for the help (config is not imported for --help, which stays instant; test_config checks them)
@@ -179,6 +181,7 @@ def simulate_cmd(
     config: ConfigOpt = None,
     sets: SetOpt = None,
     force: ForceOpt = False,
+    viewer: ViewerOpt = True,
 ) -> None:
     """The paper's simulation as a measurement log with ground truth.
 
@@ -189,7 +192,7 @@ def simulate_cmd(
 
     with error_boundary():
         cfg = _config(config, sets, simulate={"seed": seed, "preset": preset})
-        log = pipeline.simulate(cfg, out, force)
+        log = pipeline.simulate(cfg, out, force, viewer=viewer)
         print_log_summary(out_console, log, out)
 
 
@@ -244,6 +247,7 @@ def fbf_init_cmd(
     config: ConfigOpt = None,
     sets: SetOpt = None,
     force: ForceOpt = False,
+    viewer: ViewerOpt = True,
 ) -> None:
     """Frame-by-frame initialization: dead reckoning, one object per detection.
 
@@ -253,7 +257,7 @@ def fbf_init_cmd(
     from npslam_cli.reporting.tables import print_map_summary
 
     with error_boundary():
-        result = pipeline.fbf_init(_config(config, sets), log, out, force)
+        result = pipeline.fbf_init(_config(config, sets), log, out, force, viewer=viewer)
         print_map_summary(out_console, {"fbf": result}, out)
 
 
@@ -267,6 +271,7 @@ def optimize_cmd(
     sets: SetOpt = None,
     force: ForceOpt = False,
     allow_stale: StaleOpt = False,
+    viewer: ViewerOpt = True,
 ) -> None:
     """The nonparametric pose graph (DP association + gtsam) or one of its baselines.
 
@@ -279,7 +284,7 @@ def optimize_cmd(
         cfg = _config(config, sets, optimize={"method": method})
         with _progress() as progress:
             result = pipeline.optimize_run(cfg, init, out, log_dir=log, force=force, progress=progress,
-                                           allow_stale=allow_stale)
+                                           allow_stale=allow_stale, viewer=viewer)
         print_map_summary(out_console, {cfg.optimize.method: result}, out)
 
 
@@ -335,6 +340,7 @@ def run_cmd(
     config: ConfigOpt = None,
     sets: SetOpt = None,
     force: ForceOpt = False,
+    viewer: ViewerOpt = True,
 ) -> None:
     """All stages: \\[simulate] -> fbf-init -> optimize (each method) -> metrics table.
 
@@ -346,7 +352,7 @@ def run_cmd(
     with error_boundary():
         cfg = _config(config, sets, simulate={"seed": seed, "preset": preset}, run={"methods": methods})
         with _progress() as progress:
-            summary = pipeline.run(cfg, out, log, force=force, progress=progress)
+            summary = pipeline.run(cfg, out, log, force=force, progress=progress, viewer=viewer)
         print_metrics(out_console, summary.metrics, out, summary.report.skipped)
         out_console.print(f"report: {out / 'report' / 'report.html'}")
 

@@ -77,8 +77,9 @@ def gt_alignment(poses: Any, log: MeasurementLog) -> Any:
         return None
 
 
-def simulate(cfg: NpslamConfig, out: Path, force: bool = False) -> MeasurementLog:
-    """`npslam simulate`: the paper's simulation as a measurement log with ground truth."""
+def simulate(cfg: NpslamConfig, out: Path, force: bool = False, viewer: bool = True) -> MeasurementLog:
+    """`npslam simulate`: the paper's simulation as a measurement log with ground truth (`viewer`: with
+    measurements.mcap)."""
     from npslam_cli.sources.simulate import simulate as run_simulation
 
     inputs = _sources(cfg)
@@ -88,7 +89,8 @@ def simulate(cfg: NpslamConfig, out: Path, force: bool = False) -> MeasurementLo
             raise ConfigError("simulate: the scene gives no measurements (raise simulate.max_range, fov_deg or p_detect)")
         log = check_log(log, inputs[0] if inputs else Path(out))
         write_log(log, tmp)
-        write_measurement_mcap(log, tmp / "measurements.mcap", gt_alignment=gt_alignment(log.odometry, log))
+        if viewer:
+            write_measurement_mcap(log, tmp / "measurements.mcap", gt_alignment=gt_alignment(log.odometry, log))
         write_manifest(tmp, "simulate", inputs, cfg, sections=SECTIONS["simulate"])
     return log
 
@@ -142,14 +144,15 @@ def load_log(folder: Path) -> MeasurementLog:
     return check_log(load_dataset(folder), folder)
 
 
-def fbf_init(cfg: NpslamConfig, log_dir: Path, out: Path, force: bool = False) -> MapResult:
-    """`npslam fbf-init`: dead-reckoned poses and one object per detection."""
+def fbf_init(cfg: NpslamConfig, log_dir: Path, out: Path, force: bool = False, viewer: bool = True) -> MapResult:
+    """`npslam fbf-init`: dead-reckoned poses and one object per detection (`viewer`: with map.mcap)."""
     with output_folder(out, force, [Path(log_dir)]) as tmp:
         log = load_log(log_dir)
         p = prepare(log, cfg.optimize)
         result = run_ol(p, p.odometry, cfg.optimize)
         write_map(result, tmp)
-        write_map_mcap(result, log, tmp / "map.mcap", gt_alignment(result.poses, log))
+        if viewer:
+            write_map_mcap(result, log, tmp / "map.mcap", gt_alignment(result.poses, log))
         write_manifest(tmp, "fbf-init", [Path(log_dir)], cfg, log=Path(log_dir), sections=SECTIONS["fbf-init"])
     return result
 
@@ -164,9 +167,11 @@ def _log_of(init_dir: Path) -> Path:
 
 
 def optimize_run(cfg: NpslamConfig, init_dir: Path, out: Path, log_dir: Path | None = None,
-                 force: bool = False, progress: Progress | None = None, allow_stale: bool = False) -> MapResult:
+                 force: bool = False, progress: Progress | None = None, allow_stale: bool = False,
+                 viewer: bool = True) -> MapResult:
     """`npslam optimize`: one method (np-graph or a baseline) from an initialization (stops when the
-    initialization's inputs changed since it was made, or `log_dir` is not its log; `allow_stale`: warn)."""
+    initialization's inputs changed since it was made, or `log_dir` is not its log; `allow_stale`: warn;
+    `viewer`: with map.mcap)."""
     log_dir = Path(log_dir) if log_dir is not None else _log_of(init_dir)
     with output_folder(out, force, [log_dir, Path(init_dir)]) as tmp:
         check_provenance(Path(init_dir), allow_stale)
@@ -178,7 +183,8 @@ def optimize_run(cfg: NpslamConfig, init_dir: Path, out: Path, log_dir: Path | N
         result = solve_or_explain(log, init.poses, cfg.optimize, progress)
         t0 = time.perf_counter()
         write_map(result, tmp)
-        write_map_mcap(result, log, tmp / "map.mcap", gt_alignment(result.poses, log))
+        if viewer:
+            write_map_mcap(result, log, tmp / "map.mcap", gt_alignment(result.poses, log))
         timing = dict(result.timing or {})
         timing["parts"] = {"read": round(t_read, 6), **timing.get("parts", {}), "write": round(time.perf_counter() - t0, 6)}
         write_json(timing, tmp / "timing.json")  # wall times: beside the result, never hashed
@@ -227,9 +233,9 @@ class RunSummary:
 
 
 def run(cfg: NpslamConfig, out: Path, log_dir: Path | None = None, methods: Sequence[str] | None = None,
-        force: bool = False, progress: Progress | None = None) -> RunSummary:
+        force: bool = False, progress: Progress | None = None, viewer: bool = True) -> RunSummary:
     """`npslam run`: [simulate] -> fbf-init -> optimize (each of `run.methods`, or `methods`) -> report, under
-    one folder."""
+    one folder (`viewer`: with the MCAP files)."""
     from npslam_cli.config import with_methods
     from npslam_cli.reporting.pages import build_report
 
@@ -237,20 +243,21 @@ def run(cfg: NpslamConfig, out: Path, log_dir: Path | None = None, methods: Sequ
         cfg = with_methods(cfg, list(methods))
     with output_folder(out, force, [Path(log_dir)] if log_dir is not None else _sources(cfg)) as tmp:
         if log_dir is None:
-            log = simulate(cfg, tmp / "log")
+            log = simulate(cfg, tmp / "log", viewer=viewer)
             src = tmp / "log"
         else:
             log = load_log(log_dir)
             src = Path(log_dir)
-        init = fbf_init(cfg, src, tmp / "fbf")
+        init = fbf_init(cfg, src, tmp / "fbf", viewer=viewer)
         results: dict[str, MapResult] = {}
         for m in cfg.run.methods:
             if m == "oracle" and "gt_object" not in log.measurements.columns:
                 continue
             mcfg = cfg.model_copy(update={"optimize": cfg.optimize.model_copy(update={"method": m})})
-            results[m] = optimize_run(mcfg, tmp / "fbf", tmp / f"optimize-{m}", log_dir=src, progress=progress)
+            results[m] = optimize_run(mcfg, tmp / "fbf", tmp / f"optimize-{m}", log_dir=src, progress=progress,
+                                      viewer=viewer)
         (tmp / "report").mkdir()
-        rep = build_report(cfg, log, results, tmp / "report", init)
+        rep = build_report(cfg, log, results, tmp / "report", init, viewer=viewer)
         write_manifest(tmp / "report", "report", [tmp / f"optimize-{m}" for m in results] + [tmp / "fbf"], cfg, log=src,
                        sections=SECTIONS["report"])
         write_json({"methods": rep.metrics, "skipped": rep.skipped}, tmp / "metrics.json")

@@ -177,3 +177,16 @@ def test_trajectory_topic_evo_reads(paper_log, tmp_path):
     tum = np.loadtxt(next(tmp_path.glob("*.tum")))
     assert len(tum) == len(res.poses)
     np.testing.assert_allclose(tum[:, 1:4], res.poses[["x", "y", "z"]].to_numpy(), atol=1e-6)
+
+
+def test_shipped_message_definitions_are_rosbags_own():
+    """msgdefs.json (what the writers register, so that a process never builds rosbags' typestore to write a map)
+    holds exactly what rosbags generates for each message, and every message the map and log writers use."""
+    import json
+
+    from npslam_cli.io import mcap as m
+
+    shipped = json.loads(m.MSGDEFS_FILE.read_text())
+    assert {m.MARKERS, m.PATH, m.TF, m.POSE_STAMPED, m.SCENE, m.ANNOTATIONS} <= set(shipped)
+    for name, text in shipped.items():
+        assert text == m.generated_msgdef(name), name

@@ -63,6 +63,7 @@ class Held:
     index: int
     where: str
     rows: np.ndarray | None = None
+    remedy: str = "weak prior"  # or "QR": ISAM2 refactored with QR instead of Cholesky, nothing held
 
 
 _HELD: ContextVar[list[Held] | None] = ContextVar("npslam_held", default=None)
@@ -187,13 +188,14 @@ class PoseGraph:
             return values.atPoint2(key) if self.planar else values.atPoint3(key)
         return values.atPose2(key) if self.planar else values.atPose3(key)
 
-    def _held(self, exc: RuntimeError, where: str, first: RuntimeError | None) -> tuple[str, int]:
+    def _held(self, exc: RuntimeError, where: str, first: RuntimeError | None, remedy: str = "weak prior") -> tuple[str, int]:
         """The variable to hold for gtsam's error `exc`, or the first error again when holding cannot help."""
         var = indeterminate_variable(exc)
-        done = {(h.kind, h.index) for h in self.held}
-        if var is None or var in done or len(self.held) >= MAX_HOLDS:
+        done = {(h.kind, h.index) for h in self.held if h.remedy == "weak prior"}
+        if var is None or var in done or len(done) >= MAX_HOLDS:
             raise first or exc
-        h = Held(var[0], var[1], where, self.rows_of(var[1]) if var[0] == "l" and self.rows_of is not None else None)
+        h = Held(var[0], var[1], where, self.rows_of(var[1]) if var[0] == "l" and self.rows_of is not None else None,
+                 remedy)
         self.held.append(h)
         log = _HELD.get()
         if log is not None:
@@ -290,15 +292,34 @@ class IncrementalGraph(PoseGraph):
         except RuntimeError as first:
             exc = first
             while True:
-                self._held(exc, "ISAM2 update", first)  # raises `first` where holding cannot help
+                self._remedy(exc, "ISAM2 update", first)  # raises `first` where nothing can help
                 try:
                     self._rebuild(values)
+                    self._check_determined()
                     break
                 except RuntimeError as again:
                     exc = again
         self.graph = gtsam.NonlinearFactorGraph()
         self.values = gtsam.Values()
         return self.held[n_held:]
+
+    def _remedy(self, exc: RuntimeError, where: str, first: RuntimeError | None) -> None:
+        """What the next `_rebuild` does about gtsam's error: first QR instead of Cholesky (a long chain's
+        information can be too poorly conditioned for Cholesky, which squares the condition number, while every
+        variable is determined), then a weak prior on each variable QR cannot eliminate either."""
+        if self._params.getFactorization() != "QR":
+            self._held(exc, where, first, "QR")
+            self._params.setFactorization("QR")
+        else:
+            self._held(exc, where, first)
+
+    def _check_determined(self) -> None:
+        """After QR took over from Cholesky: the variable Cholesky failed on has a finite marginal (QR does not
+        raise on a variable its factors leave undetermined, it gives it an infinite one), else gtsam's error for it."""
+        h = self.held[-1]
+        key = L(h.index) if h.kind == "l" else X(h.index)
+        if h.remedy == "QR" and not np.isfinite(np.asarray(self.isam.marginalCovariance(key))).all():
+            raise RuntimeError(f"Indeterminate linear system (QR) (Symbol: {h.kind}{h.index})")
 
     def _rebuild(self, new_values: Any) -> None:
         """A new ISAM2 over every factor so far plus the weak priors of the variables held (`held`).
@@ -308,7 +329,8 @@ class IncrementalGraph(PoseGraph):
         theta = gtsam.Values(self.isam.getLinearizationPoint())
         theta.insert_or_assign(new_values)  # in case the update failed before ISAM2 took its values in
         for h in self.held:
-            factors.add(self._hold_prior(h.kind, h.index, self._value(theta, h.kind, h.index)))
+            if h.remedy == "weak prior":
+                factors.add(self._hold_prior(h.kind, h.index, self._value(theta, h.kind, h.index)))
         with part("solve"):
             isam = gtsam.ISAM2(self._params)
             isam.update(factors, theta)
@@ -367,9 +389,10 @@ class IncrementalGraph(PoseGraph):
             try:
                 return run()
             except RuntimeError as exc:
-                self._held(exc, "marginals", first)
+                self._remedy(exc, "marginals", first)
                 first = first or exc
                 self._rebuild(gtsam.Values())
+                self._check_determined()
 
     def add_tie(self, a: int, b: int, sigma: float = 0.01) -> None:
         """Objects a and b are one: a zero-offset factor between them (ISAM2 cannot merge variables)."""

@@ -118,9 +118,25 @@ def typestore() -> Any:
     return ts
 
 
+# The definitions of the messages npslam writes, as `generated_msgdef` gives them, shipped with the package:
+# building rosbags' typestore costs a process about a second, more than writing a map.mcap (test_mcap checks the
+# file against rosbags)
+MSGDEFS_FILE = Path(__file__).with_name("msgdefs.json")
+
+
+@cache
+def _shipped_msgdefs() -> dict[str, str]:
+    return dict(json.loads(MSGDEFS_FILE.read_text())) if MSGDEFS_FILE.exists() else {}
+
+
 @cache
 def msgdef(name: str) -> str:
     """The ROS 2 definition text of a standard message, as an MCAP ros2msg schema needs it."""
+    return _shipped_msgdefs().get(name) or generated_msgdef(name)
+
+
+def generated_msgdef(name: str) -> str:
+    """`msgdef` from rosbags' typestore (what msgdefs.json holds for the messages npslam writes)."""
     text: str = typestore().generate_msgdef(name)[0]
     # rosbags writes the ROS 1 builtins `time`/`duration`; ROS 2 spells them as messages.
     text = re.sub(r"^time(\[\])? ", r"builtin_interfaces/Time\1 ", text, flags=re.M)

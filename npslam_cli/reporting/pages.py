@@ -381,9 +381,9 @@ def html_page(rep: Report, figure_dir: Path) -> str:
 
 
 def build_report(cfg: NpslamConfig, log: MeasurementLog, results: dict[str, MapResult], folder: Path,
-                 fbf: MapResult | None = None) -> Report:
+                 fbf: MapResult | None = None, viewer: bool = True) -> Report:
     """Metrics, figures, pages and map.mcap for `results` (all on `log`), written into `folder` (`fbf`: the
-    fbf-init output for Figure 2, when it is not among the results)."""
+    fbf-init output for Figure 2, when it is not among the results; `viewer`: with map.mcap)."""
     from npslam_cli.io.mcap import write_report_mcap
     from npslam_cli.reporting.metrics import alignment, evaluate
 
@@ -405,5 +405,6 @@ def build_report(cfg: NpslamConfig, log: MeasurementLog, results: dict[str, MapR
     # each method's ground truth tied to map by the alignment its metrics used
     aligned = {n: alignment(r.poses, log.gt_poses, cfg.report.align, log.planar)[1] if log.gt_poses is not None else None
                for n, r in results.items()}
-    write_report_mcap(results, log, folder / "map.mcap", aligned)
+    if viewer:
+        write_report_mcap(results, log, folder / "map.mcap", aligned)
     return rep

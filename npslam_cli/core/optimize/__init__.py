@@ -76,7 +76,7 @@ def held_notes(p: Problem, result: MapResult, held: list[Held]) -> dict[str, Any
         if h.kind == "x":
             entry["frame"] = int(frames[h.index])
             what = f"pose x{h.index} (log frame {entry['frame']})"
-            fate = "its estimate is the weak prior's and the odometry's"
+            fate = "nothing is held" if h.remedy == "QR" else "its estimate is the weak prior's and the odometry's"
         else:
             rows = h.rows if h.rows is not None else np.zeros(0, dtype=np.int64)
             dets = p.det[rows]
@@ -90,10 +90,17 @@ def held_notes(p: Problem, result: MapResult, held: list[Held]) -> dict[str, Any
             what = f"object l{h.index} of {result.method}'s association ({len(dets)} measurement(s){span})"
             fate = (f"it is object {entry['object']} of the map" if entry["object"] >= 0
                     else "its measurements are outliers of the map")
-        entry["message"] = (f"{result.method}: gtsam found {what} indeterminate ({h.where}): held with a weak prior "
-                            f"({HOLD_SIGMA:g} m) and the run went on; {fate}")
+        entry["remedy"] = h.remedy
+        if h.remedy == "QR":
+            entry["message"] = (f"{result.method}: ISAM2's Cholesky factorization found the system indeterminate near {what} "
+                                f"({h.where}; the long chain's information too poorly conditioned for it): refactored with QR "
+                                f"and the run went on; {fate}")
+        else:
+            entry["message"] = (f"{result.method}: gtsam found {what} indeterminate ({h.where}): held with a weak prior "
+                                f"({HOLD_SIGMA:g} m) and the run went on; {fate}")
         out.append(entry)
     counts: dict[str, int] = {}
     for e in out:
-        counts[e["where"]] = counts.get(e["where"], 0) + 1
+        key = f"{e['where']}, {e['remedy']}"
+        counts[key] = counts.get(key, 0) + 1
     return {"held": out, "held_counts": counts}

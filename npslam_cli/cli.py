@@ -63,6 +63,8 @@ ConfigOpt = Annotated[Path | None, typer.Option("--config", "-c", help="YAML con
 SetOpt = Annotated[list[str] | None, typer.Option("--set", help="override one setting: section.key=value "
                                                   "(repeatable), e.g. --set optimize.tau=0.6", rich_help_panel="Config")]
 ForceOpt = Annotated[bool, typer.Option("--force", help="replace an existing output folder", rich_help_panel="Output")]
+ViewerOpt = Annotated[bool, typer.Option("--viewer/--no-viewer", help="write the MCAP viewer files (--no-viewer: "
+                                         "only the tables)", rich_help_panel="Output")]
 StaleOpt = Annotated[bool, typer.Option("--allow-stale", help="use inputs made from files that changed since (warn, "
                                         "do not stop)", rich_help_panel="Input")]
 # config.Method's names for the help (config is not imported for --help, which stays instant; test_config checks them)
@@ -117,12 +119,12 @@ def error_boundary() -> Iterator[None]:
     import signal
     import warnings
 
-    from npslam_cli.errors import Interrupted, NpslamError, StaleInputWarning
+    from npslam_cli.errors import Interrupted, NpslamError, NpslamWarning
 
     shown = warnings.showwarning
 
     def show(message: Warning | str, category: type[Warning], *args: Any, **kwargs: Any) -> None:
-        if issubclass(category, StaleInputWarning):
+        if issubclass(category, NpslamWarning):
             _say("warning", str(message))
         else:
             shown(message, category, *args, **kwargs)
@@ -130,7 +132,7 @@ def error_boundary() -> Iterator[None]:
     try:
         with warnings.catch_warnings(), _signals_as_interrupts():
             warnings.showwarning = show
-            warnings.simplefilter("always", StaleInputWarning)
+            warnings.simplefilter("always", NpslamWarning)
             yield
     except NpslamError as exc:
         _say("error", str(exc))
@@ -208,6 +210,7 @@ def simulate_cmd(
     config: ConfigOpt = None,
     sets: SetOpt = None,
     force: ForceOpt = False,
+    viewer: ViewerOpt = True,
 ) -> None:
     """The paper's simulation as a measurement log with ground truth.
 
@@ -218,7 +221,7 @@ def simulate_cmd(
 
     with error_boundary():
         cfg = _config(config, sets, simulate={"seed": seed, "preset": preset})
-        log = pipeline.simulate(cfg, out, force)
+        log = pipeline.simulate(cfg, out, force, viewer=viewer)
         print_log_summary(out_console, log, out)
 
 
@@ -273,6 +276,7 @@ def fbf_init_cmd(
     config: ConfigOpt = None,
     sets: SetOpt = None,
     force: ForceOpt = False,
+    viewer: ViewerOpt = True,
 ) -> None:
     """Frame-by-frame initialization: dead reckoning, one object per detection.
 
@@ -282,7 +286,7 @@ def fbf_init_cmd(
     from npslam_cli.reporting.tables import print_map_summary
 
     with error_boundary():
-        result = pipeline.fbf_init(_config(config, sets), log, out, force)
+        result = pipeline.fbf_init(_config(config, sets), log, out, force, viewer=viewer)
         print_map_summary(out_console, {"fbf": result}, out)
 
 
@@ -296,6 +300,7 @@ def optimize_cmd(
     sets: SetOpt = None,
     force: ForceOpt = False,
     allow_stale: StaleOpt = False,
+    viewer: ViewerOpt = True,
 ) -> None:
     """The nonparametric pose graph (DP association + gtsam) or one of its baselines.
 
@@ -308,7 +313,7 @@ def optimize_cmd(
         cfg = _config(config, sets, optimize={"method": method})
         with _progress() as progress:
             result = pipeline.optimize_run(cfg, init, out, log_dir=log, force=force, progress=progress,
-                                           allow_stale=allow_stale)
+                                           allow_stale=allow_stale, viewer=viewer)
         print_map_summary(out_console, {cfg.optimize.method: result}, out)
 
 
@@ -364,6 +369,7 @@ def run_cmd(
     config: ConfigOpt = None,
     sets: SetOpt = None,
     force: ForceOpt = False,
+    viewer: ViewerOpt = True,
 ) -> None:
     """All stages: \\[simulate] -> fbf-init -> optimize (each method) -> metrics table.
 
@@ -380,7 +386,7 @@ def run_cmd(
                               "(drop them, or drop the log)")
         cfg = _config(config, sets, simulate={"seed": seed, "preset": preset}, run={"methods": methods})
         with _progress() as progress:
-            summary = pipeline.run(cfg, out, log, force=force, progress=progress)
+            summary = pipeline.run(cfg, out, log, force=force, progress=progress, viewer=viewer)
         print_metrics(out_console, summary.metrics, out, summary.report.skipped)
         out_console.print(f"report: {out / 'report' / 'report.html'}")
 

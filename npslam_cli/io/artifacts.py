@@ -255,6 +255,10 @@ class MapResult:
     timing: dict[str, Any] | None = None  # wall seconds per part and per iteration (timing.json, never hashed)
     noise: dict[str, Any] | None = None  # the noise the method estimated, beside the stated (noise.json; np-graph)
     log_digest: str | None = None  # the API's: `log_digest` of the in-memory log it was made from (a folder: its manifest)
+    notes: dict[str, Any] | None = None  # what the solver had to do to go on (solver_notes.json; core.optimize.held_notes)
+
+
+NOTES_FILE = "solver_notes.json"  # MapResult.notes, when the solver held a variable
 
 
 def log_digest(log: MeasurementLog) -> str:
@@ -291,6 +295,9 @@ def write_map(result: MapResult, folder: Path) -> list[Path]:
     if result.noise is not None:
         (folder / "noise.json").write_text(json.dumps(result.noise, indent=2, sort_keys=True, allow_nan=False) + "\n")
         written.append(folder / "noise.json")
+    if result.notes:
+        write_json(result.notes, folder / NOTES_FILE)
+        written.append(folder / NOTES_FILE)
     return written
 
 
@@ -318,8 +325,9 @@ def read_map(folder: Path) -> MapResult:
         meta = read_json(manifest, "manifest")
         method = "ol" if meta["stage"] == "fbf-init" else str(meta["config"].get("optimize", {}).get("method", "ol"))
     noise = read_json(folder / "noise.json", "noise") if (folder / "noise.json").exists() else None
+    notes = json.loads((folder / NOTES_FILE).read_text()) if (folder / NOTES_FILE).exists() else None
     return MapResult(poses, objects, assoc, opt["iterations"], opt["iteration_associations"],
-                     opt["iteration_objects"], method, opt["iteration_poses"], noise=noise)
+                     opt["iteration_objects"], method, opt["iteration_poses"], noise=noise, notes=notes)
 
 
 def write_tum(poses: pd.DataFrame, path: Path) -> None:

@@ -23,6 +23,10 @@ VALUES: dict[str, tuple[float, str]] = {}  # measurements that are not timings (
 # (label, numerator, denominator, target: the ratio should stay at or below it, or None)
 RATIOS: list[tuple[str, str, str, float | None]] = [
     ("np-graph / mu2016, `npslam optimize` process, paper seed 0", "process np-graph", "process mu2016", 1.0),
+    ("np-graph `npslam optimize` / the plain gtsam script of the published rules, paper seed 0", "process np-graph",
+     "process plain mu2016 script", 1.2),
+    ("np-graph `npslam optimize --no-viewer` / the plain script, paper seed 0", "process np-graph --no-viewer",
+     "process plain mu2016 script", 1.2),
     ("np-graph / oracle, in-process optimize, tiles K=10 seed 0", "tiles np-graph", "tiles oracle", 5.0),
 ]
 # (label, numerator, denominator, target: the ratio should reach at least it); a rate as a ratio of
@@ -37,7 +41,7 @@ RATIOS_AT_LEAST: list[tuple[str, str, str, float]] = [
 ]
 # (label, key, target: the mean should stay at or below it, seconds)
 LIMITS: list[tuple[str, str, float]] = [
-    ("`npslam --help`", "startup: npslam --help", 0.5),
+    ("`npslam --help`", "startup: npslam --help", 0.3),
     ("`npslam optimize --help`", "startup: npslam optimize --help", 0.5),
 ]
 

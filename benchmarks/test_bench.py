@@ -5,6 +5,7 @@ oracle). benchmarks/conftest.py writes the timings and ratios to runs/bench/summ
 from __future__ import annotations
 
 import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -90,6 +91,23 @@ def test_bench_optimize_process(benchmark, bench_record, paper_fbf, method):
     assert proc.returncode == 0, proc.stderr[-2000:]
     bench_record(f"process {method}")
     assert (out / "objects.parquet").exists()
+
+
+@pytest.mark.parametrize("variant", ["plain mu2016 script", "np-graph --no-viewer"])
+def test_bench_process_against_plain_script(benchmark, bench_record, paper_fbf, variant):
+    """The published rules as a plain gtsam script (benchmarks/mu2016_plain.py: read, sweep, solve, a CSV) and
+    np-graph's whole `npslam optimize` with only its tables, on the same log: what the CLI's process costs over
+    the least a script does."""
+    if variant.startswith("plain"):
+        cmd = [sys.executable, str(Path(__file__).with_name("mu2016_plain.py")), str(paper_fbf / "log"),
+               str(paper_fbf / "plain.csv")]
+    else:
+        cmd = [*npslam_command(), "optimize", str(paper_fbf / "fbf"), str(paper_fbf / "optimize-tables"), "--method",
+               "np-graph", "--no-viewer", "--force"]
+    proc = benchmark.pedantic(subprocess.run, args=(cmd,), kwargs={"capture_output": True, "text": True},
+                              rounds=5, iterations=1, warmup_rounds=1)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    bench_record(f"process {variant}")
 
 
 @pytest.fixture(scope="module")

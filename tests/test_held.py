@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import gtsam
 import numpy as np
-import pandas as pd
 import pytest
 from typer.testing import CliRunner
 
@@ -92,23 +91,34 @@ def test_a_graph_broken_as_a_whole_still_fails():
     assert len(g.held) == MAX_HOLDS
 
 
-def test_np_graph_ends_with_a_map_and_a_warning_naming_the_object(stages):
-    """One object's measurements with near-singular covariances (conditioned 1e12, as a broken detector's): np-graph
-    ends, writes the map, warns on one line naming the object, and solver_notes.json counts the holds per place."""
-    sim = stages / "sim"
-    m = pd.read_parquet(sim / "measurements.parquet")
-    target = int(m["gt_object"].value_counts().index[0])
-    bad = np.diag([1e-9, 1e3, 1.0]).ravel().tolist()
-    good = np.diag([0.01, 0.01, 1.0]).ravel().tolist()
-    m["cov"] = [bad if g == target else good for g in m["gt_object"]]
-    m.to_parquet(sim / "measurements.parquet")
-    fbf = stages / "fbf2"
-    assert CliRunner().invoke(app, ["fbf-init", str(sim), str(fbf), "--no-viewer"]).exit_code == 0
-    assert not (fbf / "map.mcap").exists()
-    r = CliRunner().invoke(app, ["optimize", str(fbf), str(stages / "opt"), "--method", "np-graph", "--no-viewer"])
+def test_an_object_at_the_sensor_ends_with_a_map_and_warnings_naming_the_variables(small_log, tmp_path):
+    """One object's detections all at the sensor's origin (range 0, which the stages' input check refuses; here in
+    memory, sound covariances): gtsam cannot eliminate near it; the oracle ends with a map, one warning per hold
+    naming the variable, and notes (solver_notes.json) counting them per place and remedy."""
+    from npslam_cli.config import OptimizeConfig
+    from npslam_cli.core.optimize import optimize
+    from npslam_cli.errors import SolverWarning
+    from npslam_cli.io.artifacts import write_map
+
+    m = small_log.measurements.copy()
+    m.loc[m["gt_object"] == int(m["gt_object"].value_counts().index[0]), ["x", "y"]] = 0.0
+    log = type(small_log)(m, small_log.odometry, small_log.dataset, small_log.gt_poses, small_log.gt_objects)
+    with pytest.warns(SolverWarning) as record:
+        res = optimize(log, log.odometry, OptimizeConfig(method="oracle"))
+    notes = res.notes
+    assert notes is not None and len(record) == len(notes["held"]) >= 1
+    assert all(n["variable"] in str(w.message) and "the run went on" in str(w.message)
+               for n, w in zip(notes["held"], record, strict=True))
+    assert sum(notes["held_counts"].values()) == len(notes["held"]) and len(res.objects) > 1
+    write_map(res, tmp_path)
+    assert read_map(tmp_path).notes == notes
+
+
+def test_tables_only(stages):
+    """--no-viewer: fbf-init and optimize write their tables and no map.mcap."""
+    fbf, opt = stages / "fbf2", stages / "opt"
+    assert CliRunner().invoke(app, ["fbf-init", str(stages / "sim"), str(fbf), "--no-viewer"]).exit_code == 0
+    r = CliRunner().invoke(app, ["optimize", str(fbf), str(opt), "--method", "ol", "--no-viewer"])
     assert r.exit_code == 0, r.stderr
-    lines = [ln for ln in r.stderr.splitlines() if ln.startswith("npslam: warning: np-graph: gtsam found object l")]
-    assert lines and all("held with a weak prior" in ln for ln in lines)
-    res = read_map(stages / "opt")
-    assert res.notes is not None and sum(res.notes["held_counts"].values()) == len(res.notes["held"]) >= 1
-    assert not (stages / "opt" / "map.mcap").exists() and len(res.objects) > 1
+    for d in (fbf, opt):
+        assert (d / "objects.parquet").exists() and not (d / "map.mcap").exists()

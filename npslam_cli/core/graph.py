@@ -67,17 +67,20 @@ class Held:
 
 
 _HELD: ContextVar[list[Held] | None] = ContextVar("npslam_held", default=None)
+_REMEDIES: ContextVar[bool] = ContextVar("npslam_remedies", default=True)
 
 
 @contextmanager
-def collect_held() -> Iterator[list[Held]]:
-    """Collect the variables held by the graphs built inside the block."""
+def collect_held(remedies: bool = True) -> Iterator[list[Held]]:
+    """Collect the variables held by the graphs built inside the block (`remedies` False: hold none, gtsam's
+    errors propagate, for inputs that are broken as a whole and whose error the CLI explains)."""
     out: list[Held] = []
-    token = _HELD.set(out)
+    token, token_r = _HELD.set(out), _REMEDIES.set(remedies)
     try:
         yield out
     finally:
         _HELD.reset(token)
+        _REMEDIES.reset(token_r)
 
 
 _T = TypeVar("_T")
@@ -192,7 +195,7 @@ class PoseGraph:
         """The variable to hold for gtsam's error `exc`, or the first error again when holding cannot help."""
         var = indeterminate_variable(exc)
         done = {(h.kind, h.index) for h in self.held if h.remedy == "weak prior"}
-        if var is None or var in done or len(done) >= MAX_HOLDS:
+        if var is None or var in done or len(done) >= MAX_HOLDS or not _REMEDIES.get():
             raise first or exc
         h = Held(var[0], var[1], where, self.rows_of(var[1]) if var[0] == "l" and self.rows_of is not None else None,
                  remedy)

@@ -48,13 +48,14 @@ def optimize(log: MeasurementLog, init_poses: pd.DataFrame, cfg: OptimizeConfig,
     """Run one method on a log, starting from the initialization's poses (`result.timing`: wall
     seconds per part, see npslam_cli.timing)."""
     t0 = time.perf_counter()
-    with collect(), collect_held() as held:
+    with collect():
         with part("prepare"):
             p = prepare(log, cfg)
         poses = init_poses.sort_values("frame")[POSE_COLUMNS].to_numpy(dtype=float)
         if len(poses) != len(p.odometry):
             raise MethodError("the initialization's poses do not match the log's frames")
-        result = METHODS[cfg.method](p, poses, cfg, progress)
+        with collect_held(remedies=well_posed(p)) as held:
+            result = METHODS[cfg.method](p, poses, cfg, progress)
     if result.timing is not None:
         result.timing["seconds"] = round(time.perf_counter() - t0, 6)
     if held:
@@ -62,6 +63,22 @@ def optimize(log: MeasurementLog, init_poses: pd.DataFrame, cfg: OptimizeConfig,
         for n in result.notes["held"]:
             warnings.warn(SolverWarning(n["message"]), stacklevel=2)
     return result
+
+
+WEAK_SIGMA = 1e3  # odometry sigmas above this hold no pose (pipeline.explain_solver_error says so)
+SINGULAR_COND = 1e8  # a measurement covariance this badly conditioned, or with a variance below 1e-8 m², is near-singular
+
+
+def well_posed(p: Problem) -> bool:
+    """Every factor of the problem has a usable noise: odometry sigmas at most WEAK_SIGMA and no near-singular
+    measurement covariance. Only then is a variable gtsam finds indeterminate one object's (or pose's) numerical
+    trouble, held so that the run goes on; otherwise the input is broken as a whole and gtsam's error stands."""
+    if max(p.sigma_xy, p.sigma_theta) > WEAK_SIGMA:
+        return False
+    if not len(p.cov):
+        return True
+    eig = np.linalg.eigvalsh(p.cov[:, : p.dim, : p.dim])
+    return bool(eig[:, 0].min() >= 1e-8 and (eig[:, -1] / eig[:, 0]).max() <= SINGULAR_COND)
 
 
 def held_notes(p: Problem, result: MapResult, held: list[Held]) -> dict[str, Any]:

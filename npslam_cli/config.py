@@ -20,6 +20,11 @@ Method = Literal["ol", "r-slam", "nn", "mu2016", "np-graph", "oracle"]
 METHOD_NAMES: tuple[Method, ...] = get_args(Method)
 
 
+# bounds on every noise sigma (m or rad) a config or dataset.json gives: variances in [1e-10, 1e6], as io.checks
+# bounds a measurement's covariance (beyond them the solver's covariances overflow or become singular)
+SIGMA_MIN, SIGMA_MAX = 1e-5, 1e3
+
+
 class _Section(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
@@ -35,30 +40,39 @@ class SimulateConfig(_Section):
         # three laps of the office loop (32.34 m), dead reckoning drifting ~1.4 m RMS (seeds 0-9)
         "aliasing": {"n_poses": 970, "odom_sigma_xy": 0.015, "odom_sigma_theta": 0.0075, "meas_sigma": 0.1,
                      "p_detect": 0.9, "p_confuse": 0.1, "p_false_positive": 0.1, "fp_score_max": 0.4},
+        # a hand-held RGB-D camera, two laps of a room (SE(3), per-measurement cov; meas_sigma at 1 m range)
+        "office3d": {"n_poses": 560, "step": 0.05, "odom_sigma_xy": 0.005, "odom_sigma_theta": 0.004, "meas_sigma": 0.03,
+                     "max_range": 4.0, "fov_deg": 60.0, "p_detect": 0.9},
         # the noise the authors add to their file (main_simulation.m)
         "mu2016": {"odom_sigma_xy": 0.02, "odom_sigma_theta": 0.01, "meas_sigma": 0.1},
     }
 
-    preset: Literal["paper", "hard", "aliasing", "tiles", "mu2016"] = "paper"
+    preset: Literal["paper", "hard", "aliasing", "tiles", "mu2016", "office3d"] = "paper"
     seed: int = Field(0, ge=0, description="random seed (numpy's generators take non-negative seeds)")
     n_classes: int = Field(5, ge=1)
     objects_per_class: int = Field(3, ge=1)
-    area: float = Field(10.0, gt=0, description="side of the square area (m)")
+    area: float = Field(10.0, gt=0, le=1e5, description="side of the square area (m; coordinates are bounded to ±1e6 m)")
     min_object_separation: float = Field(1.0, ge=0, description="objects are at least this far apart (m)")
     n_poses: int = Field(850, ge=2)
     step: float = Field(0.1, gt=0, description="distance between poses (m)")
     # these three go into dataset.json, whose schema needs them positive (a zero sigma is a singular noise model)
-    odom_sigma_xy: float = Field(0.02, gt=0, description="odometry noise per step (m)")
-    odom_sigma_theta: float = Field(0.01, gt=0, description="odometry noise per step (rad)")
+    odom_sigma_xy: float = Field(0.02, ge=SIGMA_MIN, le=SIGMA_MAX, description="odometry noise per step (m)")
+    odom_sigma_theta: float = Field(0.01, ge=SIGMA_MIN, le=SIGMA_MAX, description="odometry noise per step (rad)")
     max_range: float = Field(4.5, gt=0)
     fov_deg: float = Field(70.0, gt=0, le=360)
-    meas_sigma: float = Field(0.1, gt=0, description="position measurement noise (m)")
+    meas_sigma: float = Field(0.1, ge=SIGMA_MIN, le=SIGMA_MAX, description="position measurement noise (m)")
     p_detect: float = Field(0.95, ge=0, le=1, description="chance a visible object is detected")
     # hard and aliasing presets only
     p_confuse: float = Field(0.15, ge=0, le=1, description="chance a label is replaced (hard, aliasing)")
     p_false_positive: float = Field(0.08, ge=0, le=1, description="false detections per frame (hard, aliasing)")
     fp_score_max: float = Field(0.4, ge=0, le=1, description="false positives score below this (hard, aliasing)")
     tiles: int = Field(1, ge=1, description="tiles preset: paper scenes visited one after the other")
+    # a log that lies about its noise (every preset): drawn at a multiple of what dataset.json states
+    meas_noise_scale: float = Field(1.0, gt=0, le=100, description="true / stated measurement noise: detections are "
+                                    "drawn with meas_sigma times this, dataset.json states meas_sigma")
+    odom_noise_scale: float = Field(1.0, gt=0, le=100, description="true / stated odometry noise (both sigmas)")
+    detection_offset: int = Field(0, ge=-50, le=50, description="frames between a detection's pose and the frame it "
+                                  "is logged at (a clock offset between detector and odometry; 0 = none)")
     source: str | None = Field(None, description="mu2016 preset: the folder holding simulation.mat, or the file "
                                "(default: ../shared/data/mu2016_simulation beside the current folder or the repo)")
 
@@ -67,16 +81,26 @@ class SimulateConfig(_Section):
         for name, value in self.PRESET_DEFAULTS.get(self.preset, {}).items():
             if name not in self.model_fields_set:
                 setattr(self, name, value)
+        # a step beyond the rows' spacing is no path over the area (and the path to sample grows with
+        # n_poses * step / area: a 1e5 m step ran for minutes)
+        if self.step > self.area / 8.0:
+            raise ValueError(f"simulate.step {self.step:g} m is longer than the rows' spacing, area/8 = {self.area / 8.0:g} m "
+                             "(lower step, or enlarge area)")
         return self
 
 
 class NoiseConfig(_Section):
     """Noise sigmas used by the solver when the log does not give them."""
 
-    odom_sigma_xy: float | None = Field(None, gt=0, description="default: the log's dataset.json")
-    odom_sigma_theta: float | None = Field(None, gt=0)
-    meas_sigma: float | None = Field(None, gt=0, description="used when a measurement has no cov")
-    prior_sigma: float = Field(1e-3, gt=0, description="prior on the first pose")
+    odom_sigma_xy: float | None = Field(None, ge=SIGMA_MIN, le=SIGMA_MAX, description="default: the log's dataset.json")
+    odom_sigma_theta: float | None = Field(None, ge=SIGMA_MIN, le=SIGMA_MAX)
+    meas_sigma: float | None = Field(None, ge=SIGMA_MIN, le=SIGMA_MAX, description="used when a measurement has no cov")
+    prior_sigma: float = Field(1e-3, ge=SIGMA_MIN, le=SIGMA_MAX, description="prior on the first pose")
+    estimate: bool = Field(True, description="np-graph: estimate the measurement noise (per class) and the odometry "
+                           "noise from the data, the stated values (above, else dataset.json) as the starting point; "
+                           "false: trust the stated noise")
+    estimate_bound: float = Field(10.0, gt=1, description="an estimate is kept within this factor of the stated sigma "
+                                  "(one that reaches it is reported)")
 
 
 class OptimizeConfig(_Section):
@@ -105,6 +129,8 @@ class OptimizeConfig(_Section):
                                    "in a frame (default: dataset.json sensor.p_detect; without it no negative evidence): a "
                                    "loop closure that leaves a mapped object in view undetected, or puts a new one where "
                                    "earlier frames looked and saw nothing, is that much less likely (planar logs)")
+    undo_p: float = Field(1e-4, ge=0, lt=1, description="after each batch solve, a pass (tracklet) whose mean misses its "
+                          "object at this significance is detached and decided again (0: decisions are never undone)")
     local_sigma: float = Field(0.05, ge=0, description="local noise of a tracklet-object pairing beyond their means' (m)")
     isam_extra_steps: int = Field(0, ge=0, description="extra ISAM2 iterations after a chunk with loop closures")
     merge_gate: float = Field(0.9999, gt=0, lt=1, description="chi-square gate on two objects' marginals for a merge")
@@ -189,11 +215,11 @@ class IngestConfig(_Section):
     min_score: float = Field(0.0, ge=0, le=1, description="drop detections scored below")
     center_offset: float = Field(1.0, ge=0, description="push the surface centroid back along the ray by this x half "
                                  "the cloud's lateral radius (0 = plain centroid)")
-    centroid_sigma: float = Field(0.1, gt=0, description="centroid noise (m), isotropic: partial views move it")
+    centroid_sigma: float = Field(0.1, ge=SIGMA_MIN, le=SIGMA_MAX, description="centroid noise (m), isotropic: partial views move it")
     odometry: str | None = Field(None, description="TUM file | rgbd | groundtruth | recording (default: the "
                                                    "recording's own, else rgbd)")
-    odom_sigma_xy: float = Field(0.02, gt=0, description="odometry noise per frame written to dataset.json (m)")
-    odom_sigma_theta: float = Field(0.02, gt=0, description="(rad)")
+    odom_sigma_xy: float = Field(0.02, ge=SIGMA_MIN, le=SIGMA_MAX, description="odometry noise per frame written to dataset.json (m)")
+    odom_sigma_theta: float = Field(0.02, ge=SIGMA_MIN, le=SIGMA_MAX, description="(rad)")
     rgbd_max_depth_diff: float = Field(0.07, gt=0, description="open3d RGB-D odometry: max depth difference (m)")
     workers: int = Field(0, ge=0, description="workers over frames: forked processes on Linux, threads elsewhere (0 = one per core)")
     topics: dict[str, str] = Field(default_factory=dict, description="MCAP topics by role (color, depth, "
@@ -274,6 +300,8 @@ def parse_sets(items: Iterable[str], into: dict[str, dict[str, Any]] | None = No
         parts = [p.strip() for p in key.split(".")]
         if not eq or len(parts) < 2 or not all(parts):
             raise ConfigError(f"--set {item}: expected section.key=value (e.g. optimize.tau=0.6)")
+        if not value.strip():
+            raise ConfigError(f"--set {item}: no value after '=' (e.g. {key.strip()}=0.6)")
         try:
             parsed = yaml.safe_load(value)
         except yaml.YAMLError as exc:
@@ -387,6 +415,10 @@ def dump_config(config: NpslamConfig, sections: Iterable[str] | None = None, fol
     return yaml.safe_dump(config_data(config, sections, folder), sort_keys=False)
 
 
+# the simulate settings a preset gives its own default (SimulateConfig.PRESET_DEFAULTS): a dump leaves them unset
+PRESET_FIELDS = frozenset(k for d in SimulateConfig.PRESET_DEFAULTS.values() for k in d)
+
+
 def dump_config_commented(config: NpslamConfig | None = None) -> str:
     """Every setting (the defaults, or `config`'s values) as YAML, each section and key under its description
     as a comment: a starting config.yaml that --config loads back as the same config."""
@@ -411,7 +443,12 @@ def dump_config_commented(config: NpslamConfig | None = None) -> str:
                 text = f"{text} (one of: {' | '.join(map(str, choices))})" if text else f"one of: {' | '.join(map(str, choices))}"
             lines += comment(text, indent)
             flow = yaml.safe_dump(values[name], default_flow_style=True, width=10**6)
-            lines.append(f"{indent}{name}: {flow.removesuffix(chr(10) + '...' + chr(10)).strip()}")
+            line = f"{indent}{name}: {flow.removesuffix(chr(10) + '...' + chr(10)).strip()}"
+            if isinstance(model, SimulateConfig) and name in PRESET_FIELDS and name not in model.model_fields_set:
+                # commented out: a preset given later (--preset, --set) keeps its own value of it
+                others = ", ".join(f"{p} {d[name]}" for p, d in SimulateConfig.PRESET_DEFAULTS.items() if name in d)
+                line = f"{indent}# {line.strip()}  # the preset's own value unless set ({others}): uncomment to set it"
+            lines.append(line)
         return lines
 
     cfg = config if config is not None else NpslamConfig()

@@ -10,7 +10,8 @@ each one a named step below and recorded as one iteration:
 2. associate_incremental    tracklets to objects in time order on an ISAM2 graph, gated by the
                             relative (joint-marginal) uncertainty, loop closures taken only as
                             jointly consistent groups (closures.decide)
-3+. refine                  the paper's alternation on the whole log: solve, merge_duplicates,
+3+. refine                  the paper's alternation on the whole log: solve, undo_inconsistent (a pass that
+                            no longer fits its object after the solve is detached), merge_duplicates,
                             associate (single-detection CRP sweeps), class_posterior,
                             prune_false_positives; until no assignment changes
 The final map is the Gaussian MAP given the final association.
@@ -19,6 +20,7 @@ The final map is the Gaussian MAP given the final association.
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 
 import numpy as np
 
@@ -27,12 +29,17 @@ from npslam_cli.core.class_model import dirichlet_prior, label_evidence
 from npslam_cli.core.optimize.associate import AssociationInput, associate, n_moved, same_partition
 from npslam_cli.core.optimize.baselines import fbf_objects
 from npslam_cli.core.optimize.incremental import associate_incremental
+from npslam_cli.core.optimize.noise import agree, estimate_noise, estimate_with_closures, stated_noise, with_noise
 from npslam_cli.core.optimize.problem import Problem, Solution, base_log_density, solve
 from npslam_cli.core.optimize.refine import keep_flags, merge_duplicates
 from npslam_cli.core.optimize.tables import finish, iteration_frames, record, tables
 from npslam_cli.core.optimize.tracklets import build_tracklets
+from npslam_cli.core.optimize.verify import undo_inconsistent
 from npslam_cli.io.artifacts import MapResult
 from npslam_cli.progress import Progress
+
+ASSOCIATION_ROUNDS = 2  # the incremental association is made again at most this often with a corrected noise
+REASSOCIATE = 0.2  # ... when the noise its loop closures show differs from the one it was made with by more
 
 
 class _History:
@@ -80,15 +87,31 @@ def run_np_graph(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: P
         return finish(p, poses, assign, {}, {}, alpha, ev, "np-graph", hist.rows, hist.tabs)
     w0, _ = p.world(poses)
     log_p0 = base_log_density(w0, cfg.base_margin)
-    # 1. tracklets
+    # 1. tracklets (and the noise they show, iterated with them: noise.estimate_noise)
     t0 = time.perf_counter()
-    tr = build_tracklets(p, poses, ev, alpha, cfg.dp_concentration, log_p0, cfg.gate_chi2, cfg.pass_gap, cfg.soft_counts)
+    stated = p
+    if cfg.noise.estimate:
+        p, noise, tr = estimate_noise(p, poses, ev, alpha, cfg, log_p0)
+    else:
+        noise = stated_noise(p, "optimize.noise.estimate is off")
+        tr = build_tracklets(p, poses, ev, alpha, cfg.dp_concentration, log_p0, cfg.gate_chi2, cfg.pass_gap, cfg.soft_counts)
     assign = tr.of.copy()
     keep = keep_flags(assign, ev, alpha, cfg)
     hist.add(poses, assign, _locations(p, poses, assign, {}), keep, 0.0, time.perf_counter() - t0, n_moved(np.arange(n), assign))
-    # 2. tracklets to objects, incrementally
+    # 2. tracklets to objects, incrementally (with the noise its loop closures show, when it differs: again)
     t0 = time.perf_counter()
     inc = associate_incremental(p, poses, tr, ev, alpha, cfg, log_p0, progress)
+    for _ in range(ASSOCIATION_ROUNDS if noise.estimated else 0):
+        again = estimate_with_closures(stated, poses, tr, inc.assign, cfg)
+        if not again.estimated:
+            break
+        settled = agree(again, noise, REASSOCIATE)
+        noise = replace(again, rounds=noise.rounds + 1)
+        p = with_noise(stated, noise)
+        if settled:
+            break
+        tr = build_tracklets(p, poses, ev, alpha, cfg.dp_concentration, log_p0, cfg.gate_chi2, cfg.pass_gap, cfg.soft_counts)
+        inc = associate_incremental(p, poses, tr, ev, alpha, cfg, log_p0, progress)
     assign, poses = inc.assign, inc.poses
     keep = keep_flags(assign, ev, alpha, cfg)
     hist.add(poses, assign, _locations(p, poses, assign, inc.locations), keep, 0.0, time.perf_counter() - t0,
@@ -103,6 +126,8 @@ def run_np_graph(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: P
         sol = solve(p, poses, prune_false_positives(assign, keep), cfg)
         poses = sol.poses
         prev, prev_keep = assign.copy(), keep
+        assign, _ = undo_inconsistent(p, sol, assign, tr.of, cfg.local_sigma, cfg.undo_p,
+                                      prune_false_positives(assign, keep) >= 0)
         assign, _ = merge_duplicates(p, sol, assign, keep, ev, alpha, cfg, log_p0, tr.of)
         w, c = p.world(poses)
         inp = AssociationInput(w, c, p.label, p.score, ev, alpha, cfg.dp_concentration, log_p0, cfg.gate_chi2,
@@ -122,7 +147,9 @@ def run_np_graph(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: P
     last = hist.rows.pop()  # the last iteration's row now holds the final map (and keeps its count of changes)
     hist.tabs.pop()
     hist.add(sol.poses, assign, locs, keep, sol.error, last["seconds"] + time.perf_counter() - t0, int(last["n_changed"]))
-    return finish(p, sol.poses, assign, locs, keep, alpha, ev, "np-graph", hist.rows, hist.tabs)
+    result = finish(p, sol.poses, assign, locs, keep, alpha, ev, "np-graph", hist.rows, hist.tabs)
+    result.noise = noise.as_dict()
+    return result
 
 
 def _same_inliers(a: np.ndarray, keep_a: dict[int, bool], b: np.ndarray, keep_b: dict[int, bool]) -> bool:

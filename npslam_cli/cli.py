@@ -207,7 +207,9 @@ def detect_ingest_cmd(
     groundtruth_objects: Annotated[Path | None, typer.Option(
         "--groundtruth-objects", help="ground-truth objects in the ground truth's frame: cuboid rows 'x y z yaw sx sy sz' "
         "or a CSV/Parquet table object,label,x,y,z")] = None,
-    fmt: Annotated[str | None, typer.Option("--format", help="tum | ros2-mcap (default: detected)")] = None,
+    detector: Annotated[Path | None, typer.Option(help="ONNX detector (YOLOX / YOLOv5 / YOLOv8 head) run on the colour "
+                                                 "images instead of a detection log; class names: --classes")] = None,
+    fmt: Annotated[str | None, typer.Option("--format", help="tum | 7scenes | ros2-mcap (default: detected)")] = None,
     config: ConfigOpt = None,
     sets: SetOpt = None,
     force: ForceOpt = False,
@@ -225,13 +227,13 @@ def detect_ingest_cmd(
 
     with error_boundary():
         files = {"detections": detections, "intrinsics": intrinsics, "groundtruth": groundtruth,
-                 "groundtruth_objects": groundtruth_objects}
+                 "groundtruth_objects": groundtruth_objects, "detector": detector}
         cfg = _config(config, sets, ingest={"format": fmt, "detections_format": detections_format, "classes": classes,
                                             "label": label, "odometry": odometry,
                                             **{k: str(v) for k, v in files.items() if v is not None}})
         with _progress() as progress:
             res = pipeline.detect_ingest(cfg, dataset, out, force=force, progress=progress)
-        print_ingest_summary(out_console, res.summary, out)
+        print_ingest_summary(out_console, res.summary, out, res.timing)
         if "ground_truth_objects" in res.summary:
             out_console.print(f"ground truth: {res.summary['ground_truth_objects']} object(s); gt_object "
                               f"{res.summary['gt_object']}")

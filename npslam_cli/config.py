@@ -159,9 +159,9 @@ class IngestConfig(_Section):
     # relative to the file's folder, and a stage's config.yaml writes them relative to its own folder
     FILE_SETTINGS: ClassVar[dict[str, tuple[str, ...]]] = {
         "detections": (), "intrinsics": INTRINSICS_PRESETS, "groundtruth": (), "groundtruth_objects": (),
-        "odometry": ODOMETRY_SOURCES, "classes": CLASS_MAPS}
+        "odometry": ODOMETRY_SOURCES, "classes": CLASS_MAPS, "detector": ()}
 
-    format: str | None = Field(None, description="recording format (default: detected): tum | ros2-mcap")
+    format: str | None = Field(None, description="recording format (default: detected): tum | 7scenes | ros2-mcap")
     detections: str | None = Field(None, description="detection log: a folder of per-frame .txt, COCO .json or "
                                    ".csv/.parquet (default: found in the recording's folder)")
     intrinsics: str | None = Field(None, description="fx,fy,cx,cy | tum-fr1/2/3 | a YAML/JSON file (default: the "
@@ -172,7 +172,19 @@ class IngestConfig(_Section):
                           "'x y z yaw sx sy sz' (label: ingest.label) or a CSV/Parquet table object,label,x,y,z")
     detections_format: str | None = Field(
         None, description="yolo-txt | cubeslam-txt | coco-json | table (default: detected)")
-    classes: str = Field("coco80", description="class-id names: coco80 (darknet order), coco91 (COCO ids) or a file")
+    classes: str = Field("coco80", description="class-id names: coco80 (darknet order), coco91 (COCO ids) or a file "
+                         "(also the detector's classes, in its output order)")
+    detector: str | None = Field(None, description="ONNX detector run on the colour images (YOLOX, YOLOv5 or YOLOv8 "
+                                 "head) instead of reading a detection log; its boxes go to detections.json beside the log")
+    detector_sha256: str | None = Field(None, description="the detector file's sha256: written by detect-ingest, "
+                                        "checked when given")
+    detector_score: float = Field(0.35, ge=0, le=1, description="detector: keep boxes scored at least this")
+    detector_nms: float = Field(0.45, gt=0, le=1, description="detector: per-class non-maximum suppression IoU")
+    color_camera: str = Field("auto", description="where the colour boxes lie in the depth image: registered (the "
+                              "same pixels), kinect-v1 (colour fx=fy=525, cx=319.5, cy=239.5 beside the depth "
+                              "camera), fx,fy,cx,cy, or auto (the recording's: 7-Scenes kinect-v1, else registered)")
+    color_baseline: float = Field(-0.025, description="the depth camera's x in the colour camera's frame (m), for "
+                                  "an unregistered colour camera")
     label: str = Field("object", description="the label of detections whose format has no class column")
     depth_scale: float = Field(5000.0, gt=0, description="16-bit depth units per meter (TUM: 5000)")
     sync_tolerance: float = Field(0.02, gt=0, description="RGB-depth (and detection) time association tolerance (s)")
@@ -189,7 +201,10 @@ class IngestConfig(_Section):
     min_score: float = Field(0.0, ge=0, le=1, description="drop detections scored below")
     center_offset: float = Field(1.0, ge=0, description="push the surface centroid back along the ray by this x half "
                                  "the cloud's lateral radius (0 = plain centroid)")
-    centroid_sigma: float = Field(0.1, gt=0, description="centroid noise (m), isotropic: partial views move it")
+    centroid_sigma: float = Field(0.02, gt=0, description="centroid noise (m), isotropic, of a point-sized object")
+    centroid_sigma_size: float = Field(0.08, ge=0, description="centroid noise per meter of the object's size (the "
+                                       "box's diagonal at its depth), added in quadrature: partial views move the "
+                                       "centroid of a large object more; 0 = centroid_sigma alone")
     odometry: str | None = Field(None, description="TUM file | rgbd | groundtruth | recording (default: the "
                                                    "recording's own, else rgbd)")
     odom_sigma_xy: float = Field(0.02, gt=0, description="odometry noise per frame written to dataset.json (m)")

@@ -115,6 +115,17 @@ def detect_ingest(cfg: NpslamConfig, dataset: Path, out: Path, detections: Path 
         write_log(res.log, tmp)
         write_measurement_mcap(res.log, tmp / "measurements.mcap", media, gt_alignment(res.log.odometry, res.log))
         write_json(res.summary, tmp / "ingest_summary.json")
+        write_json(res.timing, tmp / "timing.json")  # wall times: beside the result, never hashed
+        if cfg.ingest.detector is not None and res.detections is not None and res.recording is not None:
+            from npslam_cli.sources.ingest.detections import class_names
+            from npslam_cli.sources.ingest.detector import coco_results, sha256
+
+            # the boxes beside the log: `--detections OUT/detections.json` repeats the ingest without the model
+            names = class_names(cfg.ingest.classes, "table")
+            write_json(coco_results(res.detections, names, [f.name for f in res.recording.frames]),
+                       tmp / "detections.json")
+            cfg = cfg.model_copy(update={"ingest": cfg.ingest.model_copy(
+                update={"detector_sha256": sha256(Path(cfg.ingest.detector))})})
         write_manifest(tmp, "detect-ingest", inputs, cfg, sections=SECTIONS["detect-ingest"])
     return res
 

@@ -53,8 +53,10 @@ def print_metrics(console: Console, metrics: dict[str, dict[str, Any]], out: Pat
         console.print(f"[dim]left out {what}: {why}[/dim]")
 
 
-def print_ingest_summary(console: Console, summary: dict[str, Any], out: Path) -> None:
-    """detect-ingest's summary: frames, detections in, measurements out, dropped by reason."""
+def print_ingest_summary(console: Console, summary: dict[str, Any], out: Path,
+                         timing: dict[str, Any] | None = None) -> None:
+    """detect-ingest's summary: frames, detections in, measurements out, dropped by reason (and with `timing`
+    the detector's time per frame and the odometry's)."""
     t = Table(title=f"detect-ingest → {out}")
     for c in ("frames", "with detections", "detections in", "measurements out", "ground-truth frames", "odometry"):
         t.add_column(c, justify="right")
@@ -68,6 +70,14 @@ def print_ingest_summary(console: Console, summary: dict[str, Any], out: Path) -
         for reason, n in summary["dropped"].items():
             d.add_row(reason, str(n))
         console.print(d)
+    timing = timing or {}
+    if "detector_ms_per_frame" in timing:
+        d = timing["detector_ms_per_frame"]
+        console.print(f"detector {summary.get('detector', '')}: {d['mean']:.1f} ms a frame (median {d['median']:.1f}, "
+                      f"max {d['max']:.1f}; {d['frames']} frames, one core each)")
+    if "odometry_s" in timing and summary.get("odometry") == "rgbd":
+        console.print(f"RGB-D odometry: {timing['odometry_s']:.1f} s ({summary['frames'] / max(timing['odometry_s'], 1e-9):.1f} "
+                      "frames/s)")
     if summary.get("odometry_failed_steps"):
         console.print(f"RGB-D odometry did not converge on {len(summary['odometry_failed_steps'])} step(s); "
                       f"{summary['odometry_fallback']} was used there")

@@ -1,8 +1,8 @@
 """detect-ingest: recorded RGB-D frames and 2D detections to object centroid measurements.
 
-A recording reader (one module per format: `tum`, `ros2_mcap`) gives a `Recording`: frames that
+A recording reader (one module per format: `tum`, `sevenscenes`, `ros2_mcap`) gives a `Recording`: frames that
 load their colour and depth on demand, the camera intrinsics, the detections as one canonical
-table, and, when the recording has them, odometry and ground truth. `backproject` turns every
+table, and, when the recording has them, odometry and ground truth. `detector` finds the boxes itself with an ONNX model when asked; `backproject` turns every
 detection into a centroid with open3d; `odometry` adds RGB-D visual odometry.
 """
 
@@ -64,6 +64,8 @@ class Recording:
     dropped: Counter[str] = field(default_factory=Counter)  # reasons found while reading
     n_detections_read: int = 0
     timed: bool = True  # False: frame times are placeholders (index / 30 Hz) until ground truth gives them
+    groundtruth: pd.DataFrame | None = None  # the recording's own ground truth (pose rows, T_world_cam), if any
+    registered: bool = True  # False: colour and depth images are not registered (boxes need carrying over)
 
 
 class RecordingReader(Protocol):
@@ -80,9 +82,10 @@ class RecordingReader(Protocol):
 
 def _registry() -> dict[str, RecordingReader]:
     from npslam_cli.sources.ingest.ros2_mcap import Ros2Mcap
+    from npslam_cli.sources.ingest.sevenscenes import SevenScenes
     from npslam_cli.sources.ingest.tum import TumFolder
 
-    return {"tum": TumFolder(), "ros2-mcap": Ros2Mcap()}
+    return {"tum": TumFolder(), "7scenes": SevenScenes(), "ros2-mcap": Ros2Mcap()}
 
 
 def read_recording(path: Path, cfg: IngestConfig, intrinsics: Intrinsics | None = None,
@@ -99,7 +102,7 @@ def read_recording(path: Path, cfg: IngestConfig, intrinsics: Intrinsics | None 
     else:
         found = next((r for r in reg.values() if r.detect(path)), None)
         if found is None:
-            raise InputError(path, "not a recording npslam reads (a TUM RGB-D folder or a ROS 2 .mcap)")
+            raise InputError(path, "not a recording npslam reads (a TUM RGB-D folder, a 7-Scenes sequence folder or a ROS 2 .mcap)")
         rec = found.read(path, cfg, intrinsics, detections)
     check_intrinsics(rec.intrinsics, path)  # also the recording's own (a CameraInfo may hold anything)
     return rec

@@ -15,8 +15,11 @@ the ray); `center_offset: 0` keeps the plain surface centroid. On the cabinet ke
 takes the world-frame spread of the 51 centroids from 0.22 m to 0.12 m (RMS distance to their
 mean) and their mean to within 0.04 m of the surveyed cuboid centre.
 
-The centroid's covariance (camera frame) is `centroid_sigma^2 I` (a partial view moves the
-centroid of an object's visible surface) plus the Kinect axial depth noise along the viewing
+The centroid's covariance (camera frame) is `sigma^2 I`, sigma = hypot(centroid_sigma,
+centroid_sigma_size x the box's diagonal in meters at the centroid's depth) (a partial view moves the
+centroid of an object's visible surface, the more the larger the object: on the 7-Scenes kitchen with
+the true poses the measurements of one object lie a median 0.14 x that size from each other, from
+0.12 for cups and tables to 0.17 for chairs, and 0.08 is that as a per-axis sigma), plus the Kinect axial depth noise along the viewing
 ray, sigma_z = 0.0012 + 0.0019 (z - 0.4)^2 m (Nguyen, Izadi and Lovell, 3DIMPVT 2012).
 """
 
@@ -74,37 +77,97 @@ def clip_box(box: tuple[float, float, float, float], intr: Intrinsics, margin: f
     return (u0, v0, u1, v1) if u1 > u0 and v1 > v0 else None
 
 
-def _box_pcd(depth: np.ndarray, bounds: tuple[int, int, int, int], intr: Intrinsics, cfg: IngestConfig) -> Any:
-    """The valid depth pixels inside `bounds` as an open3d point cloud (camera frame), or None when there are none."""
+@dataclass(frozen=True)
+class ColorCamera:
+    """The camera the boxes were found in, as the depth camera sees it: a pinhole, and the depth camera's
+    position `t` in its frame (no rotation: the Kinect's two cameras are mounted parallel). A registered
+    recording's is the depth camera itself (`registered`)."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    t: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    @classmethod
+    def registered(cls, intr: Intrinsics) -> ColorCamera:
+        return cls(intr.fx, intr.fy, intr.cx, intr.cy)
+
+    def same_as(self, intr: Intrinsics) -> bool:
+        return (self.fx, self.fy, self.cx, self.cy) == (intr.fx, intr.fy, intr.cx, intr.cy) and not any(self.t)
+
+    def project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Colour pixels (u, v) of points in the depth camera's frame."""
+        p = points + np.asarray(self.t)
+        z = np.maximum(p[:, 2], 1e-9)
+        return self.fx * p[:, 0] / z + self.cx, self.fy * p[:, 1] / z + self.cy
+
+
+KINECT_V1_COLOR = (525.0, 525.0, 319.5, 239.5)  # the Kinect v1's default colour intrinsics (OpenNI, ROS)
+
+
+def _depth_region(bounds: tuple[int, int, int, int], intr: Intrinsics, cam: ColorCamera,
+                  cfg: IngestConfig) -> tuple[int, int, int, int] | None:
+    """The depth-image pixels that can see into the colour box at some depth in [min_depth, max_depth]."""
+    u0, v0, u1, v1 = bounds
+    zs = np.array([max(cfg.min_depth, 0.1), cfg.max_depth])
+    us = [intr.cx + intr.fx * ((u - cam.cx) / cam.fx * z - cam.t[0]) / z for u in (u0, u1) for z in zs]
+    vs = [intr.cy + intr.fy * ((v - cam.cy) / cam.fy * z - cam.t[1]) / z for v in (v0, v1) for z in zs]
+    a0, a1 = max(int(math.floor(min(us))), 0), min(int(math.ceil(max(us))), intr.width)
+    b0, b1 = max(int(math.floor(min(vs))), 0), min(int(math.ceil(max(vs))), intr.height)
+    return (a0, b0, a1, b1) if a1 > a0 and b1 > b0 else None
+
+
+def _box_pcd(depth: np.ndarray, bounds: tuple[int, int, int, int], intr: Intrinsics, cfg: IngestConfig,
+             cam: ColorCamera | None = None) -> Any:
+    """The valid depth pixels seen inside the colour box `bounds` as an open3d point cloud (depth camera
+    frame), or None when there are none. Registered images: the box's own pixels. Otherwise each depth pixel
+    of the region that can see into the box is back-projected and kept when the colour camera sees it inside
+    the box (every pixel with its own depth: a foreground object and the wall behind it shift differently)."""
     import open3d as o3d
 
-    u0, v0, u1, v1 = bounds
+    registered = cam is None or cam.same_as(intr)
+    region = bounds if registered else _depth_region(bounds, intr, cast(ColorCamera, cam), cfg)
+    if region is None:
+        return None
+    u0, v0, u1, v1 = region
     crop = np.ascontiguousarray(depth[v0:v1, u0:u1], dtype=np.float32)
     crop[(crop < cfg.min_depth) | (crop > cfg.max_depth) | ~np.isfinite(crop)] = 0.0
+    if not registered and cam is not None:
+        vv, uu = np.nonzero(crop)
+        z = crop[vv, uu].astype(np.float64)
+        pts = np.column_stack([(uu + u0 - intr.cx) * z / intr.fx, (vv + v0 - intr.cy) * z / intr.fy, z])
+        uc, vc = cam.project(pts)
+        b0, c0, b1, c1 = bounds
+        outside = (uc < b0) | (uc >= b1) | (vc < c0) | (vc >= c1)
+        crop[vv[outside], uu[outside]] = 0.0
     if int(np.count_nonzero(crop)) == 0:
         return None
-    cam = o3d.camera.PinholeCameraIntrinsic(crop.shape[1], crop.shape[0], intr.fx, intr.fy, intr.cx - u0, intr.cy - v0)
-    return o3d.geometry.PointCloud.create_from_depth_image(o3d.geometry.Image(cast(Any, crop)), cam, depth_scale=1.0,
+    o3cam = o3d.camera.PinholeCameraIntrinsic(crop.shape[1], crop.shape[0], intr.fx, intr.fy, intr.cx - u0,
+                                              intr.cy - v0)
+    return o3d.geometry.PointCloud.create_from_depth_image(o3d.geometry.Image(cast(Any, crop)), o3cam, depth_scale=1.0,
                                                            depth_trunc=cfg.max_depth, stride=1)
 
 
-def box_cloud(depth: np.ndarray, bounds: tuple[int, int, int, int], intr: Intrinsics, cfg: IngestConfig) -> np.ndarray:
+def box_cloud(depth: np.ndarray, bounds: tuple[int, int, int, int], intr: Intrinsics, cfg: IngestConfig,
+              cam: ColorCamera | None = None) -> np.ndarray:
     """The valid depth pixels inside `bounds`, back-projected by open3d (N, 3) in the camera frame."""
-    pcd = _box_pcd(depth, bounds, intr, cfg)
+    pcd = _box_pcd(depth, bounds, intr, cfg, cam)
     return np.zeros((0, 3)) if pcd is None else np.asarray(pcd.points)
 
 
-def central(points: np.ndarray, bounds: tuple[int, int, int, int], intr: Intrinsics) -> np.ndarray:
-    """Mask of the points that project into the central half (in width and height) of the box."""
+def central(points: np.ndarray, bounds: tuple[int, int, int, int], intr: Intrinsics | ColorCamera) -> np.ndarray:
+    """Mask of the points that project into the central half (in width and height) of the box (of the
+    colour camera's image when `intr` is one)."""
     u0, v0, u1, v1 = bounds
-    z = np.maximum(points[:, 2], 1e-9)
-    u, v = intr.fx * points[:, 0] / z + intr.cx, intr.fy * points[:, 1] / z + intr.cy
+    cam = intr if isinstance(intr, ColorCamera) else ColorCamera.registered(intr)
+    u, v = cam.project(points)
     du, dv = (u1 - u0) / 4.0, (v1 - v0) / 4.0
     return np.asarray((u >= u0 + du) & (u <= u1 - du) & (v >= v0 + dv) & (v <= v1 - dv))
 
 
 def object_points(points: Any, cfg: IngestConfig, bounds: tuple[int, int, int, int] | None = None,
-                  intr: Intrinsics | None = None) -> np.ndarray:
+                  intr: Intrinsics | ColorCamera | None = None) -> np.ndarray:
     """The object's part of a box's cloud ((N, 3) array, or the open3d cloud itself, which saves a copy):
     voxel downsampling, statistical outlier removal, then the DBSCAN cluster with the most points in the
     box's central half (the largest cluster without `bounds`)."""
@@ -144,14 +207,23 @@ def object_centre(pts: np.ndarray, center_offset: float, max_z: float = np.inf) 
     return np.asarray(c + push * ray)
 
 
+def centroid_sigma(xyz: np.ndarray, box: tuple[float, float, float, float], intr: Intrinsics | ColorCamera,
+                   cfg: IngestConfig) -> float:
+    """The stated isotropic centroid noise: hypot(centroid_sigma, centroid_sigma_size x the box's diagonal at
+    the centroid's depth), the object's size in meters (a partial view moves a large object's centroid more)."""
+    size = math.hypot((box[2] - box[0]) / intr.fx, (box[3] - box[1]) / intr.fy) * float(xyz[2])
+    return math.hypot(cfg.centroid_sigma, cfg.centroid_sigma_size * size)
+
+
 def centroid_covariance(xyz: np.ndarray, sigma: float) -> np.ndarray:
     ray = xyz / max(float(np.linalg.norm(xyz)), 1e-9)
     return sigma**2 * np.eye(3) + axial_sigma(float(xyz[2])) ** 2 * np.outer(ray, ray)
 
 
-def frame_measurements(frame: Frame, dets: pd.DataFrame, intr: Intrinsics,
-                       cfg: IngestConfig) -> tuple[list[Centroid], Counter[str]]:
-    """Every box of one frame to a measurement, or to a counted reason for dropping it."""
+def frame_measurements(frame: Frame, dets: pd.DataFrame, intr: Intrinsics, cfg: IngestConfig,
+                       cam: ColorCamera | None = None) -> tuple[list[Centroid], Counter[str]]:
+    """Every box of one frame to a measurement, or to a counted reason for dropping it (`cam`: the colour
+    camera the boxes are in, when it is not the depth camera)."""
     dropped: Counter[str] = Counter()
     out: list[Centroid] = []
     if len(dets) == 0:
@@ -173,17 +245,18 @@ def frame_measurements(frame: Frame, dets: pd.DataFrame, intr: Intrinsics,
         if depth is None:
             dropped[NO_DEPTH] += 1
             continue
-        pcd = _box_pcd(depth, bounds, intr, cfg)
+        pcd = _box_pcd(depth, bounds, intr, cfg, cam)
         n_cloud = 0 if pcd is None else len(pcd.points)
         if n_cloud < cfg.min_points:
             dropped[FEW_POINTS] += 1
             continue
         max_z = float(np.asarray(pcd.points)[:, 2].max())  # a view of open3d's buffer, no copy
-        pts = object_points(pcd, cfg, bounds, intr)
+        pts = object_points(pcd, cfg, bounds, cam or intr)
         if len(pts) < cfg.min_points:
             dropped[NO_CLUSTER] += 1
             continue
         xyz = object_centre(pts, cfg.center_offset, max_z)
         out.append(Centroid(int(row), frame.index, str(label), float(score), xyz,
-                            centroid_covariance(xyz, cfg.centroid_sigma), len(pts), box, pts.astype(np.float32)))
+                            centroid_covariance(xyz, centroid_sigma(xyz, box, cam or intr, cfg)), len(pts), box,
+                            pts.astype(np.float32)))
     return out, dropped

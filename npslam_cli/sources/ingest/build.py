@@ -11,12 +11,15 @@ results come back in frame order, so the output does not depend on the workers.
 from __future__ import annotations
 
 import itertools
+import math
 import os
 import signal
 import sys
 import threading
+import time
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, ThreadPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,16 +29,18 @@ import numpy as np
 import pandas as pd
 
 from npslam_cli.config import IngestConfig
-from npslam_cli.errors import InputError
+from npslam_cli.errors import ConfigError, InputError
 from npslam_cli.io.artifacts import MeasurementLog, read_tum, validate_table
 from npslam_cli.progress import Progress
 from npslam_cli.sources.ingest import Intrinsics, Recording, interpolate_poses, parse_intrinsics, read_recording
-from npslam_cli.sources.ingest.backproject import Centroid, frame_measurements
+from npslam_cli.sources.ingest.backproject import (KINECT_V1_COLOR, Centroid, ColorCamera, axial_sigma,
+                                                  frame_measurements)
 from npslam_cli.sources.ingest.truth import assign_truth, read_truth_objects
 
 FRAME_ID = "camera_color_optical_frame"
 
-FrameResult = tuple[list[Centroid], Counter[str]]
+# a frame's centroids, dropped boxes, and with a detector its boxes and the detector's seconds
+FrameResult = tuple[list[Centroid], Counter[str], pd.DataFrame | None, float | None]
 MIN_FORK_FRAMES = 4  # fewer frames with boxes than this: threads (forking costs more than it saves)
 
 
@@ -47,6 +52,61 @@ class IngestResult:
     summary: dict[str, Any]
     centroids: list[Centroid] = field(default_factory=list)
     recording: Recording | None = None
+    detections: pd.DataFrame | None = None  # the boxes the detector found (ingest.detector), DETECTION_COLUMNS
+    timing: dict[str, Any] = field(default_factory=dict)  # wall times (timing.json: never hashed)
+
+
+@contextmanager
+def sequential_opencv() -> Iterator[None]:
+    """OpenCV without its thread pool while frames go to forked workers: a child inherits the pool's
+    bookkeeping but not its threads, and its first parallel call (the detector's forward pass) would wait
+    for them forever. The workers themselves fill the cores. Afterwards OpenCV's thread count as it was."""
+    import cv2
+
+    before = cv2.getNumThreads()
+    cv2.setNumThreads(0)
+    try:
+        yield
+    finally:
+        cv2.setNumThreads(before)
+
+
+def color_camera(cfg: IngestConfig, rec: Recording) -> ColorCamera | None:
+    """The colour camera the boxes are in, seen from the depth camera (`ingest.color_camera`); None when the
+    images are registered."""
+    choice = cfg.color_camera
+    if choice == "auto":
+        choice = "registered" if rec.registered else "kinect-v1"
+    if choice == "registered":
+        return None
+    if choice == "kinect-v1":
+        vals = list(KINECT_V1_COLOR)
+    else:
+        try:
+            vals = [float(v) for v in choice.split(",")]
+        except ValueError:
+            vals = []
+        if len(vals) != 4 or not all(np.isfinite(vals)) or vals[0] <= 0 or vals[1] <= 0:
+            raise ConfigError(f"ingest.color_camera={choice!r}: expected registered, kinect-v1, auto or fx,fy,cx,cy")
+    return ColorCamera(vals[0], vals[1], vals[2], vals[3], (cfg.color_baseline, 0.0, 0.0))
+
+
+def _frame_work(rec: Recording, groups: dict[int, pd.DataFrame], cfg: IngestConfig, cam: ColorCamera | None,
+                k: int) -> FrameResult:
+    """One frame: its boxes (read, or found by the detector), then their centroids."""
+    frame = rec.frames[k]
+    if cfg.detector is None:
+        return (*frame_measurements(frame, groups[k], rec.intrinsics, cfg, cam), None, None)
+    from npslam_cli.sources.ingest.detections import class_names
+    from npslam_cli.sources.ingest.detector import model, timed_detect
+
+    rgb = frame.load_rgb()
+    if rgb is None:
+        where = Path(rec.source) / frame.name if Path(rec.source).is_dir() else Path(rec.source)
+        raise InputError(where, f"frame {k}: the colour image does not decode")
+    m = model(Path(cfg.detector), class_names(cfg.classes, "table"), cfg.detector_score, cfg.detector_nms)
+    dets, seconds = timed_detect(m, rgb, k)
+    return (*frame_measurements(frame, dets, rec.intrinsics, cfg, cam), dets, seconds)
 
 
 def _pose_table(poses: np.ndarray, stamps: np.ndarray, frames: np.ndarray) -> pd.DataFrame:
@@ -112,26 +172,29 @@ def _cores() -> int:
 
 def _back_project(rec: Recording, groups: dict[int, pd.DataFrame], cfg: IngestConfig,
                   progress: Progress | None) -> list[FrameResult]:
-    """`frame_measurements` of every frame, in frame order (frames without boxes give nothing)."""
+    """`_frame_work` of every frame, in frame order (frames without boxes give nothing; with a detector every
+    frame is worked on)."""
     n = len(rec.frames)
-    per_frame: list[FrameResult] = [([], Counter()) for _ in range(n)]
-    todo = sorted(k for k in groups if 0 <= k < n)
+    per_frame: list[FrameResult] = [([], Counter(), None, None) for _ in range(n)]
+    todo = list(range(n)) if cfg.detector is not None else sorted(k for k in groups if 0 <= k < n)
     done = [n - len(todo)]
     lock = threading.Lock()
+    cam = color_camera(cfg, rec)
+    stage = "detect + back-project" if cfg.detector is not None else "back-project"
 
     def tick() -> None:
         with lock:
             done[0] += 1
             if progress:
-                progress("back-project", done[0], n)
+                progress(stage, done[0], n)
 
     workers = min(cfg.workers or _cores(), max(len(todo), 1))
     if workers > 1 and len(todo) >= MIN_FORK_FRAMES and sys.platform == "linux" and \
-            _in_processes(rec, groups, cfg, todo, workers, per_frame, tick):
+            _in_processes(rec, groups, cfg, cam, todo, workers, per_frame, tick):
         return per_frame
 
     def work(k: int) -> FrameResult:
-        res = frame_measurements(rec.frames[k], groups[k], rec.intrinsics, cfg)
+        res = _frame_work(rec, groups, cfg, cam, k)
         tick()
         return res
 
@@ -142,7 +205,7 @@ def _back_project(rec: Recording, groups: dict[int, pd.DataFrame], cfg: IngestCo
 
 
 # What the forked workers inherit: the recording, its boxes by frame and the config, by job token.
-_JOBS: dict[int, tuple[Recording, dict[int, pd.DataFrame], IngestConfig]] = {}
+_JOBS: dict[int, tuple[Recording, dict[int, pd.DataFrame], IngestConfig, ColorCamera | None]] = {}
 _TOKENS = itertools.count()
 
 
@@ -165,14 +228,15 @@ def _worker_init() -> None:
 
 
 def _worker_frame(token: int, k: int) -> FrameResult | _Failed:
-    rec, groups, cfg = _JOBS[token]
+    rec, groups, cfg, cam = _JOBS[token]
     try:
-        return frame_measurements(rec.frames[k], groups[k], rec.intrinsics, cfg)
+        return _frame_work(rec, groups, cfg, cam, k)
     except InputError as exc:
         return _Failed(str(exc.path), exc.problem)
 
 
-def _in_processes(rec: Recording, groups: dict[int, pd.DataFrame], cfg: IngestConfig, todo: list[int], workers: int,
+def _in_processes(rec: Recording, groups: dict[int, pd.DataFrame], cfg: IngestConfig, cam: ColorCamera | None,
+                  todo: list[int], workers: int,
                   per_frame: list[FrameResult], tick: Callable[[], None]) -> bool:
     """The frames `todo` on `workers` forked processes; False when no process pool can be made here
     (no POSIX semaphores in some sandboxes): then the caller uses threads."""
@@ -186,7 +250,7 @@ def _in_processes(rec: Recording, groups: dict[int, pd.DataFrame], cfg: IngestCo
     except (OSError, ImportError, NotImplementedError, ValueError):
         return False
     token = next(_TOKENS)
-    _JOBS[token] = (rec, groups, cfg)
+    _JOBS[token] = (rec, groups, cfg, cam)
     try:
         pending: dict[Future[FrameResult | _Failed], int] = {pool.submit(_worker_frame, token, k): k for k in todo}
         while pending:
@@ -227,20 +291,47 @@ def ingest(dataset: Path, cfg: IngestConfig, detections: Path | None = None, int
     truth = read_truth_objects(groundtruth_objects, cfg.label) if groundtruth_objects is not None else None
     intr: Intrinsics | None = parse_intrinsics(intrinsics, dataset if dataset.is_dir() else dataset.parent) \
         if intrinsics is not None or dataset.is_dir() else None
-    rec = read_recording(dataset, cfg, intr, detections)
-    gt = _ground_truth(groundtruth, rec, cfg) if groundtruth is not None else None
-    dets = rec.detections
-    groups = {int(k): g for k, g in dets.groupby("frame")}
-    n = len(rec.frames)
-    per_frame = _back_project(rec, groups, cfg, progress)
-    centroids = [c for cs, _ in per_frame for c in cs]
+    with sequential_opencv():
+        if cfg.detector is not None:
+            from npslam_cli.sources.ingest.detections import class_names
+            from npslam_cli.sources.ingest.detector import load_model
+
+            # checked here, once, so a bad model or class list is one line before any frame is read
+            load_model(Path(cfg.detector), class_names(cfg.classes, "table"), cfg.detector_score, cfg.detector_nms,
+                       cfg.detector_sha256)
+            if detections is not None:
+                raise InputError(detections, "both a detection log and a detector (ingest.detector): give one")
+        rec = read_recording(dataset, cfg, intr, detections)
+        gt = _ground_truth(groundtruth, rec, cfg) if groundtruth is not None else rec.groundtruth
+        dets = rec.detections
+        groups = {int(k): g for k, g in dets.groupby("frame")}
+        n = len(rec.frames)
+        per_frame = _back_project(rec, groups, cfg, progress)
+    found: pd.DataFrame | None = None
+    timing: dict[str, Any] = {}
+    if cfg.detector is not None:
+        tables = [d for _, _, d, _ in per_frame if d is not None]
+        offsets = np.cumsum([0] + [len(t) for t in tables])
+        for (cs, _, _, _), off in zip(per_frame, offsets[:-1], strict=True):
+            for c in cs:
+                c.row += int(off)  # rows of the whole detection table, as a read log's are
+        found = pd.concat(tables, ignore_index=True) if tables else pd.DataFrame(columns=dets.columns)
+        rec.detections = found
+        rec.n_detections_read = len(found)
+        secs = np.array([t for _, _, _, t in per_frame if t is not None])
+        timing["detector_ms_per_frame"] = {"mean": round(float(secs.mean()) * 1e3, 3),
+                                           "median": round(float(np.median(secs)) * 1e3, 3),
+                                           "max": round(float(secs.max()) * 1e3, 3), "frames": len(secs)}
+    centroids = [c for cs, _, _, _ in per_frame for c in cs]
     dropped = Counter(rec.dropped)
-    for _, d in per_frame:
+    for _, d, _, _ in per_frame:
         dropped.update(d)
     if not centroids:
         reasons = ", ".join(f"{k}: {v}" for k, v in sorted(dropped.items())) or "no detections"
         raise InputError(dataset, f"no detection gave a measurement ({reasons})")
+    t_odom = time.perf_counter()
     odom, odom_info = _odometry(cfg.odometry, rec, gt, cfg, progress)
+    timing["odometry_s"] = round(time.perf_counter() - t_odom, 3)
     stamps = np.array([f.stamp for f in rec.frames])
     meas = pd.DataFrame({
         "det": np.arange(len(centroids), dtype=np.int64),
@@ -262,12 +353,17 @@ def ingest(dataset: Path, cfg: IngestConfig, detections: Path | None = None, int
     where = dataset / "measurements" if dataset.is_dir() else dataset
     meas = validate_table(meas, "measurements", where)
     classes = sorted(set(meas["label"]))
+    axials = [axial_sigma(float(c.xyz[2])) ** 2 for c in centroids]  # meas_sigma: the stated isotropic part's median
     dataset_json = {"planar": False, "classes": classes, "frame_id": FRAME_ID, "source": str(dataset),
                     "noise": {"odom_sigma_xy": cfg.odom_sigma_xy, "odom_sigma_theta": cfg.odom_sigma_theta,
-                              "meas_sigma": cfg.centroid_sigma}}
+                              "meas_sigma": float(np.median([math.sqrt(max(float(np.trace(c.cov)) - axial, 0.0) / 3.0)
+                                                             for c, axial in zip(centroids, axials, strict=True)]))}}
     log = MeasurementLog(meas, validate_table(odom.reset_index(drop=True), "odometry", where), dataset_json,
                          gt.reset_index(drop=True) if gt is not None else None, truth)
-    summary = {"frames": n, "frames_with_detections": len(groups), "detections_in": rec.n_detections_read,
+    with_boxes = len(groups) if found is None else int(found["frame"].nunique())
+    summary = {"frames": n, "frames_with_detections": with_boxes, "detections_in": rec.n_detections_read,
                "measurements_out": len(centroids), "dropped": {k: v for k, v in sorted(dropped.items()) if v},
                "ground_truth_frames": 0 if gt is None else len(gt), "classes": classes, **odom_info, **truth_info}
-    return IngestResult(log, summary, centroids, rec)
+    if cfg.detector is not None:
+        summary["detector"] = Path(cfg.detector).name
+    return IngestResult(log, summary, centroids, rec, found, timing)

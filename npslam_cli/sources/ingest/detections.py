@@ -4,7 +4,8 @@
   corner; normalised centre coordinates are recognised when every value is at most 1);
 - `cubeslam-txt`: per-frame `x y w h score` with no class column, in 1-based MATLAB pixels;
 - `coco-json`: COCO detection results `[{image_id, category_id, bbox: [x, y, w, h], score}]`
-  (COCO's sparse 1-based category ids; image_id is the frame index or an image file stem);
+  (COCO's sparse 1-based category ids; image_id is the frame index or an image file stem), or a COCO
+  file `{categories, annotations}` whose categories name its ids (as detect-ingest's detections.json);
 - `table`: CSV or Parquet `stamp,label,score,x1,y1,x2,y2` (or `frame` instead of `stamp`).
 
 A per-frame file is tied to its frame by name: a stem that is a time (`1341847980.722988`) is
@@ -172,9 +173,14 @@ def read_detections(path: Path, frames: list[Frame], fmt: str | None, classes: s
             data = json.loads(read_text(path))
         except json.JSONDecodeError as exc:
             raise InputError(path, f"not valid JSON ({exc})") from exc
-        if isinstance(data, dict):
-            data = data.get("annotations", [])
         names = class_names(classes, fmt)
+        if isinstance(data, dict):
+            if data.get("categories") and not Path(classes).is_file():  # the file's own names, unless a file is given
+                try:
+                    names = {int(c["id"]): str(c["name"]) for c in data["categories"]}
+                except (KeyError, TypeError, ValueError) as exc:
+                    raise InputError(path, f"categories: each needs an id and a name ({exc})") from exc
+            data = data.get("annotations", [])
         recs = []
         for n, d in enumerate(data):
             try:

@@ -11,15 +11,17 @@ from __future__ import annotations
 
 import re
 import struct
+from collections import Counter
 from collections.abc import Callable
 from pathlib import Path
 
 import cv2
 import numpy as np
+import pandas as pd
 
 from npslam_cli.config import IngestConfig
 from npslam_cli.errors import InputError
-from npslam_cli.sources.ingest import Frame, Intrinsics, Recording, nearest, parse_intrinsics
+from npslam_cli.sources.ingest import DETECTION_COLUMNS, Frame, Intrinsics, Recording, nearest, parse_intrinsics
 from npslam_cli.sources.ingest.detections import read_detections
 
 IMAGE_EXT = (".png", ".jpg", ".jpeg")
@@ -154,11 +156,22 @@ class TumFolder:
         size = image_size(first) if first is not None else None
         if size is not None:
             intr = Intrinsics(intr.fx, intr.fy, intr.cx, intr.cy, size[0], size[1])
-        det_path = detections
-        if det_path is None:
-            det_path = next((path / c for c in DETECTION_CANDIDATES if (path / c).exists()), None)
-            if det_path is None:
-                raise InputError(path, f"no detections found ({', '.join(DETECTION_CANDIDATES)}): pass --detections")
-        table, dropped, n_read, _ = read_detections(det_path, frames, cfg.detections_format, cfg.classes, cfg.label,
-                                                    cfg.sync_tolerance, intr.width, intr.height)
+        table, dropped, n_read = recording_detections(path, frames, cfg, intr, detections)
         return Recording(frames, intr, table, None, str(path), dropped, n_read, timed)
+
+
+def recording_detections(path: Path, frames: list[Frame], cfg: IngestConfig, intr: Intrinsics,
+                         detections: Path | None) -> tuple[pd.DataFrame, Counter[str], int]:
+    """A folder recording's detection table, dropped boxes and boxes read: from `detections`, else from a
+    detection log found in the folder; empty when `ingest.detector` will find the boxes instead."""
+    if cfg.detector is not None and detections is None:
+        return pd.DataFrame(columns=DETECTION_COLUMNS), Counter(), 0
+    det_path = detections
+    if det_path is None:
+        det_path = next((path / c for c in DETECTION_CANDIDATES if (path / c).exists()), None)
+        if det_path is None:
+            raise InputError(path, f"no detections found ({', '.join(DETECTION_CANDIDATES)}): pass --detections "
+                             "or --detector")
+    table, dropped, n_read, _ = read_detections(det_path, frames, cfg.detections_format, cfg.classes, cfg.label,
+                                                cfg.sync_tolerance, intr.width, intr.height)
+    return table, dropped, n_read

@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 SHARED ?= ../shared/data
 
-.PHONY: install run test lint bench reproduce-sim reproduce-paper reproduce-office reproduce-cabinet clean
+.PHONY: install run test lint bench reproduce-sim reproduce-paper reproduce-office reproduce-cabinet reproduce-kitchen clean
 
 $(STAMP): pyproject.toml
 	@if ! ldconfig -p 2>/dev/null | grep -q libusb-1.0.so.0; then \
@@ -66,6 +66,35 @@ reproduce-cabinet: $(STAMP)
 	  $(VENV)/bin/npslam optimize $(CAB_OUT)/fbf $(CAB_OUT)/optimize-$$m --method $$m $(CAB_SET) --force || exit 1; done
 	$(VENV)/bin/npslam report $(CAB_OUT)/optimize-ol $(CAB_OUT)/optimize-r-slam $(CAB_OUT)/optimize-nn \
 	  $(CAB_OUT)/optimize-np-graph --out $(CAB_OUT)/report $(CAB_SET) --force
+
+# 7-Scenes RedKitchen (334 real Kinect frames, ground truth from its pose.txt): YOLOX-Nano on the colour images
+# (once, in the ground-truth run; the others re-ingest its detections.json), detect-ingest with each odometry
+# (the true poses, whose np-graph map is the reference map; the RGB-D VO; the true poses plus a seeded drift
+# of 0.3 m at the end, npslam_cli/sources/ingest/drift.py) -> fbf-init -> optimize (each method) -> report;
+# then the README's table (npslam_cli/sources/ingest/kitchen.py)
+KIT := $(SHARED)/7scenes_redkitchen
+KIT_OUT := runs/reproduce-kitchen
+MODELS ?= $(dir $(SHARED:%/=%))models
+KIT_METHODS := ol r-slam nn mu2016 np-graph
+define kitchen_methods
+	$(VENV)/bin/npslam fbf-init $(KIT_OUT)/$(1)/log $(KIT_OUT)/$(1)/fbf --force
+	for m in $(KIT_METHODS); do \
+	  $(VENV)/bin/npslam optimize $(KIT_OUT)/$(1)/fbf $(KIT_OUT)/$(1)/optimize-$$m --method $$m --force || exit 1; done
+	$(VENV)/bin/npslam report $(foreach m,$(KIT_METHODS),$(KIT_OUT)/$(1)/optimize-$(m)) $(KIT_OUT)/$(1)/fbf \
+	  --out $(KIT_OUT)/$(1)/report --force
+endef
+reproduce-kitchen: $(STAMP)
+	$(VENV)/bin/npslam detect-ingest $(KIT) $(KIT_OUT)/gt/log --detector $(MODELS)/yolox_nano.onnx \
+	  --classes $(MODELS)/coco80.names --odometry groundtruth --force
+	$(call kitchen_methods,gt)
+	$(VENV)/bin/npslam detect-ingest $(KIT) $(KIT_OUT)/vo/log --detections $(KIT_OUT)/gt/log/detections.json \
+	  --odometry rgbd --force
+	$(call kitchen_methods,vo)
+	$(PY) -m npslam_cli.sources.ingest.drift $(KIT)/groundtruth.tum $(KIT_OUT)/drift.tum --end-drift 0.3 --seed 0
+	$(VENV)/bin/npslam detect-ingest $(KIT) $(KIT_OUT)/drift/log --detections $(KIT_OUT)/gt/log/detections.json \
+	  --odometry $(KIT_OUT)/drift.tum --force
+	$(call kitchen_methods,drift)
+	$(PY) -m npslam_cli.sources.ingest.kitchen $(KIT_OUT) | tee $(KIT_OUT)/table.md
 
 clean:
 	rm -rf runs .pytest_cache .mypy_cache .ruff_cache

@@ -210,6 +210,10 @@ class IngestConfig(_Section):
     odom_sigma_xy: float = Field(0.02, gt=0, description="odometry noise per frame written to dataset.json (m)")
     odom_sigma_theta: float = Field(0.02, gt=0, description="(rad)")
     rgbd_max_depth_diff: float = Field(0.07, gt=0, description="open3d RGB-D odometry: max depth difference (m)")
+    rgbd_downscale: int = Field(2, ge=1, le=8, description="RGB-D odometry on images downscaled by this factor")
+    rgbd_iterations: tuple[int, ...] = Field((10, 5, 3), min_length=1, description="RGB-D odometry: Gauss-Newton "
+                                             "iterations per pyramid level, finest first")
+    rgbd_features: int = Field(1000, ge=50, description="ORB features per image for the PnP initial guess")
     workers: int = Field(0, ge=0, description="workers over frames: forked processes on Linux, threads elsewhere (0 = one per core)")
     topics: dict[str, str] = Field(default_factory=dict, description="MCAP topics by role (color, depth, "
                                    "camera_info, detections, odometry); default: found by message type")

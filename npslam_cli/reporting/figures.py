@@ -252,3 +252,44 @@ def iteration_curves(results: dict[str, MapResult], ate_by_iteration: dict[str, 
         ax.legend(fontsize=8)
     fig.tight_layout()
     return _save(fig, path)
+
+
+def pick_frames(meas: pd.DataFrame, n: int = 4) -> list[int]:
+    """`n` frames spread over the recording, each the one with the most boxes in its stretch."""
+    counts = meas.groupby("frame").size()
+    if counts.empty:
+        return []
+    frames = counts.index.to_numpy()
+    out = []
+    for chunk in np.array_split(frames, min(n, len(frames))):
+        if len(chunk):
+            out.append(int(counts.loc[chunk].idxmax()))
+    return out
+
+
+def association_frames(meas: pd.DataFrame, associations: pd.DataFrame, images: dict[int, np.ndarray], method: str,
+                       path: Path) -> Path:
+    """A few frames with their boxes, each coloured (and numbered) by the object the method associated it
+    to; grey dashed: a box the method called false (object -1)."""
+    obj = associations.set_index("det")["object"]
+    frames = sorted(images)
+    cols = min(len(frames), 2)
+    rows = math.ceil(len(frames) / cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(6.4 * cols, 4.8 * rows), squeeze=False)
+    cmap = plt.get_cmap("tab20")
+    for ax, k in zip(axes.ravel(), frames, strict=False):
+        ax.imshow(images[k])
+        for r in meas[meas["frame"] == k].itertuples():
+            o = int(obj.get(r.det, -1))
+            color = cmap(o % 20) if o >= 0 else "0.6"
+            ax.add_patch(plt.Rectangle((r.x1, r.y1), r.x2 - r.x1, r.y2 - r.y1, fill=False, lw=2, color=color,
+                                       ls="-" if o >= 0 else "--"))
+            ax.text(r.x1 + 2, r.y1 + 12, f"{o if o >= 0 else 'false'} {r.label}", color="white", fontsize=7,
+                    bbox={"facecolor": color, "alpha": 0.8, "pad": 1, "lw": 0})
+        ax.set_title(f"frame {k}")
+        ax.axis("off")
+    for ax in axes.ravel()[len(frames):]:
+        ax.axis("off")
+    fig.suptitle(f"boxes by the {method} object they were associated to")
+    fig.tight_layout()
+    return _save(fig, path)

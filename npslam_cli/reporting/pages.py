@@ -229,7 +229,41 @@ def draw_figures(log: MeasurementLog, results: dict[str, MapResult], metrics: di
         drawn.append("iteration_curves.png")
     else:
         skipped["iteration_curves.png"] = "no run iterates (np-graph does)"
+    why = _association_frames(log, results, folder / "association_frames.png")
+    if why is None:
+        drawn.append("association_frames.png")
+    else:
+        skipped["association_frames.png"] = why
     return drawn, skipped
+
+
+def _association_frames(log: MeasurementLog, results: dict[str, MapResult], path: Path) -> str | None:
+    """Figure `association_frames.png` from the recording's own images; None when drawn, else why not."""
+    from npslam_cli.config import IngestConfig
+    from npslam_cli.errors import NpslamError
+    from npslam_cli.reporting import figures
+    from npslam_cli.sources.ingest import read_recording
+
+    meas = log.measurements
+    if not {"x1", "y1", "x2", "y2"} <= set(meas.columns):
+        return "the measurements have no image boxes (a simulation)"
+    source = log.dataset.get("source")
+    if not source or not Path(source).is_dir():
+        return "the log's recording folder (dataset.json source) is not there"
+    name = "np-graph" if "np-graph" in results else next(iter(results))
+    try:  # a detector placeholder: the frames are wanted, not a detection log
+        rec = read_recording(Path(source), IngestConfig(detector="-"))
+    except NpslamError as exc:
+        return f"the recording does not read ({exc})"
+    images = {}
+    for k in figures.pick_frames(meas):
+        rgb = rec.frames[k].load_rgb() if k < len(rec.frames) else None
+        if rgb is not None:
+            images[k] = rgb
+    if not images:
+        return "no frame image decodes"
+    figures.association_frames(meas, results[name].associations, images, name, path)
+    return None
 
 
 def _fmt(v: Any) -> str:

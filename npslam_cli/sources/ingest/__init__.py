@@ -2,8 +2,9 @@
 
 A recording reader (one module per format: `tum`, `sevenscenes`, `ros2_mcap`) gives a `Recording`: frames that
 load their colour and depth on demand, the camera intrinsics, the detections as one canonical
-table, and, when the recording has them, odometry and ground truth. `detector` finds the boxes itself with an ONNX model when asked; `backproject` turns every
-detection into a centroid with open3d; `odometry` adds RGB-D visual odometry.
+table, and, when the recording has them, odometry and ground truth. `detector` finds the boxes
+itself with an ONNX model when asked; `backproject` turns every detection into a centroid with
+open3d; `odometry` adds RGB-D visual odometry.
 """
 
 from __future__ import annotations

@@ -19,8 +19,8 @@ import threading
 import time
 from collections import Counter
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, ThreadPoolExecutor, wait
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -33,8 +33,7 @@ from npslam_cli.errors import ConfigError, InputError
 from npslam_cli.io.artifacts import MeasurementLog, read_tum, validate_table
 from npslam_cli.progress import Progress
 from npslam_cli.sources.ingest import Intrinsics, Recording, interpolate_poses, parse_intrinsics, read_recording
-from npslam_cli.sources.ingest.backproject import (KINECT_V1_COLOR, Centroid, ColorCamera, axial_sigma,
-                                                  frame_measurements)
+from npslam_cli.sources.ingest.backproject import KINECT_V1_COLOR, Centroid, ColorCamera, axial_sigma, frame_measurements
 from npslam_cli.sources.ingest.truth import assign_truth, read_truth_objects
 
 FRAME_ID = "camera_color_optical_frame"

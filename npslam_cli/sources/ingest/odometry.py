@@ -33,11 +33,17 @@ class OdometryResult:
 
 
 def _rgbd(frame: Frame, cfg: IngestConfig) -> object | None:
+    import cv2
     import open3d as o3d
 
     rgb, depth = frame.load_rgb(), frame.load_depth()
     if rgb is None or depth is None or rgb.shape[:2] != depth.shape[:2]:
         return None
+    f = cfg.rgbd_downscale
+    if f > 1:  # area-averaged colour; depth by its nearest pixel (averaging would blend an edge's two sides)
+        size = (rgb.shape[1] // f, rgb.shape[0] // f)
+        rgb = cv2.resize(rgb, size, interpolation=cv2.INTER_AREA)
+        depth = np.ascontiguousarray(depth[f // 2::f, f // 2::f][:size[1], :size[0]])
     return o3d.geometry.RGBDImage.create_from_color_and_depth(
         o3d.geometry.Image(cast(Any, np.ascontiguousarray(rgb))),
         o3d.geometry.Image(cast(Any, np.ascontiguousarray(depth, dtype=np.float32))),
@@ -54,7 +60,7 @@ def pnp_guess(rgb_prev: np.ndarray | None, depth_prev: np.ndarray | None, rgb_cu
 
     if rgb_prev is None or depth_prev is None or rgb_cur is None:
         return None
-    orb = cv2.ORB.create(nfeatures=2000)
+    orb = cv2.ORB.create(nfeatures=cfg.rgbd_features)
     g0, g1 = cv2.cvtColor(rgb_prev, cv2.COLOR_RGB2GRAY), cv2.cvtColor(rgb_cur, cv2.COLOR_RGB2GRAY)
     k0, d0 = orb.detectAndCompute(g0, None)
     k1, d1 = orb.detectAndCompute(g1, None)
@@ -87,8 +93,12 @@ def _step(src: object | None, dst: object | None, intr: Intrinsics, cfg: IngestC
 
     if src is None or dst is None:
         return False, init
-    cam = o3d.camera.PinholeCameraIntrinsic(intr.width, intr.height, intr.fx, intr.fy, intr.cx, intr.cy)
-    opt = o3d.pipelines.odometry.OdometryOption()
+    f = cfg.rgbd_downscale
+    # pixel centres of the downscaled image: (u + 0.5) / f - 0.5 of the full one's
+    cam = o3d.camera.PinholeCameraIntrinsic(intr.width // f, intr.height // f, intr.fx / f, intr.fy / f,
+                                            (intr.cx + 0.5) / f - 0.5, (intr.cy + 0.5) / f - 0.5)
+    opt = o3d.pipelines.odometry.OdometryOption(iteration_number_per_pyramid_level=o3d.utility.IntVector(
+        list(cfg.rgbd_iterations)))
     opt.depth_diff_max = cfg.rgbd_max_depth_diff
     opt.depth_min = cfg.min_depth
     opt.depth_max = cfg.max_depth
@@ -113,27 +123,39 @@ def _one_open3d_thread() -> Iterator[None]:
 
 def rgbd_odometry(frames: list[Frame], intr: Intrinsics, cfg: IngestConfig,
                   progress: Callable[[int, int], None] | None = None) -> OdometryResult:
-    """Chained frame-to-frame RGB-D odometry (see the module docstring for the fallback)."""
+    """Chained frame-to-frame RGB-D odometry (see the module docstring for the fallback). The steps are
+    independent given their PnP guesses, so they run on the worker threads too (open3d releases the GIL in
+    its odometry), each on one open3d thread: the same bytes every run whatever the thread count."""
     workers = cfg.workers or None
-    with ThreadPoolExecutor(max_workers=workers) as pool:
-        images = list(pool.map(lambda f: _rgbd(f, cfg), frames))
-        guesses = list(pool.map(lambda k: pnp_guess(frames[k - 1].load_rgb(), frames[k - 1].load_depth(),
-                                                    frames[k].load_rgb(), intr, cfg), range(1, len(frames))))
+    n = len(frames)
+    done = [0]
+
+    def pair(k: int) -> tuple[np.ndarray | None, tuple[bool, np.ndarray] | None]:
+        guess = pnp_guess(frames[k - 1].load_rgb(), frames[k - 1].load_depth(), frames[k].load_rgb(), intr, cfg)
+        src, dst = _rgbd(frames[k], cfg), _rgbd(frames[k - 1], cfg)
+        if src is None or dst is None:
+            return guess, None
+        return guess, _step(src, dst, intr, cfg, guess if guess is not None else np.eye(4))
+
+    with _one_open3d_thread(), ThreadPoolExecutor(max_workers=workers) as pool:
+        results = []
+        for res in pool.map(pair, range(1, n)):
+            results.append(res)
+            done[0] += 1
+            if progress:
+                progress(done[0], n - 1)
     T = [np.eye(4)]
     failed: list[int] = []
     prev_step = np.eye(4)
-    with _one_open3d_thread():
-        for k in range(1, len(frames)):
-            guess = guesses[k - 1]
-            ok, step = _step(images[k], images[k - 1], intr, cfg, guess if guess is not None else prev_step)
-            if not ok:
-                failed.append(k)
-                step = guess if guess is not None else prev_step
-            T.append(T[-1] @ step)
-            prev_step = step
-            if progress:
-                progress(k, len(frames) - 1)
+    for k, (guess, solved) in enumerate(results, start=1):
+        if solved is not None and solved[0]:
+            step = solved[1]
+        else:
+            failed.append(k)
+            step = guess if guess is not None else prev_step
+        T.append(T[-1] @ step)
+        prev_step = step
     df = pd.DataFrame(from_matrices(np.stack(T)), columns=POSE_COLUMNS)
     df.insert(0, "stamp", [f.stamp for f in frames])
-    df.insert(0, "frame", np.arange(len(frames), dtype=np.int64))
+    df.insert(0, "frame", np.arange(n, dtype=np.int64))
     return OdometryResult(df, failed)

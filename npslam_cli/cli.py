@@ -5,12 +5,13 @@ from __future__ import annotations
 import os
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
+import typer.core
 from rich.console import Console
 
 from npslam_cli import __version__
@@ -19,7 +20,34 @@ if TYPE_CHECKING:
     from npslam_cli.config import NpslamConfig
     from npslam_cli.progress import Progress
 
+class _OneLineGroup(typer.core.TyperGroup):
+    """npslam's command group: a usage error (an unknown option, a missing argument, a bad value) is one line
+    on stderr and exit code 1, as every other error, instead of click's box; the rest as click does it."""
+
+    def main(self, args: Sequence[str] | None = None, prog_name: str | None = None, complete_var: str | None = None,
+             standalone_mode: bool = True, windows_expand_args: bool = True, **extra: Any) -> Any:
+        # click's exceptions, wherever this typer takes click from (its own copy since typer 0.22)
+        click = sys.modules[typer.BadParameter.__module__]
+        if not standalone_mode:
+            return super().main(args, prog_name, complete_var, False, windows_expand_args, **extra)
+        try:
+            code = super().main(args, prog_name, complete_var, False, windows_expand_args, **extra)
+        except click.ClickException as exc:
+            if type(exc).__name__ == "NoArgsIsHelpError":  # `npslam` alone: its help, as before
+                exc.show()
+                sys.exit(exc.exit_code)
+            ctx = getattr(exc, "ctx", None)
+            where = ctx.command_path if ctx is not None else "npslam"
+            _say("error", f"{where}: {exc.format_message()} (see {where} --help)")
+            sys.exit(1)
+        except typer.Abort:
+            _say("error", "aborted")
+            sys.exit(1)
+        sys.exit(code if isinstance(code, int) else 0)
+
+
 app = typer.Typer(
+    cls=_OneLineGroup,
     name="npslam",
     help="Object-level SLAM over recorded data with a nonparametric pose graph (Mu et al., IROS 2016).\n\n"
     "Example: [bold]npslam run --out runs/demo[/bold] simulates the paper's scene and runs every stage.",
@@ -35,6 +63,8 @@ ConfigOpt = Annotated[Path | None, typer.Option("--config", "-c", help="YAML con
 SetOpt = Annotated[list[str] | None, typer.Option("--set", help="override one setting: section.key=value "
                                                   "(repeatable), e.g. --set optimize.tau=0.6", rich_help_panel="Config")]
 ForceOpt = Annotated[bool, typer.Option("--force", help="replace an existing output folder", rich_help_panel="Output")]
+ViewerOpt = Annotated[bool, typer.Option("--viewer/--no-viewer", help="write the MCAP viewer files (--no-viewer: "
+                                         "only the tables)", rich_help_panel="Output")]
 StaleOpt = Annotated[bool, typer.Option("--allow-stale", help="use inputs made from files that changed since (warn, "
                                         "do not stop)", rich_help_panel="Input")]
 # config.Method's names for the help (config is not imported for --help, which stays instant; test_config checks them)
@@ -89,12 +119,12 @@ def error_boundary() -> Iterator[None]:
     import signal
     import warnings
 
-    from npslam_cli.errors import Interrupted, NpslamError, StaleInputWarning
+    from npslam_cli.errors import Interrupted, NpslamError, NpslamWarning
 
     shown = warnings.showwarning
 
     def show(message: Warning | str, category: type[Warning], *args: Any, **kwargs: Any) -> None:
-        if issubclass(category, StaleInputWarning):
+        if issubclass(category, NpslamWarning):
             _say("warning", str(message))
         else:
             shown(message, category, *args, **kwargs)
@@ -102,7 +132,7 @@ def error_boundary() -> Iterator[None]:
     try:
         with warnings.catch_warnings(), _signals_as_interrupts():
             warnings.showwarning = show
-            warnings.simplefilter("always", StaleInputWarning)
+            warnings.simplefilter("always", NpslamWarning)
             yield
     except NpslamError as exc:
         _say("error", str(exc))
@@ -166,8 +196,9 @@ def config_cmd(
     with error_boundary():
         cfg = _config(config, sets)
         if not dump:
-            _say("error", "nothing to do: pass --dump to print the settings")
-            raise typer.Exit(2)
+            from npslam_cli.errors import ConfigError
+
+            raise ConfigError("npslam config: nothing to do: pass --dump to print the settings")
         typer.echo(dump_config_commented(cfg), nl=False)
 
 
@@ -179,6 +210,7 @@ def simulate_cmd(
     config: ConfigOpt = None,
     sets: SetOpt = None,
     force: ForceOpt = False,
+    viewer: ViewerOpt = True,
 ) -> None:
     """The paper's simulation as a measurement log with ground truth.
 
@@ -189,7 +221,7 @@ def simulate_cmd(
 
     with error_boundary():
         cfg = _config(config, sets, simulate={"seed": seed, "preset": preset})
-        log = pipeline.simulate(cfg, out, force)
+        log = pipeline.simulate(cfg, out, force, viewer=viewer)
         print_log_summary(out_console, log, out)
 
 
@@ -246,6 +278,7 @@ def fbf_init_cmd(
     config: ConfigOpt = None,
     sets: SetOpt = None,
     force: ForceOpt = False,
+    viewer: ViewerOpt = True,
 ) -> None:
     """Frame-by-frame initialization: dead reckoning, one object per detection.
 
@@ -255,7 +288,7 @@ def fbf_init_cmd(
     from npslam_cli.reporting.tables import print_map_summary
 
     with error_boundary():
-        result = pipeline.fbf_init(_config(config, sets), log, out, force)
+        result = pipeline.fbf_init(_config(config, sets), log, out, force, viewer=viewer)
         print_map_summary(out_console, {"fbf": result}, out)
 
 
@@ -269,6 +302,7 @@ def optimize_cmd(
     sets: SetOpt = None,
     force: ForceOpt = False,
     allow_stale: StaleOpt = False,
+    viewer: ViewerOpt = True,
 ) -> None:
     """The nonparametric pose graph (DP association + gtsam) or one of its baselines.
 
@@ -281,7 +315,7 @@ def optimize_cmd(
         cfg = _config(config, sets, optimize={"method": method})
         with _progress() as progress:
             result = pipeline.optimize_run(cfg, init, out, log_dir=log, force=force, progress=progress,
-                                           allow_stale=allow_stale)
+                                           allow_stale=allow_stale, viewer=viewer)
         print_map_summary(out_console, {cfg.optimize.method: result}, out)
 
 
@@ -337,6 +371,7 @@ def run_cmd(
     config: ConfigOpt = None,
     sets: SetOpt = None,
     force: ForceOpt = False,
+    viewer: ViewerOpt = True,
 ) -> None:
     """All stages: \\[simulate] -> fbf-init -> optimize (each method) -> metrics table.
 
@@ -346,9 +381,14 @@ def run_cmd(
     from npslam_cli.reporting.tables import print_metrics
 
     with error_boundary():
+        if log is not None and (seed is not None or preset is not None):
+            from npslam_cli.errors import ConfigError
+
+            raise ConfigError(f"--seed and --preset choose a simulation: with the log {log} nothing is simulated "
+                              "(drop them, or drop the log)")
         cfg = _config(config, sets, simulate={"seed": seed, "preset": preset}, run={"methods": methods})
         with _progress() as progress:
-            summary = pipeline.run(cfg, out, log, force=force, progress=progress)
+            summary = pipeline.run(cfg, out, log, force=force, progress=progress, viewer=viewer)
         print_metrics(out_console, summary.metrics, out, summary.report.skipped)
         out_console.print(f"report: {out / 'report' / 'report.html'}")
 

@@ -302,8 +302,10 @@ def test_aliasing_with_more_drift_than_the_chairs_spacing(seed):
     off = evaluate(optimize(log, log.odometry, OptimizeConfig(method="np-graph", p_detect=None)), log)
     assert off["n_objects"] == e["n_objects"]  # p_detect=None is the dataset's: the same run
     log.dataset["sensor"].pop("p_detect")
-    without = evaluate(optimize(log, log.odometry, OptimizeConfig(method="np-graph")), log)
-    assert without["matched"] < 17  # without a sensor model the shifted closures come back
+    # without a sensor model and with the stated noise trusted the shifted closures come back (with the noise
+    # estimated from the data, seed 2 reaches 17 of 17 even without it)
+    without = evaluate(optimize(log, log.odometry, OptimizeConfig(method="np-graph", noise={"estimate": False})), log)
+    assert without["matched"] < 17
 
 
 def test_mu2016_simulation(shared_data):

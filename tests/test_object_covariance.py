@@ -121,8 +121,10 @@ def test_each_method_gives_the_marginals_of_the_graph_it_solved(small_log, monke
     cfg = OptimizeConfig(method=method, **settings)
     p = prepare(small_log, cfg)
     res = METHODS[method](p, p.odometry, cfg, None)
-    g = graphs[-1]
-    assert len(g.object_ids) == len(res.objects)  # the map's objects are the graph's
+    # the last graph that holds the map's objects (the oracle solves two and keeps the better)
+    xy = res.objects[["x", "y"]].to_numpy()
+    g = next(g for g in reversed(graphs) if len(g.object_ids) == len(res.objects)
+             and all(np.all(g.objects()[:, :2] == v, axis=1).any() for v in xy))
     m = gtsam.Marginals(g.graph, g.values)
     solved = g.objects()[:, :2]
     got = cov_matrices_of(res.objects)
@@ -150,6 +152,8 @@ def test_the_rebuilt_graph_gives_what_the_solved_graph_gives(small_log, monkeypa
 
     monkeypatch.setattr(tables_module, "solved_object_covariances", spy)
     cfg = OptimizeConfig(method=method, **settings)
+    if method == "np-graph":  # its solve's noise is then the log's, which object_covariances rebuilds with
+        cfg = cfg.model_copy(update={"noise": cfg.noise.model_copy(update={"estimate": False})})
     p = prepare(small_log, cfg)
     res = METHODS[method](p, p.odometry, cfg, None)
     poses, rows, noise, got = seen[-1]

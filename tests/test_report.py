@@ -98,7 +98,9 @@ def test_pages_reference_every_figure(small_report):
     """Every PNG drawn is embedded in report.html and linked from report.md; metrics.json lists them."""
     rep, folder = small_report
     pngs = sorted(p.name for p in (folder / "figures").glob("*.png"))
-    assert pngs == sorted(FIGURES) == sorted(rep.figures)
+    assert pngs == sorted(rep.figures)
+    # all of them but the frames with their boxes, which need a recording's images (a simulated log has none)
+    assert set(FIGURES) - set(pngs) == {"association_frames.png"} and "association_frames.png" in rep.skipped
     page = (folder / "report.html").read_text()
     md = (folder / "report.md").read_text()
     for name in pngs:

@@ -30,7 +30,7 @@ FIGURES = {
     "methods.png": "Figure 4: the methods on one scene",
     "errors.png": "Figure 5: errors per method",
     "iteration_curves.png": "Figure 6: objects, graph error and ATE per iteration",
-    "association_frames.png": "Frames of the recording, each box coloured by the object it was associated to",
+    "association_frames.png": "Figure 7: frames of the recording, each box coloured by the object it was associated to",
 }
 # a sentence under a figure's caption, read with it
 FIGURE_NOTES = {

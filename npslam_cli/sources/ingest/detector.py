@@ -17,7 +17,6 @@ lines rather than with a new dependency). Each frame worker loads the network on
 
 from __future__ import annotations
 
-import hashlib
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,18 +27,11 @@ import pandas as pd
 
 from npslam_cli.errors import InputError
 from npslam_cli.sources.ingest import DETECTION_COLUMNS
+from npslam_cli.stage import sha256
 
 LAYOUTS = ("yolox", "yolov5", "yolov8")
 STRIDES = (8, 16, 32)
 PAD = 114.0
-
-
-def sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 # ----------------------------------------------------------------------------------------------
@@ -214,8 +206,9 @@ def load_model(path: Path, names: dict[int, str], score: float, nms: float,
     path = Path(path)
     if not path.is_file():
         raise InputError(path, "detector model not found")
-    if expected_sha256 is not None and sha256(path) != expected_sha256.lower():
-        raise InputError(path, f"sha256 {sha256(path)} is not the recorded detector_sha256 {expected_sha256}")
+    digest = sha256(path) if expected_sha256 is not None else None
+    if digest is not None and digest != str(expected_sha256).lower():
+        raise InputError(path, f"sha256 {digest} is not the recorded detector_sha256 {expected_sha256}")
     _, shape = onnx_input_shape(path)
     if len(shape) != 4 or shape[1] not in (3, -1):
         raise InputError(path, f"input shape {shape}: a detector takes one [1, 3, H, W] image")

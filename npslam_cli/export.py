@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from npslam_cli.errors import ConfigError, InputError
+from npslam_cli.errors import ConfigError, InputError, OutputError
 from npslam_cli.io.artifacts import COV_COLUMNS, read_map
 from npslam_cli.stage import EXPORTED, check_output, read_manifest, sha256, upstream_inputs, write_atomic
 
@@ -211,6 +211,16 @@ def resolve_format(fmt: str | None, out: Path | None) -> str:
 WRITERS: dict[str, Callable[[ObjectMap, Path], None]] = {"csv": to_csv, "ply": to_ply, "mcap": to_mcap}
 
 
+def _check_not_an_artifact_file(target: Path) -> None:
+    """Refuse replacing a file of any stage's artifact (a folder with a manifest.json), --force or not: exporting
+    one map must not destroy another run (only earlier exports, `EXPORTED`, may be replaced)."""
+    real = Path(os.path.realpath(target))
+    if (real.exists() or target.is_symlink()) and not EXPORTED.fullmatch(real.name) \
+            and (real.parent / "manifest.json").is_file():
+        raise OutputError(target, f"is a file of the artifact in {real.parent}: npslam never replaces an "
+                                  "artifact's file, --force or not; export to another path")
+
+
 def export(run: Path, fmt: str | None = None, out: Path | None = None, force: bool = False) -> tuple[Path, ObjectMap]:
     """`npslam export`: the object map of `run` as `fmt` (csv | json | ply | mcap; default: from `out`'s
     extension) in `out` (default RUN/objects.<fmt>). Returns the file written and the map."""
@@ -222,6 +232,7 @@ def export(run: Path, fmt: str | None = None, out: Path | None = None, force: bo
     inputs = sorted(f for f in run.iterdir() if f.is_file() and not EXPORTED.fullmatch(f.name)) if run.is_dir() else []
     inputs += [p for p in upstream_inputs(run) if p not in inputs]
     check_output(target, inputs, force)  # before reading anything: a mistake costs nothing
+    _check_not_an_artifact_file(target)
     m = read_object_map(run)
     if kind == "json":
         rel = Path(os.path.relpath(os.path.abspath(run), os.path.abspath(target.parent)))

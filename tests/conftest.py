@@ -2,14 +2,22 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
 from helpers import SHARED_DATA, copy_folders
+from hypothesis import settings
 
 from npslam_cli.config import SimulateConfig
 from npslam_cli.io.artifacts import MeasurementLog
 from npslam_cli.sources.simulate import simulate
+
+# property tests draw the same examples on every run (a CI run must not fail on a draw no one can repeat);
+# HYPOTHESIS_PROFILE=explore draws new ones, to look for counterexamples
+settings.register_profile("repeatable", derandomize=True)
+settings.register_profile("explore", derandomize=False)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "repeatable"))
 
 
 @pytest.fixture(scope="session")

@@ -277,7 +277,7 @@ def test_export_never_writes_over_or_into_an_input(export_runs, data, fmt, force
     else:
         assert not inside, f"exported over the input {target}"
         written = path
-    if written is not None and Path(written).is_relative_to(root / "outside"):
+    if written is not None and str(written) not in before:  # a new export (outside, or beside the run's files)
         Path(written).unlink()
     assert _tree(root, "sim", "fbf", "np") == before
 

@@ -63,6 +63,13 @@ def test_1_export_refuses_the_upstream_inputs_even_with_force(runs, cli_fails, t
               inputs=[runs / "sim", runs / "fbf", runs / "np"])
 
 
+def test_1_export_refuses_another_runs_files_even_with_force(runs, cli_fails):
+    """Exporting the fbf map over a file of the optimize run (not an input of fbf) is refused too: an artifact's
+    files are never replaced (a hypothesis draw found `export fbf --out np/manifest.json --force` replacing it)."""
+    cli_fails(["export", runs / "fbf", "--out", runs / "np" / "manifest.json", "--format", "mcap", "--force"],
+              "artifact", inputs=[runs / "sim", runs / "fbf", runs / "np"])
+
+
 # --- 2, 3. read-only and full file systems: one line, nothing left, an earlier output kept ----------------
 
 def _raise_on_lock(monkeypatch, code: int) -> None:

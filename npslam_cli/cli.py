@@ -237,6 +237,43 @@ def detect_ingest_cmd(
                               f"{res.summary['gt_object']}")
 
 
+@app.command("import")
+def import_cmd(
+    detections: Annotated[Path, typer.Argument(help="3D detection table (CSV/Parquet): stamp, label, score, x, y, z "
+                                               "in the sensor frame, optionally cov (9 numbers) or cov_xx..cov_zz")],
+    trajectory: Annotated[Path, typer.Argument(help="the body's trajectory: TUM, KITTI, EuRoC .csv, ROS 1 .bag, rosbag2 "
+                                               "folder or .mcap")],
+    out: Annotated[Path, typer.Argument(help="output folder (a measurement log)")],
+    groundtruth: Annotated[Path | None, typer.Option(help="ground-truth trajectory (same formats), for ATE / RPE")] = None,
+    trajectory_format: Annotated[str | None, typer.Option(metavar="tum|kitti|euroc|bag", help="default: from the file")] = None,
+    trajectory_topic: Annotated[str | None, typer.Option(metavar="TOPIC", help="the bag's pose topic (default: its only one)")] = None,
+    groundtruth_format: Annotated[str | None, typer.Option(metavar="tum|kitti|euroc|bag", help="default: from the file")] = None,
+    groundtruth_topic: Annotated[str | None, typer.Option(metavar="TOPIC", help="the ground truth bag's pose topic")] = None,
+    sensor_to_body: Annotated[str | None, typer.Option(metavar="x,y,z,qx,qy,qz,qw", help="T_body_sensor (default: identity)")] = None,
+    frame_id: Annotated[str | None, typer.Option(metavar="NAME", help="the body frame's name (default: base_link)")] = None,
+    config: ConfigOpt = None,
+    sets: SetOpt = None,
+    force: ForceOpt = False,
+) -> None:
+    """Your own 3D detections (LiDAR, stereo, any 3D detector) and odometry to a measurement log, without RGB-D.
+
+    Example: [bold]npslam import dets.csv odom.tum runs/mylog --sensor-to-body 0.1,0,0.3,0,0,0,1[/bold], then
+    [bold]npslam fbf-init runs/mylog runs/fbf[/bold] and [bold]npslam optimize runs/fbf runs/np[/bold]
+    """
+    from npslam_cli import pipeline
+    from npslam_cli.reporting.tables import print_log_summary
+
+    with error_boundary():
+        cfg = _config(config, sets, imports={
+            "trajectory_format": trajectory_format, "trajectory_topic": trajectory_topic,
+            "groundtruth_format": groundtruth_format, "groundtruth_topic": groundtruth_topic,
+            "sensor_to_body": sensor_to_body, "frame_id": frame_id})
+        res = pipeline.import_detections(cfg, detections, trajectory, out, groundtruth, force)
+        print_log_summary(out_console, res.log, out)
+        out_console.print(f"trajectory: {res.summary['trajectory']}; covariance: {res.summary['covariance']}"
+                          + (f"; dropped below min_score: {res.summary['dropped_low_score']}" if res.summary["dropped_low_score"] else ""))
+
+
 @app.command("fbf-init")
 def fbf_init_cmd(
     log: Annotated[Path, typer.Argument(help="measurement log folder (simulate / detect-ingest output) or dataset")],

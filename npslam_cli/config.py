@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import difflib
+import math
 import os
 import re
 from collections.abc import Iterable
@@ -200,6 +201,41 @@ class IngestConfig(_Section):
                                    "camera_info, detections, odometry); default: found by message type")
 
 
+class ImportConfig(_Section):
+    """`npslam import`: a 3D detection table (stamp, label, score, x, y, z [, cov]) in the sensor frame and the
+    body's trajectory to a measurement log (npslam_cli/sources/table_import.py)."""
+
+    trajectory_format: Literal["tum", "kitti", "euroc", "bag"] | None = Field(
+        None, description="default: from the file (a .bag, rosbag2 folder or .mcap is a bag, .csv EuRoC, 12 numbers a "
+                          "row KITTI, else TUM)")
+    trajectory_topic: str | None = Field(None, description="the bag's pose topic (PoseStamped, PoseWithCovarianceStamped, "
+                                         "TransformStamped or Odometry; default: the only one)")
+    groundtruth_format: Literal["tum", "kitti", "euroc", "bag"] | None = Field(None, description="as trajectory_format")
+    groundtruth_topic: str | None = Field(None, description="as trajectory_topic, for the ground truth")
+    sensor_to_body: tuple[float, float, float, float, float, float, float] = Field(
+        (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0), description="T_body_sensor: x, y, z (m), qx, qy, qz, qw, the sensor's pose "
+        "on the body whose trajectory is given (a list, or comma-separated)")
+    frame_id: str = Field("base_link", description="the body frame's name (dataset.json frame_id)")
+    sync_tolerance: float = Field(0.02, ge=0, description="a detection stamp may be this far beyond the trajectory (s)")
+    min_score: float = Field(0.0, ge=0, le=1, description="drop detections scored below")
+    meas_sigma: float = Field(0.1, gt=0, description="position noise of detections without a covariance (m)")
+    odom_sigma_xy: float = Field(0.02, gt=0, description="odometry noise per frame written to dataset.json (m)")
+    odom_sigma_theta: float = Field(0.02, gt=0, description="(rad)")
+
+    @field_validator("sensor_to_body", mode="before")
+    @classmethod
+    def _split(cls, value: Any) -> Any:
+        return [float(v) for v in value.split(",")] if isinstance(value, str) else value
+
+    @field_validator("sensor_to_body")
+    @classmethod
+    def _unit(cls, value: tuple[float, ...]) -> tuple[float, ...]:
+        norm = sum(v * v for v in value[3:]) ** 0.5
+        if not all(math.isfinite(v) for v in value) or abs(norm - 1.0) > 0.01:
+            raise ValueError(f"x, y, z, qx, qy, qz, qw with a unit quaternion (its norm is {norm:.6g})")
+        return value
+
+
 class RunConfig(_Section):
     """`npslam run`: the methods compared (the oracle only where the log has the truth)."""
 
@@ -227,6 +263,7 @@ class NpslamConfig(_Section):
     optimize: OptimizeConfig = Field(default_factory=OptimizeConfig)
     report: ReportConfig = Field(default_factory=ReportConfig)
     ingest: IngestConfig = Field(default_factory=IngestConfig)
+    imports: ImportConfig = Field(default_factory=ImportConfig)
     run: RunConfig = Field(default_factory=RunConfig)
 
 

@@ -40,6 +40,7 @@ from npslam_cli.stage import (
 
 if TYPE_CHECKING:
     from npslam_cli.sources.ingest.build import IngestResult
+    from npslam_cli.sources.table_import import ImportResult
 
 # Every stage enters `output_folder` before its work: a bad or existing output, or one another process is
 # writing, is refused before anything is computed, and nothing is left behind on an error.
@@ -47,7 +48,7 @@ if TYPE_CHECKING:
 # The config sections each stage reads: its config.yaml and manifest.json hold these and no others (run
 # reads simulate only when it simulates its log).
 SECTIONS: dict[str, tuple[str, ...]] = {
-    "simulate": ("simulate",), "detect-ingest": ("ingest",), "fbf-init": ("optimize",), "optimize": ("optimize",),
+    "simulate": ("simulate",), "detect-ingest": ("ingest",), "import": ("imports",), "fbf-init": ("optimize",), "optimize": ("optimize",),
     "report": ("report",), "run": ("simulate", "optimize", "report", "run")}
 
 
@@ -116,6 +117,23 @@ def detect_ingest(cfg: NpslamConfig, dataset: Path, out: Path, detections: Path 
         write_measurement_mcap(res.log, tmp / "measurements.mcap", media, gt_alignment(res.log.odometry, res.log))
         write_json(res.summary, tmp / "ingest_summary.json")
         write_manifest(tmp, "detect-ingest", inputs, cfg, sections=SECTIONS["detect-ingest"])
+    return res
+
+
+def import_detections(cfg: NpslamConfig, detections: Path, trajectory: Path, out: Path, groundtruth: Path | None = None,
+                      force: bool = False) -> ImportResult:
+    """`npslam import`: a 3D detection table and a trajectory to a measurement log (`sources.table_import`), with
+    measurements.mcap and import_summary.json; the files are the manifest's inputs, the `imports` settings its config."""
+    from npslam_cli.sources.table_import import import_log
+
+    inputs = [Path(detections), Path(trajectory)] + ([Path(groundtruth)] if groundtruth is not None else [])
+    with output_folder(out, force, inputs) as tmp:
+        res = import_log(detections, trajectory, cfg.imports, groundtruth)
+        res.log = check_log(res.log, Path(detections))
+        write_log(res.log, tmp)
+        write_measurement_mcap(res.log, tmp / "measurements.mcap", gt_alignment=gt_alignment(res.log.odometry, res.log))
+        write_json(res.summary, tmp / "import_summary.json")
+        write_manifest(tmp, "import", inputs, cfg, sections=SECTIONS["import"])
     return res
 
 

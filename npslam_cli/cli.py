@@ -19,22 +19,46 @@ if TYPE_CHECKING:
     from npslam_cli.config import NpslamConfig
     from npslam_cli.progress import Progress
 
+def _readable_types() -> None:
+    """typer 0.29 prints a parameter's Python type (`<bool>`, `<path>`) in the help beside its metavar: flags and
+    arguments show none (their names say it), options their metavar."""
+    from typer import core
+
+    if not hasattr(core.TyperOption, "display_type_rich"):
+        return
+    option_type = core.TyperOption.display_type_rich
+
+    def flag_or_metavar(self: Any, ctx: Any) -> str | None:
+        return "" if getattr(self, "is_flag", False) and self.metavar is None else option_type(self, ctx)
+
+    core.TyperOption.display_type_rich = flag_or_metavar  # type: ignore[method-assign]
+    core.TyperArgument.display_type_rich = lambda self, ctx: None  # type: ignore[method-assign]
+
+
+_readable_types()
+
 app = typer.Typer(
     name="npslam",
     help="Object-level SLAM over recorded data with a nonparametric pose graph (Mu et al., IROS 2016).\n\n"
     "Example: [bold]npslam run --out runs/demo[/bold] simulates the paper's scene and runs every stage.",
     rich_markup_mode="rich",
     no_args_is_help=True,
-    add_completion=False,
+    add_completion=True,  # --install-completion / --show-completion for bash, zsh, fish, PowerShell
+    context_settings={"help_option_names": ["-h", "--help"]},
+    pretty_exceptions_enable=False,
 )
-out_console = Console() if sys.stdout.isatty() else Console(width=200)
+# without a terminal, COLUMNS (when set) or 200 columns: the metrics table fits the width it is given
+out_console = Console() if sys.stdout.isatty() or "COLUMNS" in os.environ else Console(width=200)
 err_console = Console(stderr=True)
 
-ConfigOpt = Annotated[Path | None, typer.Option("--config", "-c", help="YAML config (see config.yaml in any output)",
+ConfigOpt = Annotated[Path | None, typer.Option("--config", "-c", metavar="FILE", help="YAML config (see config.yaml in any output; default: none)",
                                                  rich_help_panel="Config")]
-SetOpt = Annotated[list[str] | None, typer.Option("--set", help="override one setting: section.key=value "
+SetOpt = Annotated[list[str] | None, typer.Option("--set", metavar="KEY=VALUE", help="override one setting: section.key=value "
                                                   "(repeatable), e.g. --set optimize.tau=0.6", rich_help_panel="Config")]
 ForceOpt = Annotated[bool, typer.Option("--force", help="replace an existing output folder", rich_help_panel="Output")]
+ColumnsOpt = Annotated[str | None, typer.Option(metavar="COL,COL,...", help="the table's columns, comma-separated: metric "
+                                               "keys (ate_rmse, matched, ...) or headers (default: all; the table "
+                                               "fits the terminal, in parts when it must)", rich_help_panel="Output")]
 StaleOpt = Annotated[bool, typer.Option("--allow-stale", help="use inputs made from files that changed since (warn, "
                                         "do not stop)", rich_help_panel="Input")]
 # config.Method's names for the help (config is not imported for --help, which stays instant; test_config checks them)
@@ -113,6 +137,17 @@ def error_boundary() -> Iterator[None]:
         raise typer.Exit(128 + signum) from None
 
 
+def _columns(text: str | None) -> list[str] | None:
+    """--columns as names, checked before any work (a wrong name lists the columns)."""
+    if text is None:
+        return None
+    from npslam_cli.reporting.pages import pick_columns
+
+    names = [c.strip() for c in text.split(",") if c.strip()]
+    pick_columns(names)
+    return names
+
+
 def _config(path: Path | None, sets: list[str] | None = None, **sections: dict[str, Any]) -> NpslamConfig:
     """The config file, then the command's own options, then every --set section.key=value."""
     from npslam_cli.config import load_config, parse_sets
@@ -173,9 +208,9 @@ def config_cmd(
 
 @app.command("simulate")
 def simulate_cmd(
-    out: Annotated[Path, typer.Argument(help="output folder (a measurement log)")],
-    seed: Annotated[int | None, typer.Option(help="random seed")] = None,
-    preset: Annotated[str | None, typer.Option(help="paper | hard | aliasing | tiles (K: --set simulate.tiles=K) | mu2016")] = None,
+    out: Annotated[Path, typer.Argument(metavar="OUT", help="output folder (a measurement log)")],
+    seed: Annotated[int | None, typer.Option(metavar="N", help="random seed (default: 0)")] = None,
+    preset: Annotated[str | None, typer.Option(metavar="PRESET", help="paper | hard | aliasing | tiles (K: --set simulate.tiles=K) | mu2016 (default: paper)")] = None,
     config: ConfigOpt = None,
     sets: SetOpt = None,
     force: ForceOpt = False,
@@ -195,19 +230,19 @@ def simulate_cmd(
 
 @app.command("detect-ingest")
 def detect_ingest_cmd(
-    dataset: Annotated[Path, typer.Argument(help="a TUM RGB-D folder or a ROS 2 .mcap recording")],
-    out: Annotated[Path, typer.Argument(help="output folder (a measurement log)")],
-    detections: Annotated[Path | None, typer.Option(help="detection log: folder of per-frame .txt, COCO .json, .csv/.parquet")] = None,
-    detections_format: Annotated[str | None, typer.Option(help="yolo-txt | cubeslam-txt | coco-json | table")] = None,
-    intrinsics: Annotated[str | None, typer.Option(help="fx,fy,cx,cy | tum-fr1/2/3 | YAML/JSON file")] = None,
-    classes: Annotated[str | None, typer.Option(help="class-id names: coco80 | coco91 | a file")] = None,
-    label: Annotated[str | None, typer.Option(help="label for detections without a class column")] = None,
-    odometry: Annotated[str | None, typer.Option(help="TUM file | rgbd | groundtruth | recording")] = None,
-    groundtruth: Annotated[Path | None, typer.Option(help="TUM ground-truth trajectory")] = None,
+    dataset: Annotated[Path, typer.Argument(metavar="RECORDING", help="a TUM RGB-D folder or a ROS 2 .mcap recording")],
+    out: Annotated[Path, typer.Argument(metavar="OUT", help="output folder (a measurement log)")],
+    detections: Annotated[Path | None, typer.Option(metavar="FILE", help="detection log: folder of per-frame .txt, COCO .json, .csv/.parquet (default: found in the recording's folder)")] = None,
+    detections_format: Annotated[str | None, typer.Option(metavar="FORMAT", help="yolo-txt | cubeslam-txt | coco-json | table (default: detected)")] = None,
+    intrinsics: Annotated[str | None, typer.Option(metavar="fx,fy,cx,cy|PRESET|FILE", help="fx,fy,cx,cy | tum-fr1/2/3 | YAML/JSON file (default: the recording's CameraInfo, or intrinsics.yaml beside it)")] = None,
+    classes: Annotated[str | None, typer.Option(metavar="coco80|coco91|FILE", help="class-id names: coco80 | coco91 | a file (default: coco80)")] = None,
+    label: Annotated[str | None, typer.Option(metavar="NAME", help="label for detections without a class column (default: object)")] = None,
+    odometry: Annotated[str | None, typer.Option(metavar="FILE|rgbd|groundtruth|recording", help="TUM file | rgbd | groundtruth | recording (default: the recording's own, else rgbd)")] = None,
+    groundtruth: Annotated[Path | None, typer.Option(metavar="FILE", help="TUM ground-truth trajectory (default: none)")] = None,
     groundtruth_objects: Annotated[Path | None, typer.Option(
-        "--groundtruth-objects", help="ground-truth objects in the ground truth's frame: cuboid rows 'x y z yaw sx sy sz' "
-        "or a CSV/Parquet table object,label,x,y,z")] = None,
-    fmt: Annotated[str | None, typer.Option("--format", help="tum | ros2-mcap (default: detected)")] = None,
+        "--groundtruth-objects", metavar="FILE", help="ground-truth objects in the ground truth's frame: cuboid rows 'x y z yaw sx sy sz' "
+        "or a CSV/Parquet table object,label,x,y,z (default: none)")] = None,
+    fmt: Annotated[str | None, typer.Option("--format", metavar="tum|ros2-mcap|rosbag", help="tum | ros2-mcap (default: detected)")] = None,
     config: ConfigOpt = None,
     sets: SetOpt = None,
     force: ForceOpt = False,
@@ -239,16 +274,16 @@ def detect_ingest_cmd(
 
 @app.command("import")
 def import_cmd(
-    detections: Annotated[Path, typer.Argument(help="3D detection table (CSV/Parquet): stamp, label, score, x, y, z "
+    detections: Annotated[Path, typer.Argument(metavar="DETECTIONS", help="3D detection table (CSV/Parquet): stamp, label, score, x, y, z "
                                                "in the sensor frame, optionally cov (9 numbers) or cov_xx..cov_zz")],
-    trajectory: Annotated[Path, typer.Argument(help="the body's trajectory: TUM, KITTI, EuRoC .csv, ROS 1 .bag, rosbag2 "
+    trajectory: Annotated[Path, typer.Argument(metavar="TRAJECTORY", help="the body's trajectory: TUM, KITTI, EuRoC .csv, ROS 1 .bag, rosbag2 "
                                                "folder or .mcap")],
-    out: Annotated[Path, typer.Argument(help="output folder (a measurement log)")],
-    groundtruth: Annotated[Path | None, typer.Option(help="ground-truth trajectory (same formats), for ATE / RPE")] = None,
+    out: Annotated[Path, typer.Argument(metavar="OUT", help="output folder (a measurement log)")],
+    groundtruth: Annotated[Path | None, typer.Option(metavar="FILE", help="ground-truth trajectory (same formats), for ATE / RPE (default: none)")] = None,
     trajectory_format: Annotated[str | None, typer.Option(metavar="tum|kitti|euroc|bag", help="default: from the file")] = None,
     trajectory_topic: Annotated[str | None, typer.Option(metavar="TOPIC", help="the bag's pose topic (default: its only one)")] = None,
     groundtruth_format: Annotated[str | None, typer.Option(metavar="tum|kitti|euroc|bag", help="default: from the file")] = None,
-    groundtruth_topic: Annotated[str | None, typer.Option(metavar="TOPIC", help="the ground truth bag's pose topic")] = None,
+    groundtruth_topic: Annotated[str | None, typer.Option(metavar="TOPIC", help="the ground truth bag's pose topic (default: its only one)")] = None,
     sensor_to_body: Annotated[str | None, typer.Option(metavar="x,y,z,qx,qy,qz,qw", help="T_body_sensor (default: identity)")] = None,
     frame_id: Annotated[str | None, typer.Option(metavar="NAME", help="the body frame's name (default: base_link)")] = None,
     config: ConfigOpt = None,
@@ -276,8 +311,8 @@ def import_cmd(
 
 @app.command("fbf-init")
 def fbf_init_cmd(
-    log: Annotated[Path, typer.Argument(help="measurement log folder (simulate / detect-ingest output) or dataset")],
-    out: Annotated[Path, typer.Argument(help="output folder")],
+    log: Annotated[Path, typer.Argument(metavar="LOG", help="measurement log folder (simulate / detect-ingest output) or dataset")],
+    out: Annotated[Path, typer.Argument(metavar="OUT", help="output folder")],
     config: ConfigOpt = None,
     sets: SetOpt = None,
     force: ForceOpt = False,
@@ -296,10 +331,10 @@ def fbf_init_cmd(
 
 @app.command("optimize")
 def optimize_cmd(
-    init: Annotated[Path, typer.Argument(help="fbf-init output folder")],
-    out: Annotated[Path, typer.Argument(help="output folder")],
-    method: Annotated[str | None, typer.Option(help=f"{METHODS_HELP} (default: np-graph)")] = None,
-    log: Annotated[Path | None, typer.Option(help="measurement log (default: the one fbf-init used)")] = None,
+    init: Annotated[Path, typer.Argument(metavar="INIT", help="fbf-init output folder")],
+    out: Annotated[Path, typer.Argument(metavar="OUT", help="output folder")],
+    method: Annotated[str | None, typer.Option(metavar="METHOD", help=f"{METHODS_HELP} (default: np-graph)")] = None,
+    log: Annotated[Path | None, typer.Option(metavar="LOG", help="measurement log (default: the one fbf-init used)")] = None,
     config: ConfigOpt = None,
     sets: SetOpt = None,
     force: ForceOpt = False,
@@ -322,13 +357,14 @@ def optimize_cmd(
 
 @app.command("report")
 def report_cmd(
-    runs: Annotated[list[Path], typer.Argument(help="optimize / fbf-init / run output folders (one log)")],
-    out: Annotated[Path, typer.Option("--out", "-o", help="output folder")] = Path("runs/report"),
-    log: Annotated[Path | None, typer.Option(help="measurement log (default: the one the runs used)")] = None,
+    runs: Annotated[list[Path], typer.Argument(metavar="RUN...", help="optimize / fbf-init / run output folders (one log)")],
+    out: Annotated[Path, typer.Option("--out", "-o", metavar="DIR", help="output folder")] = Path("runs/report"),
+    log: Annotated[Path | None, typer.Option(metavar="LOG", help="measurement log (default: the one the runs used)")] = None,
     config: ConfigOpt = None,
     sets: SetOpt = None,
     force: ForceOpt = False,
     allow_stale: StaleOpt = False,
+    columns: ColumnsOpt = None,
 ) -> None:
     """Metrics table, the paper's figures, report.html / report.md and map.mcap from one or more runs.
 
@@ -338,16 +374,17 @@ def report_cmd(
     from npslam_cli.reporting.tables import print_metrics
 
     with error_boundary():
+        cols = _columns(columns)
         rep = pipeline.report(_config(config, sets), runs, out, log_dir=log, force=force, allow_stale=allow_stale)
-        print_metrics(out_console, rep.metrics, out, rep.skipped)
+        print_metrics(out_console, rep.metrics, out, rep.skipped, cols)
         out_console.print(f"report: {out / 'report.html'}  ({len(rep.figures)} figures, map.mcap for Foxglove)")
 
 
 @app.command("export")
 def export_cmd(
-    run: Annotated[Path, typer.Argument(help="optimize / fbf-init output folder")],
-    fmt: Annotated[str | None, typer.Option("--format", "-f", help="csv | json | ply | mcap (default: --out's extension)")] = None,
-    out: Annotated[Path | None, typer.Option("--out", "-o", help="output file (default: RUN/objects.<format>)")] = None,
+    run: Annotated[Path, typer.Argument(metavar="RUN", help="optimize / fbf-init output folder")],
+    fmt: Annotated[str | None, typer.Option("--format", "-f", metavar="csv|json|ply|mcap", help="csv | json | ply | mcap (default: --out's extension)")] = None,
+    out: Annotated[Path | None, typer.Option("--out", "-o", metavar="DIR", help="output file (default: RUN/objects.<format>)")] = None,
     force: Annotated[bool, typer.Option("--force", help="replace an existing file", rich_help_panel="Output")] = False,
 ) -> None:
     """The object map (class, position, covariance, posterior) for other tools: CSV, JSON, PLY, or MCAP
@@ -364,14 +401,15 @@ def export_cmd(
 
 @app.command("run")
 def run_cmd(
-    log: Annotated[Path | None, typer.Argument(help="measurement log or dataset (default: simulate the paper preset)")] = None,
-    out: Annotated[Path, typer.Option("--out", "-o", help="output folder")] = Path("runs/latest"),
-    methods: Annotated[str | None, typer.Option(help=f"comma-separated, of {METHODS_HELP} (default: all)")] = None,
-    seed: Annotated[int | None, typer.Option(help="simulation seed (no LOG)")] = None,
-    preset: Annotated[str | None, typer.Option(help="simulation preset (no LOG)")] = None,
+    log: Annotated[Path | None, typer.Argument(metavar="LOG", help="measurement log or dataset (default: simulate the paper preset)")] = None,
+    out: Annotated[Path, typer.Option("--out", "-o", metavar="DIR", help="output folder")] = Path("runs/latest"),
+    methods: Annotated[str | None, typer.Option(metavar="M1,M2,...", help=f"comma-separated, of {METHODS_HELP} (default: all)")] = None,
+    seed: Annotated[int | None, typer.Option(metavar="N", help="simulation seed (no LOG; default: 0)")] = None,
+    preset: Annotated[str | None, typer.Option(metavar="PRESET", help="simulation preset (no LOG; default: paper)")] = None,
     config: ConfigOpt = None,
     sets: SetOpt = None,
     force: ForceOpt = False,
+    columns: ColumnsOpt = None,
 ) -> None:
     """All stages: \\[simulate] -> fbf-init -> optimize (each method) -> metrics table.
 
@@ -381,20 +419,23 @@ def run_cmd(
     from npslam_cli.reporting.tables import print_metrics
 
     with error_boundary():
+        cols = _columns(columns)
         cfg = _config(config, sets, simulate={"seed": seed, "preset": preset}, run={"methods": methods})
         with _progress() as progress:
             summary = pipeline.run(cfg, out, log, force=force, progress=progress)
-        print_metrics(out_console, summary.metrics, out, summary.report.skipped)
+        print_metrics(out_console, summary.metrics, out, summary.report.skipped, cols)
         out_console.print(f"report: {out / 'report' / 'report.html'}")
 
 
 @app.command("sweep")
 def sweep_cmd(
-    spec: Annotated[Path, typer.Argument(help="SPEC.yaml: inputs x methods x grid (see examples/)")],
-    out: Annotated[Path, typer.Option("--out", "-o", help="sweep folder: cells/, cells.parquet, report/")],
-    scheduler: Annotated[str | None, typer.Option(help="a running Dask scheduler, tcp://HOST:8786 (default: a "
+    spec: Annotated[Path | None, typer.Argument(metavar="SPEC", help="SPEC.yaml: inputs x methods x grid (see examples/; or --example)")] = None,
+    out: Annotated[Path, typer.Option("--out", "-o", metavar="DIR", help="sweep folder: cells/, cells.parquet, report/")] = Path("runs/sweep"),
+    example: Annotated[str | None, typer.Option(metavar="NAME", help="an example spec the package carries instead of "
+                                                "SPEC (sweep-grid, aliasing-drift, ...; a wrong name lists them)")] = None,
+    scheduler: Annotated[str | None, typer.Option(metavar="tcp://HOST:PORT", help="a running Dask scheduler, tcp://HOST:8786 (default: a "
                                                   "LocalCluster on this machine)")] = None,
-    workers: Annotated[int | None, typer.Option(min=1, help="LocalCluster worker processes (default: one per core)")] = None,
+    workers: Annotated[int | None, typer.Option(min=1, metavar="N", help="LocalCluster worker processes (default: one per core)")] = None,
     recompute: Annotated[bool, typer.Option("--recompute", help="compute every cell again (replacing cached ones)")] = False,
     config: ConfigOpt = None,
     sets: SetOpt = None,
@@ -404,10 +445,12 @@ def sweep_cmd(
     """Every input x method x grid point as Dask tasks; finished cells are reused by later sweeps.
 
     Example: [bold]npslam sweep examples/sweep-grid.yaml --out runs/sweep-grid[/bold]
+    (from an installed wheel: [bold]npslam sweep --example sweep-grid --out runs/sweep-grid[/bold])
     """
     from npslam_cli import sweep
 
     with error_boundary():
+        spec = _spec_path(spec, example)
         if scheduler and workers:
             from npslam_cli.errors import ConfigError
 
@@ -424,6 +467,25 @@ def sweep_cmd(
             _say("error", f"{result.failed} of {len(result.table)} cells failed (first: {first}); the others are in "
                  f"{out / 'cells.parquet'}")
             raise typer.Exit(1)
+
+
+def example_specs() -> dict[str, Path]:
+    """The sweep specs the package carries (npslam_cli/examples, the checkout's examples/), by name."""
+    folder = Path(__file__).resolve().parent / "examples"
+    return {p.stem: p for p in sorted(folder.glob("*.yaml"))}
+
+
+def _spec_path(spec: Path | None, example: str | None) -> Path:
+    from npslam_cli.errors import ConfigError
+
+    if (spec is None) == (example is None):
+        raise ConfigError("give a SPEC.yaml or --example NAME (one of them)")
+    if example is None:
+        return Path(spec)  # type: ignore[arg-type]
+    specs = example_specs()
+    if example.removesuffix(".yaml") not in specs:
+        raise ConfigError(f"--example {example}: not an example spec (the package has: {', '.join(specs) or 'none'})")
+    return specs[example.removesuffix(".yaml")]
 
 
 def _raw_config(path: Path | None, sets: list[str] | None) -> dict[str, Any]:

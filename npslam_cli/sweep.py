@@ -181,8 +181,6 @@ def folder_hash(path: Path) -> str:
 def code_digest() -> str:
     """The code a cell's result depends on: npslam's source and schemas, and the versions of the libraries that
     compute (a changed function gives new keys even when the version did not change)."""
-    from importlib.metadata import version
-
     root = Path(__file__).resolve().parent
     files = sorted(root.rglob("*.py")) + sorted((root / "io" / "schemas").glob("*.json"))
     h = hashlib.sha256()
@@ -190,8 +188,18 @@ def code_digest() -> str:
         h.update(str(f.relative_to(root)).encode())
         h.update(f.read_bytes())
     for lib in ("gtsam", "evo", "numpy", "scipy", "open3d"):
-        h.update(f"{lib}={version(lib)}".encode())
+        h.update(f"{lib}={_version_of(lib)}".encode())
     return h.hexdigest()
+
+
+def _version_of(lib: str) -> str:
+    """The installed version, or "absent" (open3d is the rgbd extra's)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version(lib)
+    except PackageNotFoundError:
+        return "absent"
 
 
 @dataclass(frozen=True)

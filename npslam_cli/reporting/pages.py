@@ -254,9 +254,24 @@ def rpe_text(setting: dict[str, Any]) -> str:
     return f"Δ = {setting['delta']:g} {setting['unit']}"
 
 
-def table_rows(metrics: dict[str, dict[str, Any]]) -> tuple[list[str], list[list[str]]]:
-    """Header and rows of the metrics table (only the columns some method has; the RPE's header names its step)."""
-    cols = [(k, h) for k, h in COLUMNS if any(k in m for m in metrics.values())]
+def pick_columns(names: list[str] | None) -> list[tuple[str, str]]:
+    """The table's columns named by `names` (metric keys of metrics.json, e.g. ate_rmse, or headers, e.g. "ATE [m]",
+    either case), in the order given; every column for None. InputError-free: a ConfigError lists the names."""
+    if names is None:
+        return list(COLUMNS)
+    from npslam_cli.errors import ConfigError
+
+    by_name = {**{k.lower(): (k, h) for k, h in COLUMNS}, **{h.lower(): (k, h) for k, h in COLUMNS}}
+    unknown = [n for n in names if n.strip().lower() not in by_name]
+    if unknown:
+        raise ConfigError(f"--columns: {', '.join(unknown)}: not a column (the columns: {', '.join(k for k, _ in COLUMNS)})")
+    return [by_name[n.strip().lower()] for n in names]
+
+
+def table_rows(metrics: dict[str, dict[str, Any]], columns: list[str] | None = None) -> tuple[list[str], list[list[str]]]:
+    """Header and rows of the metrics table (only the columns some method has, of `columns` when given: see
+    `pick_columns`; the RPE's header names its step)."""
+    cols = [(k, h) for k, h in pick_columns(columns) if any(k in m for m in metrics.values())]
     rpe = rpe_setting(metrics)
     heads = [f"{h} ({rpe_text(rpe)})" if k == "rpe_rmse" and rpe is not None else h for k, h in cols]
     return ["method"] + heads, [[name] + [_fmt(m.get(k)) for k, _ in cols] for name, m in metrics.items()]

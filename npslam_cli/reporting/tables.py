@@ -34,21 +34,41 @@ def print_map_summary(console: Console, results: dict[str, MapResult], out: Path
     console.print(t)
 
 
+def _fit(widths: list[int], room: int) -> list[list[int]]:
+    """Column indices (after the first, which every part repeats) in parts whose tables fit `room` characters:
+    a column takes its widest cell plus 3 (padding and rule), the table 1 more for its right edge."""
+    first = widths[0] + 4
+    parts: list[list[int]] = [[]]
+    used = first
+    for i, w in enumerate(widths[1:], start=1):
+        if parts[-1] and used + w + 3 > room:
+            parts.append([])
+            used = first
+        parts[-1].append(i)
+        used += w + 3
+    return parts
+
+
 def print_metrics(console: Console, metrics: dict[str, dict[str, Any]], out: Path,
-                  skipped: dict[str, str] | None = None) -> None:
-    """The report's metrics table, one row per method, and what was left out and why."""
+                  skipped: dict[str, str] | None = None, columns: list[str] | None = None) -> None:
+    """The report's metrics table, one row per method (only `columns`, when given: metric keys or headers), and
+    what was left out and why. It fits the console's width without cutting a number: headers wrap at their words,
+    numbers never wrap, and columns that do not fit go to a second table (the method column repeated)."""
     from rich.markup import escape
 
     from npslam_cli.reporting.pages import table_rows
 
-    head, rows = table_rows(metrics)
-    t = Table(title=f"npslam → {out}")
-    t.add_column(head[0])
-    for h in head[1:]:
-        t.add_column(escape(h), justify="right")
-    for r in rows:
-        t.add_row(*r)
-    console.print(t)
+    head, rows = table_rows(metrics, columns)
+    widths = [max([len(r[i]) for r in rows] + [max(len(w) for w in head[i].split())]) for i in range(len(head))]
+    parts = _fit(widths, console.width)
+    for n, part in enumerate(parts):
+        more = f" ({n + 1} of {len(parts)})" if len(parts) > 1 else ""
+        t = Table(title=f"npslam → {out}{more}")
+        for i in [0, *part]:
+            t.add_column(escape(head[i]), justify="left" if i == 0 else "right", min_width=widths[i], no_wrap=False)
+        for r in rows:
+            t.add_row(*(r[i] for i in [0, *part]))
+        console.print(t)
     for what, why in (skipped or {}).items():
         console.print(f"[dim]left out {what}: {why}[/dim]")
 

@@ -216,6 +216,9 @@ def ingest(dataset: Path, cfg: IngestConfig, detections: Path | None = None, int
            groundtruth_objects: Path | None = None) -> IngestResult:
     """detect-ingest without the writing: the measurement log of a recording. The files (`detections`,
     `intrinsics`, `groundtruth`, `groundtruth_objects`) default to the config's settings of those names."""
+    from npslam_cli.extras import require
+
+    require("open3d", "detect-ingest (the RGB-D front end: back-projection with open3d)")
     dataset = Path(dataset)
     detections = _given(detections, cfg.detections)
     groundtruth = _given(groundtruth, cfg.groundtruth)

@@ -3,7 +3,6 @@ and the ground-truth-free ones of the paper's real-data comparison."""
 
 from __future__ import annotations
 
-import copy
 from typing import Any
 
 import numpy as np
@@ -14,10 +13,9 @@ from npslam_cli.io.artifacts import MapResult, MeasurementLog
 
 
 def _evo_traj(df: pd.DataFrame) -> Any:
-    from evo.core.trajectory import PoseTrajectory3D
+    from npslam_cli.reporting.evo_results import evo_traj
 
-    q = df[["qw", "qx", "qy", "qz"]].to_numpy(dtype=float)
-    return PoseTrajectory3D(df[["x", "y", "z"]].to_numpy(dtype=float), q, df["stamp"].to_numpy(dtype=float))
+    return evo_traj(df)
 
 
 def frames_differ(est: pd.DataFrame, ref: pd.DataFrame, tol: float = 1e-6) -> bool:
@@ -56,37 +54,20 @@ def alignment(est: pd.DataFrame, ref: pd.DataFrame, align: str = "auto",
     return kind, T
 
 
-RPE_UNITS = {"frames": "frames", "m": "meters", "deg": "degrees", "rad": "radians"}  # report.rpe_unit: evo's Unit
-
-
 def trajectory_errors(est: pd.DataFrame, ref: pd.DataFrame, align: str = "auto", rpe_delta: float = 10,
                       planar: bool = False, aligned: tuple[str, np.ndarray | None] | None = None,
                       rpe_unit: str = "frames") -> dict[str, Any]:
-    """ATE RMSE and RPE (translation) with evo, after `alignment` (see there for `align`; pass
-    `aligned`, alignment's result, when the caller has it already). The RPE compares pose pairs
-    `rpe_delta` apart in `rpe_unit` (frames, m travelled, deg or rad turned: evo's --delta_unit); it is
-    left out when no pair is that far apart."""
-    from evo.core import filters, metrics, sync
+    """ATE and RPE with evo (`evo_results`: translation in m and rotation angle in degrees, each with evo's rmse,
+    mean, median, std, min and max: ate_rmse, ate_rot_mean, rpe_max, ...), after `alignment` (see there for
+    `align`; pass `aligned`, alignment's result, when the caller has it already). The RPE compares pose pairs
+    `rpe_delta` apart in `rpe_unit` (frames, m travelled, deg or rad turned: evo's --delta_unit); it is left out
+    when no pair is that far apart."""
+    from npslam_cli.reporting.evo_results import associated, evo_results, statistics
 
-    e, r = _evo_traj(est), _evo_traj(ref)
-    r, e = sync.associate_trajectories(r, e, max_diff=0.02)
     kind, T = aligned if aligned is not None else alignment(est, ref, align, planar)
-    if T is not None:
-        e = copy.deepcopy(e)
-        e.transform(T)
-    ape = metrics.APE(metrics.PoseRelation.translation_part)
-    ape.process_data((r, e))
-    out: dict[str, Any] = {"ate_rmse": float(ape.get_statistic(metrics.StatisticsType.rmse)),
-                           "ate_max": float(ape.get_statistic(metrics.StatisticsType.max)),
-                           "aligned": kind, "rpe_delta": rpe_delta, "rpe_unit": rpe_unit}
-    if rpe_unit != "frames" or r.num_poses > rpe_delta:
-        rpe = metrics.RPE(metrics.PoseRelation.translation_part, delta=rpe_delta,
-                          delta_unit=metrics.Unit[RPE_UNITS[rpe_unit]], all_pairs=False)
-        try:
-            rpe.process_data((r, e))
-        except filters.FilterException:  # no pose pair rpe_delta apart (a short or straight trajectory)
-            return out
-        out["rpe_rmse"] = float(rpe.get_statistic(metrics.StatisticsType.rmse))
+    r, e = associated(est, ref, T)
+    out: dict[str, Any] = {"aligned": kind, "rpe_delta": rpe_delta, "rpe_unit": rpe_unit}
+    out.update(statistics(evo_results(r, e, rpe_delta, rpe_unit)))
     return out
 
 

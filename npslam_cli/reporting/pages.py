@@ -45,7 +45,8 @@ FIGURE_NOTES = {
 }
 
 COLUMNS = [("n_objects", "objects"), ("n_inliers", "inliers"), ("iterations", "iters"),
-           ("ate_rmse", "ATE [m]"), ("rpe_rmse", "RPE [m]"), ("aligned", "aligned"),
+           ("ate_rmse", "ATE [m]"), ("ate_rot_rmse", "ATE rot [°]"), ("rpe_rmse", "RPE [m]"),
+           ("rpe_rot_rmse", "RPE rot [°]"), ("aligned", "aligned"),
            ("matched", "matched"), ("mean_matched_distance", "obj err [m]"), ("false_objects", "false"),
            ("missed_objects", "missed"), ("count_error", "count err"), ("class_accuracy", "class acc"),
            ("ari", "ARI"), ("nmi", "NMI"), ("purity", "purity"), ("mean_object_variance", "obj var [m²]")]
@@ -421,4 +422,8 @@ def build_report(cfg: NpslamConfig, log: MeasurementLog, results: dict[str, MapR
     aligned = {n: alignment(r.poses, log.gt_poses, cfg.report.align, log.planar)[1] if log.gt_poses is not None else None
                for n, r in results.items()}
     write_report_mcap(results, log, folder / "map.mcap", aligned)
+    if log.gt_poses is not None:
+        from npslam_cli.reporting.evo_results import write_evo
+
+        write_evo(results, log.gt_poses, aligned, cfg.report, folder / "evo")
     return rep

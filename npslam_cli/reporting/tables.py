@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import textwrap
 from pathlib import Path
 from typing import Any
 
@@ -64,8 +65,9 @@ def print_metrics(console: Console, metrics: dict[str, dict[str, Any]], out: Pat
     for n, part in enumerate(parts):
         more = f" ({n + 1} of {len(parts)})" if len(parts) > 1 else ""
         t = Table(title=f"npslam → {out}{more}")
-        for i in [0, *part]:
-            t.add_column(escape(head[i]), justify="left" if i == 0 else "right", min_width=widths[i], no_wrap=False)
+        for i in [0, *part]:  # headers wrapped here, at their words, to the column's width: rich needs to shrink nothing
+            text = "\n".join(textwrap.wrap(head[i], widths[i], break_long_words=False))
+            t.add_column(escape(text), justify="left" if i == 0 else "right", min_width=widths[i], no_wrap=True)
         for r in rows:
             t.add_row(*(r[i] for i in [0, *part]))
         console.print(t)

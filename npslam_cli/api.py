@@ -31,41 +31,90 @@ def _cfg(config: NpslamConfig | None, section: str, settings: dict[str, Any]) ->
 
 
 def simulate(config: NpslamConfig | None = None, **settings: Any) -> MeasurementLog:
-    """A simulated measurement log (`settings`: simulate.*, e.g. preset="tiles", tiles=10, seed=3)."""
+    """A simulated measurement log, with ground truth, as `npslam simulate` makes it (nothing written).
+
+    `settings` are the simulate section's (`npslam config --dump`): preset (paper, hard, aliasing, tiles, mu2016),
+    seed, tiles, n_poses, the noise sigmas...; `config` a whole NpslamConfig under them.
+
+    Example: `log = npslam.simulate(preset="aliasing", seed=1)`; `log` shows its frames, measurements and classes.
+    """
     from npslam_cli.sources.simulate import simulate as run
 
     return run(_cfg(config, "simulate", settings).simulate)
 
 
 def load(folder: Path | str) -> MeasurementLog:
-    """A measurement log folder or a dataset npslam reads (as `npslam fbf-init` takes it)."""
+    """A measurement log from a folder (simulate, detect-ingest or import output, or `save`'s), or a dataset npslam
+    reads (`../shared/data/mu2016_stata_objects`), checked as `npslam fbf-init` checks it.
+
+    Example: `log = npslam.load("runs/sim")`
+    """
     from npslam_cli.pipeline import load_log
 
     return load_log(Path(folder))
 
 
+def import_detections(detections: Path | str, trajectory: Path | str, groundtruth: Path | str | None = None,
+                      config: NpslamConfig | None = None, **settings: Any) -> MeasurementLog:
+    """A measurement log from your own 3D detections and trajectory, as `npslam import` makes it (nothing written).
+
+    `detections`: a CSV/Parquet table stamp, label, score, x, y, z (sensor frame) and optionally cov; `trajectory`
+    and `groundtruth`: TUM, KITTI, EuRoC, or a ROS 1 bag / rosbag2 folder / MCAP (with `trajectory_topic`). `settings`
+    are the imports section's (sensor_to_body, frame_id, sync_tolerance, meas_sigma, ...).
+
+    Example: `log = npslam.import_detections("dets.csv", "odom.tum", sensor_to_body=(0.1, 0, 0.3, 0, 0, 0, 1))`
+    """
+    from npslam_cli.io.checks import check_log
+    from npslam_cli.sources.table_import import import_log
+
+    cfg = _cfg(config, "imports", settings)
+    res = import_log(Path(detections), Path(trajectory), cfg.imports, Path(groundtruth) if groundtruth is not None else None)
+    return check_log(res.log, Path(detections))
+
+
 def fbf_init(log: MeasurementLog, config: NpslamConfig | None = None, **settings: Any) -> MapResult:
-    """Frame-by-frame initialization: dead-reckoned poses, one object per detection."""
+    """The frame-by-frame initialization, as `npslam fbf-init`: dead-reckoned poses and one object per detection.
+
+    `settings` are the optimize section's (its noise and class prior are read here).
+
+    Example: `init = npslam.fbf_init(log)`; `init` shows its method, objects and classes.
+    """
     from npslam_cli.core.optimize import prepare, run_ol
 
     cfg = _cfg(config, "optimize", settings)
     p = prepare(log, cfg.optimize)
-    return run_ol(p, p.odometry, cfg.optimize)
+    result = run_ol(p, p.odometry, cfg.optimize)
+    result.config = cfg.optimize.model_dump(mode="json")
+    return result
 
 
 def optimize(log: MeasurementLog, init: MapResult | None = None, method: str = "np-graph",
              config: NpslamConfig | None = None, **settings: Any) -> MapResult:
-    """One method (np-graph or a baseline) from an initialization (default: fbf_init's dead reckoning)."""
+    """One method's map, as `npslam optimize`: np-graph (the paper's) or a baseline (ol, r-slam, nn, mu2016, oracle).
+
+    It starts from `init`'s poses (default: the log's dead reckoning, as fbf_init gives); `settings` are the
+    optimize section's (tau, dp_concentration, max_iters, ...).
+
+    Example: `maps = {m: npslam.optimize(log, init, method=m) for m in ("np-graph", "oracle")}`
+    """
     from npslam_cli.core.optimize import optimize as run
 
     cfg = _cfg(config, "optimize", {**settings, "method": method})
     poses = init.poses if init is not None else log.odometry
-    return run(log, poses, cfg.optimize)
+    result = run(log, poses, cfg.optimize)
+    result.config = cfg.optimize.model_dump(mode="json")
+    return result
 
 
 def report(log: MeasurementLog, results: dict[str, MapResult], out: Path | str | None = None,
            config: NpslamConfig | None = None, **settings: Any) -> dict[str, dict[str, Any]]:
-    """Every metric per method; with `out`, also the report folder (figures, report.html, map.mcap)."""
+    """Every metric per method (evo's ATE and RPE, objects matched, ARI...), as `npslam report` computes them.
+
+    With `out`, also the report folder (figures, report.html, map.mcap, evo's archives and plots); `settings` are
+    the report section's (align, match_gate, rpe_delta, rpe_unit).
+
+    Example: `npslam.report(log, maps)["np-graph"]["ate_rmse"]`
+    """
     cfg = _cfg(config, "report", settings)
     if out is None:
         from npslam_cli.reporting.metrics import evaluate
@@ -80,14 +129,29 @@ def report(log: MeasurementLog, results: dict[str, MapResult], out: Path | str |
     return rep.metrics
 
 
-def save(artifact: MeasurementLog | MapResult, folder: Path | str, force: bool = False) -> Path:
-    """Write a log or a map as the CLI's stages do (atomically; an existing folder needs `force`)."""
-    from npslam_cli.io.artifacts import write_log, write_map
-    from npslam_cli.stage import output_folder
+def save(artifact: MeasurementLog | MapResult, folder: Path | str, force: bool = False,
+         log: MeasurementLog | Path | str | None = None) -> Path:
+    """Write a log or a map as the CLI's stages do (atomically; an existing folder needs `force`).
 
-    with output_folder(Path(folder), force) as tmp:
+    A map gets a manifest.json and config.yaml as `npslam optimize` writes them (its method and the settings it was
+    made with, and the measurement log it came from: `log`, a folder or a log read from one, default the map's own
+    when it was loaded), so `npslam report` and `npslam export` take the folder with the right method.
+
+    Example: `npslam.save(log, "runs/log")`, then `npslam.save(maps["np-graph"], "runs/np", log="runs/log")`
+    """
+    from npslam_cli.io.artifacts import write_log, write_map
+    from npslam_cli.stage import output_folder, write_manifest
+
+    source = log.source if isinstance(log, MeasurementLog) else Path(log) if log is not None else None
+    if isinstance(artifact, MapResult) and isinstance(log, MeasurementLog) and source is None:
+        from npslam_cli.errors import ConfigError
+
+        raise ConfigError("the log has no folder: save it first (npslam.save(log, FOLDER)) and pass that folder")
+    with output_folder(Path(folder), force, [source] if source is not None else []) as tmp:
         if isinstance(artifact, MeasurementLog):
             write_log(artifact, tmp)
         else:
             write_map(artifact, tmp)
+            cfg = NpslamConfig.model_validate({"optimize": {**(artifact.config or {}), "method": artifact.method}})
+            write_manifest(tmp, "optimize", [source] if source is not None else [], cfg, log=source, sections=("optimize",))
     return Path(folder)

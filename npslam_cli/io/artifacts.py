@@ -166,6 +166,16 @@ class MeasurementLog:
     gt_objects: pd.DataFrame | None = None
     source: Path | None = field(default=None, compare=False)
 
+    def __repr__(self) -> str:  # counts and names, not the DataFrames (io.display)
+        from npslam_cli.io.display import log_repr
+
+        return log_repr(self)
+
+    def _repr_html_(self) -> str:
+        from npslam_cli.io.display import log_html
+
+        return log_html(self)
+
     @property
     def planar(self) -> bool:
         return bool(self.dataset["planar"])
@@ -231,6 +241,17 @@ class MapResult:
     method: str = "ol"
     iteration_poses: pd.DataFrame | None = None
     timing: dict[str, Any] | None = None  # wall seconds per part and per iteration (timing.json, never hashed)
+    config: dict[str, Any] | None = field(default=None, compare=False)  # the API's optimize section, for npslam.save
+
+    def __repr__(self) -> str:  # method and counts, not the DataFrames (io.display)
+        from npslam_cli.io.display import map_repr
+
+        return map_repr(self)
+
+    def _repr_html_(self) -> str:
+        from npslam_cli.io.display import map_html
+
+        return map_html(self)
 
 
 def write_map(result: MapResult, folder: Path) -> list[Path]:

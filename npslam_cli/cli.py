@@ -383,7 +383,7 @@ def report_cmd(
 @app.command("export")
 def export_cmd(
     run: Annotated[Path, typer.Argument(metavar="RUN", help="optimize / fbf-init output folder")],
-    fmt: Annotated[str | None, typer.Option("--format", "-f", metavar="csv|json|ply|mcap", help="csv | json | ply | mcap (default: --out's extension)")] = None,
+    fmt: Annotated[str | None, typer.Option("--format", "-f", metavar="FORMAT", help="csv | json | ply | mcap | ellipsoids (a PLY mesh of the covariances; default: --out's extension)")] = None,
     out: Annotated[Path | None, typer.Option("--out", "-o", metavar="DIR", help="output file (default: RUN/objects.<format>)")] = None,
     force: Annotated[bool, typer.Option("--force", help="replace an existing file", rich_help_panel="Output")] = False,
 ) -> None:

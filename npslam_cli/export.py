@@ -2,8 +2,10 @@
 
 - csv: one row per object (`object, label, x, y, z, cov_xx .. cov_zz, n_measurements, p_false, p_<class>`);
 - json: strict JSON (no NaN) with the frame, the run's method and provenance, one record per object;
-- ply: an ASCII PLY point per object (open3d, CloudCompare, MeshLab read it): the label as an index into
-  the classes, which the header's comments list;
+- ply: an ASCII PLY point per object (open3d, CloudCompare, MeshLab read it), coloured by class (the report's
+  palette): the label as an index into the classes, which the header's comments list;
+- ellipsoids: an ASCII PLY triangle mesh (`objects.ellipsoids.ply`), per object the ellipsoid of its position's
+  covariance at 95 % (chi-square, 3 degrees of freedom; flat for planar maps), in its class's colour;
 - mcap: one ROS 2 `vision_msgs/msg/Detection3DArray` (Humble) at the recording's final stamp, frame `map`.
 
 The positions and covariances are in the map frame (m, m^2), as objects.parquet has them. Library code:
@@ -28,7 +30,10 @@ from npslam_cli.errors import ConfigError, InputError
 from npslam_cli.io.artifacts import COV_COLUMNS, read_map
 from npslam_cli.stage import EXPORTED, check_output, read_manifest, sha256, write_atomic
 
-FORMATS = ("csv", "json", "ply", "mcap")
+FORMATS = ("csv", "json", "ply", "mcap", "ellipsoids")
+DEFAULT_NAMES = {"ellipsoids": "objects.ellipsoids.ply"}
+ELLIPSOID_P = 0.95  # the probability inside each ellipsoid
+SPHERE_RINGS, SPHERE_SEGMENTS = 8, 16
 FRAME_ID = "map"
 TOPIC = "/objects"
 DETECTIONS = "vision_msgs/msg/Detection3DArray"
@@ -137,7 +142,16 @@ def ply_properties(m: ObjectMap) -> list[tuple[str, str]]:
     props = [("double", "x"), ("double", "y"), ("double", "z"), ("int", "object"), ("int", "label")]
     props += [("double", c) for c in COV_COLUMNS]
     props += [("int", "n_measurements"), ("double", "p_false")]
-    return props + [("double", f"p_class_{i}") for i in range(len(m.classes))]
+    props += [("double", f"p_class_{i}") for i in range(len(m.classes))]
+    return props + [("uchar", "red"), ("uchar", "green"), ("uchar", "blue")]
+
+
+def class_rgb(m: ObjectMap) -> np.ndarray:
+    """(K, 3) uint8 colour of each object's class: the report's palette (reporting.palette)."""
+    from npslam_cli.reporting.palette import class_color
+
+    rgb = [class_color(m.classes, str(label)) for label in m.objects["label"]]
+    return np.round(np.asarray(rgb, dtype=float).reshape(-1, 3) * 255).astype(np.uint8)
 
 
 def to_ply(m: ObjectMap, path: Path) -> None:
@@ -156,7 +170,56 @@ def to_ply(m: ObjectMap, path: Path) -> None:
     cols += [[repr(float(v)) for v in o[c]] for c in COV_COLUMNS]
     cols += [[str(int(v)) for v in o["n_measurements"]], [repr(float(v)) for v in o["p_false"]]]
     cols += [[repr(float(v)) for v in o[f"p_{c}"]] for c in m.classes]
+    cols += [[str(int(v)) for v in ch] for ch in class_rgb(m).T]
     lines = [" ".join(vals) for vals in zip(*cols, strict=True)] if len(o) else []
+    path.write_text("\n".join(head + lines) + "\n")
+
+
+def _unit_sphere() -> tuple[np.ndarray, np.ndarray]:
+    """A UV sphere: (V, 3) vertices (poles first and last) and (F, 3) triangles, outward."""
+    theta = np.linspace(0, np.pi, SPHERE_RINGS + 1)[1:-1]
+    phi = np.linspace(0, 2 * np.pi, SPHERE_SEGMENTS, endpoint=False)
+    ring = np.stack([np.outer(np.sin(theta), np.cos(phi)), np.outer(np.sin(theta), np.sin(phi)),
+                     np.outer(np.cos(theta), np.ones_like(phi))], -1).reshape(-1, 3)
+    verts = np.vstack([[0, 0, 1], ring, [0, 0, -1]])
+    n, S = len(theta), SPHERE_SEGMENTS
+    faces = [[0, 1 + j, 1 + (j + 1) % S] for j in range(S)]
+    for i in range(n - 1):
+        a, b = 1 + i * S, 1 + (i + 1) * S
+        for j in range(S):
+            k = (j + 1) % S
+            faces += [[a + j, b + j, b + k], [a + j, b + k, a + k]]
+    last, top = len(verts) - 1, 1 + (n - 1) * S
+    faces += [[top + j, last, top + (j + 1) % S] for j in range(S)]
+    return verts, np.asarray(faces)
+
+
+def to_ellipsoids(m: ObjectMap, path: Path) -> None:
+    """ASCII PLY mesh: per object the ELLIPSOID_P ellipsoid of its covariance (axes along its eigenvectors,
+    half-lengths sqrt(chi2 * eigenvalue)), coloured by class; `comment object <i> <id> <label>` lines name them."""
+    from scipy.stats import chi2
+
+    sphere, tri = _unit_sphere()
+    scale = float(chi2.ppf(ELLIPSOID_P, 3))
+    covs, rgb = m.covariances(), class_rgb(m)
+    xyz = m.objects[["x", "y", "z"]].to_numpy(dtype=float)
+    verts, faces = [], []
+    for k in range(len(xyz)):
+        w, V = np.linalg.eigh(covs[k])
+        axes = V * np.sqrt(scale * np.clip(w, 0.0, None))
+        verts.append(sphere @ axes.T + xyz[k])
+        faces.append(tri + k * len(sphere))
+    head = ["ply", "format ascii 1.0", f"comment npslam object covariances ({ELLIPSOID_P:.0%} ellipsoids), frame_id "
+            f"{m.frame_id}, method {m.method}, {len(sphere)} vertices per object"]
+    head += [f"comment object {k} {int(o)} {lab}" for k, (o, lab) in enumerate(zip(m.objects["object"], m.objects["label"],
+                                                                                   strict=True))]
+    n_v, n_f = len(xyz) * len(sphere), len(xyz) * len(tri)
+    head += [f"element vertex {n_v}", "property double x", "property double y", "property double z",
+             "property uchar red", "property uchar green", "property uchar blue", f"element face {n_f}",
+             "property list uchar int vertex_indices", "end_header"]
+    lines = [f"{p[0]!r} {p[1]!r} {p[2]!r} {c[0]} {c[1]} {c[2]}" for k in range(len(xyz)) for p, c in
+             zip(verts[k].tolist(), [rgb[k]] * len(sphere), strict=True)]
+    lines += [f"3 {a} {b} {c}" for f in faces for a, b, c in f.tolist()]
     path.write_text("\n".join(head + lines) + "\n")
 
 
@@ -208,7 +271,8 @@ def resolve_format(fmt: str | None, out: Path | None) -> str:
     return fmt.lower()
 
 
-WRITERS: dict[str, Callable[[ObjectMap, Path], None]] = {"csv": to_csv, "ply": to_ply, "mcap": to_mcap}
+WRITERS: dict[str, Callable[[ObjectMap, Path], None]] = {"csv": to_csv, "ply": to_ply, "mcap": to_mcap,
+                                                        "ellipsoids": to_ellipsoids}
 
 
 def export(run: Path, fmt: str | None = None, out: Path | None = None, force: bool = False) -> tuple[Path, ObjectMap]:
@@ -216,7 +280,7 @@ def export(run: Path, fmt: str | None = None, out: Path | None = None, force: bo
     extension) in `out` (default RUN/objects.<fmt>). Returns the file written and the map."""
     run = Path(run)
     kind = resolve_format(fmt, out)
-    target = Path(out) if out is not None else run / f"objects.{kind}"
+    target = Path(out) if out is not None else run / DEFAULT_NAMES.get(kind, f"objects.{kind}")
     # every file of the run is an input (never replaced, --force or not); earlier exports are not
     inputs = sorted(f for f in run.iterdir() if f.is_file() and not EXPORTED.fullmatch(f.name)) if run.is_dir() else []
     check_output(target, inputs, force)  # before reading anything: a mistake costs nothing

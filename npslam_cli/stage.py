@@ -51,7 +51,7 @@ def resolve_recorded(value: str, folder: Path) -> Path:
 
 
 # what `npslam export` writes into a map folder by default: derived from its artifacts, not one of them
-EXPORTED = re.compile(r"objects\.(csv|json|ply|mcap)")
+EXPORTED = re.compile(r"objects\.(csv|json|ply|mcap|ellipsoids\.ply)")
 
 
 def input_hashes(paths: list[Path], folder: Path) -> dict[str, str]:

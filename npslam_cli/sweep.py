@@ -38,6 +38,9 @@ CELL_FILE = "cell.json"
 # the optimize settings fbf-init reads (tests/test_sweep.py checks that the others leave its output unchanged):
 # one fbf-init serves every method and grid point that agree on these
 FBF_SETTINGS = ("noise", "alpha_false", "alpha_class", "soft_counts")
+# the optimize settings a method's map depends on, for the methods that read few (prepare's noise and p_detect, the
+# class prior): its cells over a grid of other settings are one cell, computed once (a method not named: all)
+METHOD_SETTINGS: dict[str, tuple[str, ...]] = {"ol": (*FBF_SETTINGS, "p_detect")}
 # the metrics that count (with the n_* ones): integers in cells.parquet
 COUNTS = ("seed", "matched", "iterations", "count_error", "false_objects", "missed_objects", "entry")
 # the sections a cell's result depends on (simulate only through its log, which is hashed on its own)
@@ -258,8 +261,11 @@ def _grid_points(grid: dict[str, list[Any]]) -> list[dict[str, Any]]:
 def cell_key(log_key: str, cfg: NpslamConfig) -> str:
     """The cache key of a cell: its log's content (or simulation) hash, the resolved sections a cell reads, the
     code (`code_digest`)."""
-    return _digest({"log": log_key, "code": code_digest(),
-                    **{s: getattr(cfg, s).model_dump(mode="json") for s in CELL_SECTIONS}})
+    sections = {s: getattr(cfg, s).model_dump(mode="json") for s in CELL_SECTIONS}
+    reads = METHOD_SETTINGS.get(cfg.optimize.method)
+    if reads is not None:
+        sections["optimize"] = {k: v for k, v in sections["optimize"].items() if k in (*reads, "method")}
+    return _digest({"log": log_key, "code": code_digest(), **sections})
 
 
 def _absolute_files(settings: dict[str, Any]) -> dict[str, Any]:
@@ -346,6 +352,8 @@ def plan(spec: SweepSpec, out: Path, base: dict[str, Any] | None = None, source:
     for c in cells:
         if c.key in seen:
             o = seen[c.key]
+            if (o.entry, o.seed, o.method) == (c.entry, c.seed, c.method) and c.method in METHOD_SETTINGS:
+                continue  # grid points of settings the method does not read: one cell, a row per grid point
             raise ConfigError(f"{source}: the cells {o.input} {o.method} {o.params or ''} and {c.input} {c.method} "
                               f"{c.params or ''} are the same run (the same log and settings): a grid key or input "
                               "setting is overridden by another layer, or an input is listed twice")
@@ -507,12 +515,13 @@ def run_sweep(spec: SweepSpec, out: Path, base: dict[str, Any] | None = None, sc
             todo.append(c)
     reused = len(cells) - len(todo)
     dashboard = None
+    computed = len({c.key for c in todo})
     if todo:
         client, cluster = _client(scheduler, workers)
         try:
             dashboard = client.dashboard_link
             if announce:
-                announce(f"Dask dashboard: {dashboard}  ({len(todo)} cells to compute, {reused} reused)")
+                announce(f"Dask dashboard: {dashboard}  ({computed} cells to compute, {reused} reused)")
             _compute(client, todo, progress, len(cells), reused)
         finally:
             client.close()
@@ -523,7 +532,7 @@ def run_sweep(spec: SweepSpec, out: Path, base: dict[str, Any] | None = None, sc
     table = cell_table(cells, list(spec.grid))
     _write_outputs(out, spec, table, list(spec.grid))
     failed = int((table["status"] == "failed").sum())
-    return SweepResult(table, len(todo), reused, failed, out, dashboard, list(spec.grid))
+    return SweepResult(table, computed, reused, failed, out, dashboard, list(spec.grid))
 
 
 def _compute(client: Any, todo: list[Cell], progress: Progress | None, total: int, reused: int) -> None:
@@ -532,8 +541,13 @@ def _compute(client: Any, todo: list[Cell], progress: Progress | None, total: in
 
     logs: dict[str, Any] = {}
     fbfs: dict[str, Any] = {}
-    futures = {}
+    futures: dict[Any, list[Cell]] = {}
+    by_key: dict[str, list[Cell]] = {}
     for c in todo:
+        if c.key in by_key:  # the same cell at another grid point (METHOD_SETTINGS): computed once
+            by_key[c.key].append(c)
+            continue
+        by_key[c.key] = [c]
         log_arg: Any = c.log
         if c.log_job is not None:
             if c.log_job.key not in logs:
@@ -541,17 +555,20 @@ def _compute(client: Any, todo: list[Cell], progress: Progress | None, total: in
             log_arg = logs[c.log_job.key]
         if c.fbf.key not in fbfs:
             fbfs[c.fbf.key] = client.submit(make_fbf, c.fbf, log_arg, key=f"fbf-{c.fbf.key[:16]}", pure=False)
-        futures[client.submit(run_cell, c, log_arg, fbfs[c.fbf.key], key=f"cell-{c.key[:16]}", pure=False)] = c
+        futures[client.submit(run_cell, c, log_arg, fbfs[c.fbf.key], key=f"cell-{c.key[:16]}", pure=False)] = by_key[c.key]
     done = reused
     if progress:
         progress("cells", done, total)
     for fut in as_completed(list(futures)):
-        c = futures[fut]
+        same = futures[fut]
         try:
-            c.stored = fut.result()
+            stored = fut.result()
         except Exception as exc:  # a task Dask gave up on (a worker died too often, a log or fbf-init that failed)
-            c.stored = canonical({"cell": c.key, "status": "failed", "error": " ".join(f"{type(exc).__name__}: {exc}".split())})
-        done += 1
+            stored = canonical({"cell": same[0].key, "status": "failed",
+                                "error": " ".join(f"{type(exc).__name__}: {exc}".split())})
+        for c in same:
+            c.stored = stored
+        done += len(same)
         if progress:
             progress("cells", done, total)
 
@@ -631,6 +648,6 @@ def print_sweep(console: Any, result: SweepResult) -> None:
             console.print(f"acceptance {label}, seeds passing of {summ['seeds']}{verdict}: " + "; ".join(
                 f"{m} " + ", ".join(f"{k} {v}" for k, v in crit.items()) for m, crit in judged.items()))
     skipped = int((result.table["status"] == "skipped").sum())
-    console.print(f"{len(result.table)} cells: {result.computed} computed, {result.reused} reused, {result.failed} failed"
+    console.print(f"{len(result.table)} cells ({result.table['cell'].nunique()} distinct): {result.computed} computed, {result.reused} reused, {result.failed} failed"
                   + (f", {skipped} skipped (the oracle needs ground-truth associations)" if skipped else ""))
     console.print(f"table: {result.folder / 'cells.parquet'}   report: {result.folder / 'report' / 'index.html'}")

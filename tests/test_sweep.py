@@ -47,17 +47,20 @@ def test_sweep_table_has_every_cell_and_a_rerun_reuses_them(tmp_path, cluster):
     out = tmp_path / "sweep"
     first = run_sweep(spec, out, scheduler=cluster.scheduler_address)
     table = pd.read_parquet(out / "cells.parquet")
-    assert (first.computed, first.reused, first.failed) == (8, 0, 0)
+    # ol reads none of the grid's keys (sweep.METHOD_SETTINGS): its two tau points per seed are one cell, computed once
+    assert (first.computed, first.reused, first.failed) == (6, 0, 0)
     assert len(table) == 8 and set(table["status"]) == {"ok"}
     assert sorted(zip(table["seed"], table["method"], table["optimize.tau"], strict=True)) == sorted(
         (s, m, t) for s in (0, 1) for m in ("np-graph", "ol") for t in (0.5, 0.6))
-    assert table["cell"].is_unique
+    assert table["cell"].nunique() == 6
+    ol = table[table["method"] == "ol"]
+    assert (ol.groupby("seed")["folder"].nunique() == 1).all() and (ol.groupby("seed")["ate_rmse"].nunique() == 1).all()
     for row in table.to_dict("records"):
         cell = json.loads((out / row["folder"] / "cell.json").read_text())
         assert cell["cell"] == row["cell"] and cell["metrics"]["ate_rmse"] == pytest.approx(row["ate_rmse"])
         assert (out / row["folder"] / "optimize" / "objects.parquet").exists()
         manifest = json.loads((out / row["folder"] / "manifest.json").read_text())
-        assert manifest["config"]["optimize"]["tau"] == row["optimize.tau"]
+        assert row["method"] == "ol" or manifest["config"]["optimize"]["tau"] == row["optimize.tau"]
     # ol keeps every detection as an object; np-graph merges them into the few objects that 300 poses see
     by = table.groupby("method")["n_objects"].max()
     assert by["ol"] == table["n_detections"].min() or by["ol"] > 10 * by["np-graph"]
@@ -76,7 +79,7 @@ def test_sweep_table_has_every_cell_and_a_rerun_reuses_them(tmp_path, cluster):
     with pytest.raises(OutputError, match="another spec"):
         run_sweep(wider, out, scheduler=cluster.scheduler_address)
     third = run_sweep(wider, out, scheduler=cluster.scheduler_address, force=True)
-    assert (third.computed, third.reused) == (4, 8)
+    assert (third.computed, third.reused) == (2, 10)
     # a renamed input reuses its cells, and the table shows the name the spec gives now
     renamed = wider.model_copy(update={"inputs": [wider.inputs[0].model_copy(update={"name": "office-sim"})]})
     fourth = run_sweep(renamed, out, scheduler=cluster.scheduler_address, force=True)

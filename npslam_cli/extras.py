@@ -12,7 +12,11 @@ EXTRAS = {"open3d": "rgbd"}
 
 def require(module: str, what: str) -> None:
     """Raise a ConfigError naming the extra when `module` is not installed (`what`: the part that needs it)."""
-    if importlib.util.find_spec(module) is None:
+    try:
+        found = importlib.util.find_spec(module) is not None
+    except ValueError:  # in sys.modules as None: imports of it are blocked
+        found = False
+    if not found:
         extra = EXTRAS[module]
         raise ConfigError(f"{what} needs {module}, which the base install leaves out: pip install 'npslam[{extra}]' "
                           f"(or, in a checkout, pip install -e '.[{extra}]')")

@@ -130,6 +130,45 @@ def test_ply_is_read_by_open3d_and_round_trips(run):
         np.testing.assert_array_equal(table[f"p_class_{i}"], objs[f"p_{c}"].to_numpy())
 
 
+def test_ply_colours_are_the_reports_class_colours(run):
+    """open3d reads each point's colour: its class's colour in the report's palette (reporting.palette)."""
+    import open3d as o3d
+
+    from npslam_cli.reporting.palette import class_color
+
+    _export(run, "--format", "ply")
+    objs = _parquet(run)
+    classes = _classes(objs)
+    pc = o3d.io.read_point_cloud(str(run / "objects.ply"), format="ply")
+    want = np.array([class_color(classes, str(c)) for c in objs["label"]])
+    np.testing.assert_allclose(np.asarray(pc.colors), np.round(want * 255) / 255, atol=1e-9)
+
+
+def test_ellipsoid_mesh_is_read_by_open3d_with_each_covariance(run):
+    """open3d reads the mesh (one closed ellipsoid per object, in its class colour); each object's vertices lie on
+    the 95% ellipsoid of its covariance: (v - p)^T C^+ (v - p) = chi2(0.95, 3) in the covariance's support."""
+    import open3d as o3d
+    from scipy.stats import chi2
+
+    _export(run, "--format", "ellipsoids")
+    objs = _parquet(run)
+    mesh = o3d.io.read_triangle_mesh(str(run / "objects.ellipsoids.ply"))
+    per = len(export._unit_sphere()[0])
+    assert len(mesh.vertices) == per * len(objs) and len(mesh.triangles) == len(export._unit_sphere()[1]) * len(objs)
+    assert mesh.has_vertex_colors()
+    v = np.asarray(mesh.vertices).reshape(len(objs), per, 3)
+    m = export.read_object_map(run)
+    for k, C in enumerate(m.covariances()):
+        d = v[k] - objs[["x", "y", "z"]].to_numpy(float)[k]
+        w, V = np.linalg.eigh(C)
+        keep = w > 1e-12 * w.max()  # planar maps: no z extent
+        proj = d @ V[:, keep]
+        np.testing.assert_allclose((proj**2 / w[keep]).sum(axis=1), chi2.ppf(0.95, 3), rtol=1e-6)
+    one = o3d.geometry.TriangleMesh(mesh)
+    one.remove_vertices_by_index(list(range(per, len(mesh.vertices))))
+    assert one.is_edge_manifold() and one.is_watertight() or bool(np.allclose(v[0][:, 2], v[0][0, 2]))
+
+
 def test_mcap_is_a_detection3d_array_rosbags_reads(run):
     """rosbags (Humble typestore, the file's own schema for vision_msgs) reads one Detection3DArray at the
     recording's final stamp in frame map: bbox centre = position, results[0] = (label, 1 - p_false) with the

@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-SOURCES = ("pyproject.toml", "README.md", "MANIFEST.in", "npslam_cli", "data_schemas")
+SOURCES = ("pyproject.toml", "README.md", "MANIFEST.in", "npslam_cli", "data_schemas", "examples")
 
 
 def _run(args: list[str | Path], cwd: Path, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
@@ -51,6 +51,8 @@ def test_wheel_install_runs_outside_the_checkout(tmp_path):
     names = set(zipfile.ZipFile(wheel).namelist())
     for schema in sorted((REPO / "data_schemas").glob("*.schema.json")):
         assert f"npslam_cli/io/schemas/{schema.name}" in names, schema.name
+    for spec in sorted((REPO / "examples").glob("*.yaml")):  # `npslam sweep --example NAME` reads them
+        assert f"npslam_cli/examples/{spec.name}" in names, spec.name
 
     venv = tmp_path / "venv"
     _run([sys.executable, "-m", "venv", "--system-site-packages", "--without-pip", venv], tmp_path)
@@ -73,3 +75,5 @@ def test_wheel_install_runs_outside_the_checkout(tmp_path):
     assert (work / "sim" / "measurements.parquet").is_file()
     _run([npslam, "fbf-init", "sim", "fbf"], work, env)
     assert (work / "fbf" / "objects.parquet").is_file()
+    r = subprocess.run([npslam, "sweep", "--example", "nope"], cwd=work, env=env, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 1 and "sweep-grid" in r.stderr and "aliasing-drift" in r.stderr, r.stderr

@@ -47,7 +47,7 @@ def associated(est: pd.DataFrame, ref: pd.DataFrame, T: np.ndarray | None) -> tu
 
 
 def evo_results(r: Any, e: Any, rpe_delta: float = 10, rpe_unit: str = "frames") -> dict[str, Any]:
-    """evo's Result of each of RESULTS for the associated, aligned pair; the RPE ones are left out when no pose
+    """evo's Result of each of RESULTS for the associated, aligned pair (left unchanged); the RPE ones are left out when no pose
     pair is `rpe_delta` apart (a short or straight trajectory)."""
     from evo import main_ape, main_rpe
     from evo.core import filters, metrics
@@ -56,11 +56,13 @@ def evo_results(r: Any, e: Any, rpe_delta: float = 10, rpe_unit: str = "frames")
     out: dict[str, Any] = {}
     for name, (kind, relation) in RESULTS.items():
         rel = metrics.PoseRelation[relation]
+        # evo's rpe reduces the trajectories it is given to the pose pairs it used: each call gets its own copies
+        rc, ec = copy.deepcopy(r), copy.deepcopy(e)
         if kind == "ape":
-            out[name] = main_ape.ape(r, e, rel)
+            out[name] = main_ape.ape(rc, ec, rel)
         elif rpe_unit != "frames" or r.num_poses > rpe_delta:
             try:
-                out[name] = main_rpe.rpe(r, e, rel, delta=rpe_delta, delta_unit=Unit[RPE_UNITS[rpe_unit]], all_pairs=False)
+                out[name] = main_rpe.rpe(rc, ec, rel, delta=rpe_delta, delta_unit=Unit[RPE_UNITS[rpe_unit]], all_pairs=False)
             except filters.FilterException:
                 continue
     return out
@@ -115,7 +117,6 @@ def draw_plots(ref: Any, estimates: dict[str, tuple[Any, dict[str, Any]]], folde
         for k, (method, (est, _)) in enumerate(estimates.items()):
             draw(axarr, est, color=colors[k % len(colors)], label=method, start_timestamp=t0)
         fig.suptitle("position over time" if kind == "xyz" else "roll, pitch, yaw over time")
-        fig.tight_layout()
         fig.savefig(folder / f"traj_{kind}.png", dpi=110)
         plt.close(fig)
         names.append(f"traj_{kind}.png")

@@ -79,10 +79,11 @@ class RecordingReader(Protocol):
 
 
 def _registry() -> dict[str, RecordingReader]:
+    from npslam_cli.sources.ingest.rosbag import RosBag
     from npslam_cli.sources.ingest.ros2_mcap import Ros2Mcap
     from npslam_cli.sources.ingest.tum import TumFolder
 
-    return {"tum": TumFolder(), "ros2-mcap": Ros2Mcap()}
+    return {"tum": TumFolder(), "ros2-mcap": Ros2Mcap(), "rosbag": RosBag()}
 
 
 def read_recording(path: Path, cfg: IngestConfig, intrinsics: Intrinsics | None = None,
@@ -99,7 +100,8 @@ def read_recording(path: Path, cfg: IngestConfig, intrinsics: Intrinsics | None 
     else:
         found = next((r for r in reg.values() if r.detect(path)), None)
         if found is None:
-            raise InputError(path, "not a recording npslam reads (a TUM RGB-D folder or a ROS 2 .mcap)")
+            raise InputError(path, "not a recording npslam reads (a TUM RGB-D folder, a ROS 2 .mcap, a ROS 1 .bag or a "
+                             "rosbag2 folder)")
         rec = found.read(path, cfg, intrinsics, detections)
     check_intrinsics(rec.intrinsics, path)  # also the recording's own (a CameraInfo may hold anything)
     return rec

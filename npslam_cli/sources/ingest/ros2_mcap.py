@@ -54,10 +54,7 @@ class Ros2Mcap:
 
     def read(self, path: Path, cfg: IngestConfig, intrinsics: Intrinsics | None, detections: Path | None) -> Recording:
         topics = dict(cfg.topics)
-        try:
-            scan = scan_mcap(path, set(topics.values()) | {"/tf"})
-        except _read_errors() as exc:
-            raise InputError(path, f"not a readable ROS 2 MCAP ({exc or type(exc).__name__})") from exc
+        scan = self.scan(path, set(topics.values()) | {"/tf"})
         if not scan.schemas:
             raise InputError(path, "the recording holds no messages")
         msgs, images = scan.msgs, scan.images
@@ -82,7 +79,7 @@ class Ros2Mcap:
         for role, topic in (("color", color), ("depth", depth)):
             if topic not in images:
                 raise InputError(path, f"topic {topic} ({role}) holds no sensor_msgs/Image or CompressedImage")
-        src = McapSource(path, scan.decoders)
+        src = self.source(path, scan)
         frames: list[Frame] = []
         frame_ids: list[str] = []
         for n, ref in enumerate(images[color]):
@@ -118,6 +115,17 @@ class Ros2Mcap:
         odom = self._odometry(msgs, pick("odometry", "nav_msgs/msg/Odometry"), frames, frame_ids, cfg, path)
         return Recording(frames, intr, table, odom, str(path), dropped, n_read, True)
 
+    def scan(self, path: Path, wanted: set[str]) -> McapScan:
+        """One pass over the recording (`scan_mcap`); the ROS bag reader replaces it."""
+        try:
+            return scan_mcap(path, wanted)
+        except _read_errors() as exc:
+            raise InputError(path, f"not a readable ROS 2 MCAP ({exc or type(exc).__name__})") from exc
+
+    def source(self, path: Path, scan: McapScan) -> Any:
+        """What reads a frame's image when it is asked for (`McapSource.loader`)."""
+        return McapSource(path, scan.decoders)
+
     def _detections(self, path: Path, msgs: dict[str, list[tuple[str, Any]]], topic: str | None, frames: list[Frame],
                     cfg: IngestConfig) -> tuple[pd.DataFrame, Counter[str], int]:
         if topic is None:
@@ -132,14 +140,17 @@ class Ros2Mcap:
                 if dt[0] > cfg.sync_tolerance:
                     dropped[NO_FRAME] += 1
                     continue
-                hyp = max(d.results, key=lambda r: r.hypothesis.score) if d.results else None
-                cid = hyp.hypothesis.class_id if hyp is not None else cfg.label
+                # ROS 1 vision_msgs (noetic) has id and score on the hypothesis itself, and a Pose2D centre
+                results = [getattr(r, "hypothesis", r) for r in d.results]
+                hyp = max(results, key=lambda r: r.score) if results else None
+                cid = (hyp.class_id if hasattr(hyp, "class_id") else hyp.id) if hyp is not None else cfg.label
                 label = names.get(int(cid)) if str(cid).isdigit() else str(cid)
                 if label is None:
                     dropped[UNKNOWN_CLASS] += 1
                     continue
-                cx, cy, w, h = d.bbox.center.position.x, d.bbox.center.position.y, d.bbox.size_x, d.bbox.size_y
-                rows.append({"frame": int(i[0]), "label": label, "score": float(hyp.hypothesis.score) if hyp else 1.0,
+                c = getattr(d.bbox.center, "position", d.bbox.center)
+                cx, cy, w, h = c.x, c.y, d.bbox.size_x, d.bbox.size_y
+                rows.append({"frame": int(i[0]), "label": label, "score": float(hyp.score) if hyp else 1.0,
                              "x1": cx - w / 2, "y1": cy - h / 2, "x2": cx + w / 2, "y2": cy + h / 2})
         df = pd.DataFrame(rows, columns=DETECTION_COLUMNS).astype({"frame": "int64"})
         return df.sort_values(["frame", "x1", "y1"], kind="stable").reset_index(drop=True), dropped, n_read

@@ -51,7 +51,8 @@ app = typer.Typer(
 out_console = Console() if sys.stdout.isatty() or "COLUMNS" in os.environ else Console(width=200)
 err_console = Console(stderr=True)
 
-ConfigOpt = Annotated[Path | None, typer.Option("--config", "-c", metavar="FILE", help="YAML config (see config.yaml in any output; default: none)",
+ConfigOpt = Annotated[Path | None, typer.Option("--config", "-c", metavar="FILE",
+    help="YAML config (see config.yaml in any output; default: none)",
                                                  rich_help_panel="Config")]
 SetOpt = Annotated[list[str] | None, typer.Option("--set", metavar="KEY=VALUE", help="override one setting: section.key=value "
                                                   "(repeatable), e.g. --set optimize.tau=0.6", rich_help_panel="Config")]
@@ -210,7 +211,8 @@ def config_cmd(
 def simulate_cmd(
     out: Annotated[Path, typer.Argument(metavar="OUT", help="output folder (a measurement log)")],
     seed: Annotated[int | None, typer.Option(metavar="N", help="random seed (default: 0)")] = None,
-    preset: Annotated[str | None, typer.Option(metavar="PRESET", help="paper | hard | aliasing | tiles (K: --set simulate.tiles=K) | mu2016 (default: paper)")] = None,
+    preset: Annotated[str | None, typer.Option(metavar="PRESET",
+        help="paper | hard | aliasing | tiles (K: --set simulate.tiles=K) | mu2016 (default: paper)")] = None,
     config: ConfigOpt = None,
     sets: SetOpt = None,
     force: ForceOpt = False,
@@ -232,12 +234,17 @@ def simulate_cmd(
 def detect_ingest_cmd(
     dataset: Annotated[Path, typer.Argument(metavar="RECORDING", help="a TUM RGB-D folder or a ROS 2 .mcap recording")],
     out: Annotated[Path, typer.Argument(metavar="OUT", help="output folder (a measurement log)")],
-    detections: Annotated[Path | None, typer.Option(metavar="FILE", help="detection log: folder of per-frame .txt, COCO .json, .csv/.parquet (default: found in the recording's folder)")] = None,
-    detections_format: Annotated[str | None, typer.Option(metavar="FORMAT", help="yolo-txt | cubeslam-txt | coco-json | table (default: detected)")] = None,
-    intrinsics: Annotated[str | None, typer.Option(metavar="fx,fy,cx,cy|PRESET|FILE", help="fx,fy,cx,cy | tum-fr1/2/3 | YAML/JSON file (default: the recording's CameraInfo, or intrinsics.yaml beside it)")] = None,
-    classes: Annotated[str | None, typer.Option(metavar="coco80|coco91|FILE", help="class-id names: coco80 | coco91 | a file (default: coco80)")] = None,
+    detections: Annotated[Path | None, typer.Option(metavar="FILE",
+        help="detection log: folder of per-frame .txt, COCO .json, .csv/.parquet (default: found in the recording's folder)")] = None,
+    detections_format: Annotated[str | None, typer.Option(metavar="FORMAT",
+        help="yolo-txt | cubeslam-txt | coco-json | table (default: detected)")] = None,
+    intrinsics: Annotated[str | None, typer.Option(metavar="fx,fy,cx,cy|PRESET|FILE",
+        help="fx,fy,cx,cy | tum-fr1/2/3 | YAML/JSON file (default: the recording's CameraInfo, or intrinsics.yaml beside it)")] = None,
+    classes: Annotated[str | None, typer.Option(metavar="coco80|coco91|FILE",
+        help="class-id names: coco80 | coco91 | a file (default: coco80)")] = None,
     label: Annotated[str | None, typer.Option(metavar="NAME", help="label for detections without a class column (default: object)")] = None,
-    odometry: Annotated[str | None, typer.Option(metavar="FILE|rgbd|groundtruth|recording", help="TUM file | rgbd | groundtruth | recording (default: the recording's own, else rgbd)")] = None,
+    odometry: Annotated[str | None, typer.Option(metavar="FILE|rgbd|groundtruth|recording",
+        help="TUM file | rgbd | groundtruth | recording (default: the recording's own, else rgbd)")] = None,
     groundtruth: Annotated[Path | None, typer.Option(metavar="FILE", help="TUM ground-truth trajectory (default: none)")] = None,
     groundtruth_objects: Annotated[Path | None, typer.Option(
         "--groundtruth-objects", metavar="FILE", help="ground-truth objects in the ground truth's frame: cuboid rows 'x y z yaw sx sy sz' "
@@ -276,14 +283,17 @@ def detect_ingest_cmd(
 def import_cmd(
     detections: Annotated[Path, typer.Argument(metavar="DETECTIONS", help="3D detection table (CSV/Parquet): stamp, label, score, x, y, z "
                                                "in the sensor frame, optionally cov (9 numbers) or cov_xx..cov_zz")],
-    trajectory: Annotated[Path, typer.Argument(metavar="TRAJECTORY", help="the body's trajectory: TUM, KITTI, EuRoC .csv, ROS 1 .bag, rosbag2 "
+    trajectory: Annotated[Path, typer.Argument(metavar="TRAJECTORY",
+        help="the body's trajectory: TUM, KITTI, EuRoC .csv, ROS 1 .bag, rosbag2 "
                                                "folder or .mcap")],
     out: Annotated[Path, typer.Argument(metavar="OUT", help="output folder (a measurement log)")],
-    groundtruth: Annotated[Path | None, typer.Option(metavar="FILE", help="ground-truth trajectory (same formats), for ATE / RPE (default: none)")] = None,
+    groundtruth: Annotated[Path | None, typer.Option(metavar="FILE",
+        help="ground-truth trajectory (same formats), for ATE / RPE (default: none)")] = None,
     trajectory_format: Annotated[str | None, typer.Option(metavar="tum|kitti|euroc|bag", help="default: from the file")] = None,
     trajectory_topic: Annotated[str | None, typer.Option(metavar="TOPIC", help="the bag's pose topic (default: its only one)")] = None,
     groundtruth_format: Annotated[str | None, typer.Option(metavar="tum|kitti|euroc|bag", help="default: from the file")] = None,
-    groundtruth_topic: Annotated[str | None, typer.Option(metavar="TOPIC", help="the ground truth bag's pose topic (default: its only one)")] = None,
+    groundtruth_topic: Annotated[str | None, typer.Option(metavar="TOPIC",
+        help="the ground truth bag's pose topic (default: its only one)")] = None,
     sensor_to_body: Annotated[str | None, typer.Option(metavar="x,y,z,qx,qy,qz,qw", help="T_body_sensor (default: identity)")] = None,
     frame_id: Annotated[str | None, typer.Option(metavar="NAME", help="the body frame's name (default: base_link)")] = None,
     config: ConfigOpt = None,
@@ -383,7 +393,8 @@ def report_cmd(
 @app.command("export")
 def export_cmd(
     run: Annotated[Path, typer.Argument(metavar="RUN", help="optimize / fbf-init output folder")],
-    fmt: Annotated[str | None, typer.Option("--format", "-f", metavar="FORMAT", help="csv | json | ply | mcap | ellipsoids (a PLY mesh of the covariances; default: --out's extension)")] = None,
+    fmt: Annotated[str | None, typer.Option("--format", "-f", metavar="FORMAT",
+        help="csv | json | ply | mcap | ellipsoids (a PLY mesh of the covariances; default: --out's extension)")] = None,
     out: Annotated[Path | None, typer.Option("--out", "-o", metavar="DIR", help="output file (default: RUN/objects.<format>)")] = None,
     force: Annotated[bool, typer.Option("--force", help="replace an existing file", rich_help_panel="Output")] = False,
 ) -> None:
@@ -401,7 +412,8 @@ def export_cmd(
 
 @app.command("run")
 def run_cmd(
-    log: Annotated[Path | None, typer.Argument(metavar="LOG", help="measurement log or dataset (default: simulate the paper preset)")] = None,
+    log: Annotated[Path | None, typer.Argument(metavar="LOG",
+        help="measurement log or dataset (default: simulate the paper preset)")] = None,
     out: Annotated[Path, typer.Option("--out", "-o", metavar="DIR", help="output folder")] = Path("runs/latest"),
     methods: Annotated[str | None, typer.Option(metavar="M1,M2,...", help=f"comma-separated, of {METHODS_HELP} (default: all)")] = None,
     seed: Annotated[int | None, typer.Option(metavar="N", help="simulation seed (no LOG; default: 0)")] = None,
@@ -429,8 +441,10 @@ def run_cmd(
 
 @app.command("sweep")
 def sweep_cmd(
-    spec: Annotated[Path | None, typer.Argument(metavar="SPEC", help="SPEC.yaml: inputs x methods x grid (see examples/; or --example)")] = None,
-    out: Annotated[Path, typer.Option("--out", "-o", metavar="DIR", help="sweep folder: cells/, cells.parquet, report/")] = Path("runs/sweep"),
+    spec: Annotated[Path | None, typer.Argument(metavar="SPEC",
+        help="SPEC.yaml: inputs x methods x grid (see examples/; or --example)")] = None,
+    out: Annotated[Path, typer.Option("--out", "-o", metavar="DIR",
+        help="sweep folder: cells/, cells.parquet, report/")] = Path("runs/sweep"),
     example: Annotated[str | None, typer.Option(metavar="NAME", help="an example spec the package carries instead of "
                                                 "SPEC (sweep-grid, aliasing-drift, ...; a wrong name lists them)")] = None,
     scheduler: Annotated[str | None, typer.Option(metavar="tcp://HOST:PORT", help="a running Dask scheduler, tcp://HOST:8786 (default: a "

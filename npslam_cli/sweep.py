@@ -648,6 +648,8 @@ def print_sweep(console: Any, result: SweepResult) -> None:
             console.print(f"acceptance {label}, seeds passing of {summ['seeds']}{verdict}: " + "; ".join(
                 f"{m} " + ", ".join(f"{k} {v}" for k, v in crit.items()) for m, crit in judged.items()))
     skipped = int((result.table["status"] == "skipped").sum())
-    console.print(f"{len(result.table)} cells ({result.table['cell'].nunique()} distinct): {result.computed} computed, {result.reused} reused, {result.failed} failed"
+    distinct = result.table["cell"].nunique()
+    console.print(f"{len(result.table)} cells ({distinct} distinct): {result.computed} computed, {result.reused} reused, "
+                  f"{result.failed} failed"
                   + (f", {skipped} skipped (the oracle needs ground-truth associations)" if skipped else ""))
     console.print(f"table: {result.folder / 'cells.parquet'}   report: {result.folder / 'report' / 'index.html'}")

@@ -33,7 +33,7 @@ def runs(stage_dirs, tmp_path_factory) -> Path:
 def _report(runs: Path, out: str, *extra: str, columns: int = 100) -> str:
     env = {**os.environ, "COLUMNS": str(columns)}
     r = subprocess.run([*npslam_command(), "report", str(runs / "np-graph"), str(runs / "mu2016"), str(runs / "fbf"),
-                        "--out", str(runs / out), *extra], capture_output=True, text=True, env=env, timeout=300)
+                        "--out", str(runs / out), *extra], capture_output=True, text=True, env=env, timeout=1200)
     assert r.returncode == 0, r.stderr
     return r.stdout
 

@@ -52,8 +52,12 @@ def _text(kind: str, facts: dict[str, Any]) -> str:
 
 
 def _html(kind: str, facts: dict[str, Any], table: pd.DataFrame, caption: str) -> str:
-    rows = "".join(f"<tr><th style='text-align:left'>{html.escape(k)}</th><td style='text-align:left'>"
-                   f"{html.escape(', '.join(f'{a}: {b}' for a, b in v.items()) if isinstance(v, dict) else ', '.join(map(str, v)) if isinstance(v, list) else str(v))}"
+    def text(v: Any) -> str:
+        if isinstance(v, dict):
+            return ", ".join(f"{a}: {b}" for a, b in v.items())
+        return ", ".join(map(str, v)) if isinstance(v, list) else str(v)
+
+    rows = "".join(f"<tr><th style='text-align:left'>{html.escape(k)}</th><td style='text-align:left'>{html.escape(text(v))}"
                    "</td></tr>" for k, v in facts.items())
     head = table.head(HEAD_ROWS).to_html(index=False, float_format=lambda v: f"{v:.3f}", border=0)
     more = f"<p>{caption}: first {min(HEAD_ROWS, len(table))} of {len(table)} rows</p>"

@@ -79,8 +79,8 @@ class RecordingReader(Protocol):
 
 
 def _registry() -> dict[str, RecordingReader]:
-    from npslam_cli.sources.ingest.rosbag import RosBag
     from npslam_cli.sources.ingest.ros2_mcap import Ros2Mcap
+    from npslam_cli.sources.ingest.rosbag import RosBag
     from npslam_cli.sources.ingest.tum import TumFolder
 
     return {"tum": TumFolder(), "ros2-mcap": Ros2Mcap(), "rosbag": RosBag()}

@@ -36,11 +36,14 @@ class SimulateConfig(_Section):
         # three laps of the office loop (32.34 m), dead reckoning drifting ~1.4 m RMS (seeds 0-9)
         "aliasing": {"n_poses": 970, "odom_sigma_xy": 0.015, "odom_sigma_theta": 0.0075, "meas_sigma": 0.1,
                      "p_detect": 0.9, "p_confuse": 0.1, "p_false_positive": 0.1, "fp_score_max": 0.4},
+        # a hand-held RGB-D camera, two laps of a room (SE(3), per-measurement cov; meas_sigma at 1 m range)
+        "office3d": {"n_poses": 560, "step": 0.05, "odom_sigma_xy": 0.005, "odom_sigma_theta": 0.004, "meas_sigma": 0.03,
+                     "max_range": 4.0, "fov_deg": 60.0, "p_detect": 0.9},
         # the noise the authors add to their file (main_simulation.m)
         "mu2016": {"odom_sigma_xy": 0.02, "odom_sigma_theta": 0.01, "meas_sigma": 0.1},
     }
 
-    preset: Literal["paper", "hard", "aliasing", "tiles", "mu2016"] = "paper"
+    preset: Literal["paper", "hard", "aliasing", "tiles", "mu2016", "office3d"] = "paper"
     seed: int = Field(0, ge=0, description="random seed (numpy's generators take non-negative seeds)")
     n_classes: int = Field(5, ge=1)
     objects_per_class: int = Field(3, ge=1)
@@ -60,6 +63,12 @@ class SimulateConfig(_Section):
     p_false_positive: float = Field(0.08, ge=0, le=1, description="false detections per frame (hard, aliasing)")
     fp_score_max: float = Field(0.4, ge=0, le=1, description="false positives score below this (hard, aliasing)")
     tiles: int = Field(1, ge=1, description="tiles preset: paper scenes visited one after the other")
+    # a log that lies about its noise (every preset): drawn at a multiple of what dataset.json states
+    meas_noise_scale: float = Field(1.0, gt=0, le=100, description="true / stated measurement noise: detections are "
+                                    "drawn with meas_sigma times this, dataset.json states meas_sigma")
+    odom_noise_scale: float = Field(1.0, gt=0, le=100, description="true / stated odometry noise (both sigmas)")
+    detection_offset: int = Field(0, ge=-50, le=50, description="frames between a detection's pose and the frame it "
+                                  "is logged at (a clock offset between detector and odometry; 0 = none)")
     source: str | None = Field(None, description="mu2016 preset: the folder holding simulation.mat, or the file "
                                "(default: ../shared/data/mu2016_simulation beside the current folder or the repo)")
 
@@ -78,6 +87,11 @@ class NoiseConfig(_Section):
     odom_sigma_theta: float | None = Field(None, gt=0)
     meas_sigma: float | None = Field(None, gt=0, description="used when a measurement has no cov")
     prior_sigma: float = Field(1e-3, gt=0, description="prior on the first pose")
+    estimate: bool = Field(True, description="np-graph: estimate the measurement noise (per class) and the odometry "
+                           "noise from the data, the stated values (above, else dataset.json) as the starting point; "
+                           "false: trust the stated noise")
+    estimate_bound: float = Field(10.0, gt=1, description="an estimate is kept within this factor of the stated sigma "
+                                  "(one that reaches it is reported)")
 
 
 class OptimizeConfig(_Section):
@@ -106,6 +120,8 @@ class OptimizeConfig(_Section):
                                    "in a frame (default: dataset.json sensor.p_detect; without it no negative evidence): a "
                                    "loop closure that leaves a mapped object in view undetected, or puts a new one where "
                                    "earlier frames looked and saw nothing, is that much less likely (planar logs)")
+    undo_p: float = Field(1e-4, ge=0, lt=1, description="after each batch solve, a pass (tracklet) whose mean misses its "
+                          "object at this significance is detached and decided again (0: decisions are never undone)")
     local_sigma: float = Field(0.05, ge=0, description="local noise of a tracklet-object pairing beyond their means' (m)")
     isam_extra_steps: int = Field(0, ge=0, description="extra ISAM2 iterations after a chunk with loop closures")
     merge_gate: float = Field(0.9999, gt=0, lt=1, description="chi-square gate on two objects' marginals for a merge")

@@ -241,6 +241,7 @@ class MapResult:
     method: str = "ol"
     iteration_poses: pd.DataFrame | None = None
     timing: dict[str, Any] | None = None  # wall seconds per part and per iteration (timing.json, never hashed)
+    noise: dict[str, Any] | None = None  # the noise the method estimated, beside the stated (noise.json; np-graph)
     config: dict[str, Any] | None = field(default=None, compare=False)  # the API's optimize section, for npslam.save
 
     def __repr__(self) -> str:  # method and counts, not the DataFrames (io.display)
@@ -272,6 +273,9 @@ def write_map(result: MapResult, folder: Path) -> list[Path]:
             written.append(folder / fname)
     write_tum(result.poses, folder / "trajectory.tum")
     written.append(folder / "trajectory.tum")
+    if result.noise is not None:
+        (folder / "noise.json").write_text(json.dumps(result.noise, indent=2, sort_keys=True, allow_nan=False) + "\n")
+        written.append(folder / "noise.json")
     return written
 
 
@@ -299,8 +303,9 @@ def read_map(folder: Path) -> MapResult:
         meta = read_json(manifest, "manifest")
         if meta["stage"] != "fbf-init":
             method = str(meta["config"].get("optimize", {}).get("method", "ol"))
+    noise = read_json(folder / "noise.json", "noise") if (folder / "noise.json").exists() else None
     return MapResult(poses, objects, assoc, opt["iterations"], opt["iteration_associations"],
-                     opt["iteration_objects"], method, opt["iteration_poses"])
+                     opt["iteration_objects"], method, opt["iteration_poses"], noise=noise)
 
 
 def write_tum(poses: pd.DataFrame, path: Path) -> None:

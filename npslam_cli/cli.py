@@ -232,7 +232,8 @@ def simulate_cmd(
 
 @app.command("detect-ingest")
 def detect_ingest_cmd(
-    dataset: Annotated[Path, typer.Argument(metavar="RECORDING", help="a TUM RGB-D folder or a ROS 2 .mcap recording")],
+    dataset: Annotated[Path, typer.Argument(metavar="RECORDING",
+                                            help="a TUM RGB-D folder, a ROS 2 .mcap, a ROS 1 .bag or a rosbag2 folder")],
     out: Annotated[Path, typer.Argument(metavar="OUT", help="output folder (a measurement log)")],
     detections: Annotated[Path | None, typer.Option(metavar="FILE",
         help="detection log: folder of per-frame .txt, COCO .json, .csv/.parquet (default: found in the recording's folder)")] = None,
@@ -249,7 +250,8 @@ def detect_ingest_cmd(
     groundtruth_objects: Annotated[Path | None, typer.Option(
         "--groundtruth-objects", metavar="FILE", help="ground-truth objects in the ground truth's frame: cuboid rows 'x y z yaw sx sy sz' "
         "or a CSV/Parquet table object,label,x,y,z (default: none)")] = None,
-    fmt: Annotated[str | None, typer.Option("--format", metavar="tum|ros2-mcap|rosbag", help="tum | ros2-mcap (default: detected)")] = None,
+    fmt: Annotated[str | None, typer.Option("--format", metavar="tum|ros2-mcap|rosbag",
+                                            help="tum | ros2-mcap | rosbag (default: detected)")] = None,
     config: ConfigOpt = None,
     sets: SetOpt = None,
     force: ForceOpt = False,

@@ -178,7 +178,8 @@ class IngestConfig(_Section):
         "detections": (), "intrinsics": INTRINSICS_PRESETS, "groundtruth": (), "groundtruth_objects": (),
         "odometry": ODOMETRY_SOURCES, "classes": CLASS_MAPS}
 
-    format: str | None = Field(None, description="recording format (default: detected): tum | ros2-mcap")
+    format: str | None = Field(None, description="recording format (default: detected): tum | ros2-mcap | rosbag (a ROS 1 .bag or a "
+                                                   "rosbag2 folder)")
     detections: str | None = Field(None, description="detection log: a folder of per-frame .txt, COCO .json or "
                                    ".csv/.parquet (default: found in the recording's folder)")
     intrinsics: str | None = Field(None, description="fx,fy,cx,cy | tum-fr1/2/3 | a YAML/JSON file (default: the "

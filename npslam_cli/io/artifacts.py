@@ -188,6 +188,16 @@ class MeasurementLog:
     gt_objects: pd.DataFrame | None = None
     source: Path | None = field(default=None, compare=False)
 
+    def __repr__(self) -> str:  # counts and names, not the DataFrames (io.display)
+        from npslam_cli.io.display import log_repr
+
+        return log_repr(self)
+
+    def _repr_html_(self) -> str:
+        from npslam_cli.io.display import log_html
+
+        return log_html(self)
+
     @property
     def planar(self) -> bool:
         return bool(self.dataset["planar"])
@@ -256,6 +266,17 @@ class MapResult:
     noise: dict[str, Any] | None = None  # the noise the method estimated, beside the stated (noise.json; np-graph)
     log_digest: str | None = None  # the API's: `log_digest` of the in-memory log it was made from (a folder: its manifest)
     notes: dict[str, Any] | None = None  # what the solver had to do to go on (solver_notes.json; core.optimize.held_notes)
+    config: dict[str, Any] | None = field(default=None, compare=False)  # the API's optimize section, for npslam.save
+
+    def __repr__(self) -> str:  # method and counts, not the DataFrames (io.display)
+        from npslam_cli.io.display import map_repr
+
+        return map_repr(self)
+
+    def _repr_html_(self) -> str:
+        from npslam_cli.io.display import map_html
+
+        return map_html(self)
 
 
 NOTES_FILE = "solver_notes.json"  # MapResult.notes, when the solver held a variable

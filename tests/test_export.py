@@ -146,7 +146,8 @@ def test_ply_colours_are_the_reports_class_colours(run):
 
 def test_ellipsoid_mesh_is_read_by_open3d_with_each_covariance(run):
     """open3d reads the mesh (one closed ellipsoid per object, in its class colour); each object's vertices lie on
-    the 95% ellipsoid of its covariance: (v - p)^T C^+ (v - p) = chi2(0.95, 3) in the covariance's support."""
+    the 95% ellipsoid of its covariance, (v - p)^T C^-1 (v - p) = chi2(0.95, 3); a planar map's (no z extent) is
+    the flat ellipse, its vertices inside and its equator on it."""
     import open3d as o3d
     from scipy.stats import chi2
 
@@ -163,7 +164,11 @@ def test_ellipsoid_mesh_is_read_by_open3d_with_each_covariance(run):
         w, V = np.linalg.eigh(C)
         keep = w > 1e-12 * w.max()  # planar maps: no z extent
         proj = d @ V[:, keep]
-        np.testing.assert_allclose((proj**2 / w[keep]).sum(axis=1), chi2.ppf(0.95, 3), rtol=1e-6)
+        m2 = (proj**2 / w[keep]).sum(axis=1)
+        if keep.all():  # a full 3D covariance: every vertex on the ellipsoid
+            np.testing.assert_allclose(m2, chi2.ppf(0.95, 3), rtol=1e-6)
+        else:  # a planar map's ellipsoid is flat: its vertices fill the ellipse, the equator on it
+            assert m2.max() == pytest.approx(chi2.ppf(0.95, 3), rel=1e-6) and (m2 <= chi2.ppf(0.95, 3) * (1 + 1e-6)).all()
     one = o3d.geometry.TriangleMesh(mesh)
     one.remove_vertices_by_index(list(range(per, len(mesh.vertices))))
     assert one.is_edge_manifold() and one.is_watertight() or bool(np.allclose(v[0][:, 2], v[0][0, 2]))

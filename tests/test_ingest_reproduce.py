@@ -96,12 +96,11 @@ def test_config_yaml_repeats_the_ingest(cabinet, tmp_path, monkeypatch):
     log = read_log(Path("out2"))
     assert len(log.measurements) >= 5 and (log.measurements["gt_object"] == 0).all()
     assert _config(Path("out2"))["ingest"]["groundtruth"] == "../../a/gt.txt"  # relative to its own folder
-    # an option beside -c wins: another label (whose detections then have no true object of their own)
-    _ok(["detect-ingest", rec, "out3", "-c", "../a/out/config.yaml", "--label", "shelf"])
-    log3 = read_log(Path("out3"))
-    assert set(log3.measurements["label"]) == {"shelf"} and "gt_object" not in log3.measurements.columns
-    assert log3.gt_objects is not None and len(log3.gt_objects) == 1
-    np.testing.assert_array_equal(log3.measurements[["x", "y", "z"]].to_numpy(), log.measurements[["x", "y", "z"]].to_numpy())
+    # an option beside -c wins: another label, and with it the ground-truth objects (labelled cabinet) are not of
+    # the log's classes: refused in one line, nothing written (issue 22, case 12)
+    r = runner.invoke(app, [str(a) for a in ["detect-ingest", rec, "out3", "-c", "../a/out/config.yaml", "--label", "shelf"]])
+    assert r.exit_code == 1 and "'cabinet' is not among dataset.json classes" in r.output
+    assert not Path("out3").exists()
 
 
 # --- 2. each stage writes the sections it reads, and reruns from them -----------------------------------------

@@ -106,15 +106,15 @@ def _offset_frames(sim, by: int) -> None:
 
 @pytest.mark.parametrize("method", ["oracle", "np-graph"])
 def test_unconstrained_pose_named_in_log_frames(stages, cli_fails, method):
-    """gtsam's "Indeterminate linear system ... (Symbol: xN)" becomes one line naming the pose by the log's
-    frame number and why (odometry too weak to hold it), not C++ text."""
+    """Odometry so weak that gtsam could not determine a pose (sigma 1e8) is refused where it is set, in one line
+    naming the setting and its bound (issue 22: sigmas are bounded where they are read), not C++ text; where a
+    pose is indeterminate all the same, np-graph holds it with a weak prior and goes on (tests/test_held.py)."""
     sim = stages / "sim"
     _offset_frames(sim, 1000)
     fbf = stages / "fbf2"
     assert runner.invoke(app, ["fbf-init", str(sim), str(fbf)]).exit_code == 0
     line = cli_fails(["optimize", fbf, stages / "opt", "--method", method, *WEAK_ODOMETRY],
-                     f"{method}: the factor graph does not determine pose x", "(log frame 10",
-                     "odometry links are too weak", outputs=[stages / "opt"])
+                     "optimize.noise.odom_sigma_xy", "less than or equal to 1000", outputs=[stages / "opt"])
     assert "Thrown when" not in line and "8646911" not in line
 
 

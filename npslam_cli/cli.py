@@ -493,7 +493,7 @@ def sweep_cmd(
     out: Annotated[Path, typer.Option("--out", "-o", metavar="DIR",
         help="sweep folder: cells/, cells.parquet, report/")] = Path("runs/sweep"),
     example: Annotated[str | None, typer.Option(metavar="NAME", help="an example spec the package carries instead of "
-                                                "SPEC (sweep-grid, aliasing-drift, ...; a wrong name lists them)")] = None,
+                                                "SPEC (sweep-grid, aliasing-drift, ...; a wrong name lists them; default: none)")] = None,
     scheduler: Annotated[str | None, typer.Option(metavar="tcp://HOST:PORT", help="a running Dask scheduler, tcp://HOST:8786 (default: a "
                                                   "LocalCluster on this machine)")] = None,
     workers: Annotated[int | None, typer.Option(min=1, metavar="N", help="LocalCluster worker processes (default: one per core)")] = None,

@@ -202,10 +202,11 @@ def test_cli_sweep_on_its_own_local_cluster(tmp_path):
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     assert "Dask dashboard: http" in r.stderr
-    assert "4 cells: 4 computed, 0 reused, 0 failed" in r.stdout
+    # ol reads none of the grid's keys (sweep.METHOD_SETTINGS): its two tau points per seed are one cell
+    assert "4 cells (2 distinct): 2 computed, 0 reused, 0 failed" in r.stdout
     assert len(pd.read_parquet(tmp_path / "o" / "cells.parquet")) == 4
     r = subprocess.run([*npslam_command(), "sweep", str(spec), "--out", str(tmp_path / "o")], capture_output=True, text=True)
-    assert r.returncode == 0 and "4 cells: 0 computed, 4 reused" in r.stdout and "dashboard" not in r.stderr
+    assert r.returncode == 0 and "4 cells (2 distinct): 0 computed, 4 reused" in r.stdout and "dashboard" not in r.stderr
 
 
 def test_example_specs_plan(monkeypatch):

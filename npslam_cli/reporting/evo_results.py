@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import copy
 import io
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -24,6 +25,7 @@ RESULTS = {"ape_trans": ("ape", "translation_part"), "ape_rot": ("ape", "rotatio
 # metrics.json key prefix of each result; the statistics are evo's StatisticsType names
 PREFIX = {"ape_trans": "ate", "ape_rot": "ate_rot", "rpe_trans": "rpe", "rpe_rot": "rpe_rot"}
 STATISTICS = ("rmse", "mean", "median", "std", "min", "max")
+ZIP_EPOCH = (1980, 1, 1, 0, 0, 0)  # the date of every member of a result archive (the zip format's first)
 RPE_UNITS = {"frames": "frames", "m": "meters", "deg": "degrees", "rad": "radians"}  # report.rpe_unit: evo's Unit
 
 
@@ -85,14 +87,30 @@ def write_archives(results: dict[str, dict[str, Any]], folder: Path) -> list[Pat
             res.info["title"] = f"{method} {name}"
             res.info["est_name"] = method
             path = folder / f"{method}_{name}.zip"
-            file_interface.save_res_file(path, res)
+            buffer = io.BytesIO()
+            file_interface.save_res_file(buffer, res)
+            path.write_bytes(deterministic_zip(buffer.getvalue()))
             written.append(path)
     return written
 
 
+def deterministic_zip(data: bytes) -> bytes:
+    """The archive `data` with every member's date set to ZIP_EPOCH (evo's writer stamps them with the clock), in
+    evo's order and compression: the same results give the same bytes on every run."""
+    out = io.BytesIO()
+    with zipfile.ZipFile(io.BytesIO(data)) as src, zipfile.ZipFile(out, "w") as dst:
+        for info in src.infolist():
+            member = zipfile.ZipInfo(info.filename, date_time=ZIP_EPOCH)
+            member.compress_type, member.external_attr = info.compress_type, info.external_attr
+            dst.writestr(member, src.read(info))
+    return out.getvalue()
+
+
 def _plot_module() -> Any:
     """evo.tools.plot: its first import on a machine writes ~/.evo/settings.json and says so on stdout, which is the
-    command's table; that line is dropped."""
+    command's table; that line is dropped. The import also sets matplotlib's global style (seaborn's theme,
+    constrained layout, which breaks a later figure's colorbar with tight_layout): `draw_plots` imports it inside
+    an rc_context, so the style holds for evo's plots only."""
     with contextlib.redirect_stdout(io.StringIO()):
         from evo.tools import plot
     return plot
@@ -100,14 +118,22 @@ def _plot_module() -> Any:
 
 def draw_plots(ref: Any, estimates: dict[str, tuple[Any, dict[str, Any]]], folder: Path) -> list[str]:
     """evo's plots into `folder`: traj_xyz.png and traj_rpy.png (every method and the reference over time) and
-    ape_<method>.png (the trajectory coloured by its translational APE). `estimates`: method -> (aligned
-    estimate, its results). Returns the file names."""
+    ape_<method>.png (the trajectory coloured by its translational APE), in evo's style, which is undone after.
+    `estimates`: method -> (aligned estimate, its results). Returns the file names."""
     import matplotlib
 
     matplotlib.use("Agg")
+    with matplotlib.rc_context():
+        plot = _plot_module()
+        plot.apply_settings(plot.SETTINGS)  # evo's look (the import applied it only the first time)
+        matplotlib.use("Agg")  # evo's settings name a backend of their own
+        return _draw(plot, ref, estimates, folder)
+
+
+def _draw(plot: Any, ref: Any, estimates: dict[str, tuple[Any, dict[str, Any]]], folder: Path) -> list[str]:
+    """draw_plots' figures, with evo's plot module and style in place."""
     import matplotlib.pyplot as plt
 
-    plot = _plot_module()
     names = []
     t0 = float(ref.timestamps[0])
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]

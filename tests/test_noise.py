@@ -194,3 +194,68 @@ def test_with_noise_leaves_the_stated_problem_alone():
 
     q = with_noise(p, stated_noise(p))
     assert q._factors == {} and p._factors
+
+
+# -- the odometry's noise from the solved graph (components.py) -------------------------------------------------
+
+
+def _dense_redundancy(g, planar):
+    """The odometry rows' redundancy and squared residuals from the dense hat matrix J (J^T J)^-1 J^T."""
+    from npslam_cli.core.optimize.components import odometry_rows
+
+    factors = g.whitened_factors()
+    cols: dict[tuple[str, int], int] = {}
+    for _, keys, _, _ in factors:
+        for key in keys:
+            cols.setdefault(key, 0)
+    q, d = (3, 2) if planar else (6, 3)
+    off = 0
+    for key in cols:
+        cols[key] = off
+        off += q if key[0] == "x" else d
+    blocks, b_all, groups = [], [], []
+    for kind, keys, A, b in factors:
+        J = np.zeros((len(b), off))
+        c = 0
+        for key in keys:
+            w = q if key[0] == "x" else d
+            J[:, cols[key]:cols[key] + w] = A[:, c:c + w]
+            c += w
+        blocks.append(J)
+        b_all.append(b)
+        groups += odometry_rows(planar) if kind == "odometry" else [kind] * len(b)
+    J, b, groups = np.vstack(blocks), np.concatenate(b_all), np.array(groups)
+    hat = np.einsum("ij,jk,ik->i", J, np.linalg.inv(J.T @ J), J)
+    return {grp: (float((b[groups == grp] ** 2).sum()), float((1 - hat[groups == grp]).sum())) for grp in ("xy", "theta")}
+
+
+@pytest.mark.parametrize("kw", [{"preset": "paper", "seed": 2, "n_poses": 150, "odom_noise_scale": 2.0},
+                                {"preset": "office3d", "seed": 1, "n_poses": 80}])
+def test_graph_components_equal_the_dense_hat_matrix(kw):
+    """The chain's sweeps give the odometry rows' redundancy and residuals the dense hat matrix gives (planar and
+    SE(3)), on a graph solved with the true association."""
+    from npslam_cli.core.optimize.components import variance_components
+
+    log = _log(**kw)
+    cfg = OptimizeConfig()
+    p = prepare(log, cfg)
+    assign = log.measurements.set_index("det")["gt_object"].loc[p.det].to_numpy()
+    sol = solve(p, p.odometry.copy(), assign, cfg)
+    got = variance_components(sol.graph)
+    want = _dense_redundancy(sol.graph, p.planar)
+    assert got is not None and got.left_out == 0
+    for grp in ("xy", "theta"):
+        assert got.sums[grp] == pytest.approx(want[grp][0], rel=1e-9)
+        assert got.redundancy[grp] == pytest.approx(want[grp][1], rel=1e-6)
+        assert 0 < got.redundancy[grp] < got.rows[grp]
+
+
+def test_np_graph_takes_the_odometry_noise_from_its_graph():
+    """Odometry drawn at 2x the stated: np-graph's reported odometry sigmas come from its solved graph's residuals
+    (the note says so), within 25 % of the drawn ones, and its map is solved with them."""
+    log = _log(seed=4, odom_noise_scale=2.0)
+    res = optimize(log, log.odometry, OptimizeConfig(method="np-graph"))
+    est, drawn = res.noise["estimate"], log.dataset["drawn_noise"]
+    assert "solved graph's residuals" in res.noise["note"]
+    for k in ("odom_sigma_xy", "odom_sigma_theta"):
+        assert est[k] / drawn[k] == pytest.approx(1.0, abs=0.25), (k, est[k], drawn[k])

@@ -254,6 +254,22 @@ class PoseGraph:
             out[n, : len(p)] = p
         return out
 
+    def whitened_factors(self) -> list[tuple[str, list[tuple[str, int]], np.ndarray, np.ndarray]]:
+        """Every factor linearized at the current values and whitened by its noise: its kind ('prior',
+        'odometry' or 'measurement', in the order they were added), its variables (('x', pose) or ('l', object),
+        in the columns' order), the whitened Jacobian A and b = minus the whitened error."""
+        lin = self.graph.linearize(self.values)
+        out = []
+        for i in range(self.graph.size()):
+            f = self.graph.at(i)
+            kind = ("odometry" if isinstance(f, gtsam.BetweenFactorPose2 | gtsam.BetweenFactorPose3) else
+                    "measurement" if isinstance(f, gtsam.BearingRangeFactor2D | gtsam.BearingRangeFactor3D) else "prior")
+            A, b = lin.at(i).jacobian()
+            symbols = [gtsam.Symbol(k) for k in list(lin.at(i).keys())]
+            keys = [(chr(sym.chr()), int(sym.index())) for sym in symbols]
+            out.append((kind, keys, np.asarray(A), np.asarray(b)))
+        return out
+
     def marginal_covariances(self, poses: Iterable[int], objects: Iterable[int]) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray]]:
         """Marginal covariances of the asked poses (tangent space) and objects (position)."""
         with part("marginals"):

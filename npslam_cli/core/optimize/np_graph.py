@@ -28,6 +28,7 @@ from npslam_cli.config import OptimizeConfig
 from npslam_cli.core.class_model import dirichlet_prior, label_evidence
 from npslam_cli.core.optimize.associate import AssociationInput, associate, n_moved, same_partition
 from npslam_cli.core.optimize.baselines import fbf_objects
+from npslam_cli.core.optimize.components import refine_odometry
 from npslam_cli.core.optimize.incremental import associate_incremental
 from npslam_cli.core.optimize.noise import agree, estimate_noise, estimate_with_closures, stated_noise, with_noise
 from npslam_cli.core.optimize.problem import Problem, Solution, base_log_density, solve
@@ -40,6 +41,8 @@ from npslam_cli.progress import Progress
 
 ASSOCIATION_ROUNDS = 2  # the incremental association is made again at most this often with a corrected noise
 REASSOCIATE = 0.2  # ... when the noise its loop closures show differs from the one it was made with by more
+GRAPH_ROUNDS = 3  # the final map's odometry noise from its own residuals, solved again at most this often ...
+RESOLVE = 0.05  # ... while it moves by more than this
 
 
 class _History:
@@ -143,6 +146,13 @@ def run_np_graph(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: P
     t0 = time.perf_counter()
     reuse = sol is not None and settled
     sol = _relabelled(sol, prev, assign) if sol is not None and reuse else solve(p, poses, prune_false_positives(assign, keep), cfg)
+    for _ in range(GRAPH_ROUNDS if noise.estimated else 0):  # the odometry's noise from the solved graph's residuals
+        final = refine_odometry(noise, sol.graph, p.sigma_xy, p.sigma_theta, cfg.noise.estimate_bound)
+        if agree(final, noise, RESOLVE):
+            break
+        noise = final
+        p = with_noise(stated, noise)
+        sol = solve(p, sol.poses, prune_false_positives(assign, keep), cfg)  # the map again, with the noise it shows
     locs = _locations(p, sol.poses, assign, sol.locations)
     last = hist.rows.pop()  # the last iteration's row now holds the final map (and keeps its count of changes)
     hist.tabs.pop()

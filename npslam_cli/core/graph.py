@@ -31,6 +31,7 @@ def pose2_matrices(xyt: np.ndarray) -> np.ndarray:
     return T
 
 X = gtsam.symbol_shorthand.X
+_CHR_SHIFT, _INDEX_MASK = 56, (1 << 56) - 1  # a gtsam Symbol key: its character above bit 56, its index below
 L = gtsam.symbol_shorthand.L
 
 # --- variables gtsam finds indeterminate: held with a weak prior where it happens ----------------------------
@@ -255,18 +256,18 @@ class PoseGraph:
         return out
 
     def whitened_factors(self) -> list[tuple[str, list[tuple[str, int]], np.ndarray, np.ndarray]]:
-        """Every factor linearized at the current values and whitened by its noise: its kind ('prior',
-        'odometry' or 'measurement', in the order they were added), its variables (('x', pose) or ('l', object),
-        in the columns' order), the whitened Jacobian A and b = minus the whitened error."""
+        """Every factor linearized at the current values and whitened by its noise: its kind from its variables
+        ('odometry': two poses, 'measurement': a pose and an object, 'prior': one variable), its variables
+        (('x', pose) or ('l', object), in the columns' order), the whitened Jacobian A and b = minus the whitened
+        error, in the order the factors were added."""
         lin = self.graph.linearize(self.values)
         out = []
-        for i in range(self.graph.size()):
-            f = self.graph.at(i)
-            kind = ("odometry" if isinstance(f, gtsam.BetweenFactorPose2 | gtsam.BetweenFactorPose3) else
-                    "measurement" if isinstance(f, gtsam.BearingRangeFactor2D | gtsam.BearingRangeFactor3D) else "prior")
-            A, b = lin.at(i).jacobian()
-            symbols = [gtsam.Symbol(k) for k in list(lin.at(i).keys())]
-            keys = [(chr(sym.chr()), int(sym.index())) for sym in symbols]
+        for i in range(lin.size()):
+            f = lin.at(i)
+            A, b = f.jacobian()
+            keys = [(chr(k >> _CHR_SHIFT), k & _INDEX_MASK) for k in list(f.keys())]
+            names = "".join(k for k, _ in keys)
+            kind = "odometry" if names == "xx" else "measurement" if names == "xl" else "prior"
             out.append((kind, keys, np.asarray(A), np.asarray(b)))
         return out
 

@@ -259,3 +259,15 @@ def test_np_graph_takes_the_odometry_noise_from_its_graph():
     assert "solved graph's residuals" in res.noise["note"]
     for k in ("odom_sigma_xy", "odom_sigma_theta"):
         assert est[k] / drawn[k] == pytest.approx(1.0, abs=0.25), (k, est[k], drawn[k])
+
+
+def test_a_graph_too_large_for_its_components_keeps_the_pairs_estimate(monkeypatch):
+    """Above the dense bound (the 100-tile log's 68,834 poses x 1,500 objects) the components are not computed:
+    the pairs' odometry estimate stands and the note says why."""
+    from npslam_cli.core.optimize import components
+
+    monkeypatch.setattr(components, "MAX_DENSE", 0)
+    log = _log(seed=4, odom_noise_scale=2.0)
+    res = optimize(log, log.odometry, OptimizeConfig(method="np-graph"))
+    assert "odometry from detection pairs" in res.noise["note"]
+    assert "solved graph's residuals" not in res.noise["note"]

@@ -148,9 +148,10 @@ def run_np_graph(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: P
     sol = _relabelled(sol, prev, assign) if sol is not None and reuse else solve(p, poses, prune_false_positives(assign, keep), cfg)
     for _ in range(GRAPH_ROUNDS if noise.estimated else 0):  # the odometry's noise from the solved graph's residuals
         final = refine_odometry(noise, sol.graph, p.sigma_xy, p.sigma_theta, cfg.noise.estimate_bound)
-        if agree(final, noise, RESOLVE):
+        close = agree(final, noise, RESOLVE)
+        noise = final  # (when close, within RESOLVE of the noise the map was solved with)
+        if close:
             break
-        noise = final
         p = with_noise(stated, noise)
         sol = solve(p, sol.poses, prune_false_positives(assign, keep), cfg)  # the map again, with the noise it shows
     locs = _locations(p, sol.poses, assign, sol.locations)

@@ -3,212 +3,29 @@
 from __future__ import annotations
 
 import json
-import math
-import re
-from dataclasses import dataclass, field
-from functools import cache
 from pathlib import Path
-from typing import Any
 
-import jsonschema
 import numpy as np
 import pandas as pd
-import pyarrow as pa
-import pyarrow.parquet as pq
+import pyarrow.parquet as pq  # noqa: F401 (artifacts.pq: tests replace its write_table)
 
 from npslam_cli.errors import InputError
-
-QUAT_TOL = 0.01  # a quaternion norm this close to 1 is rounding (normalised); further off, not a rotation
-
-
-def _schema_dir() -> Path:
-    """The artifact schemas: npslam_cli/io/schemas in an installed package (in a checkout, a symlink to
-    data_schemas/), else the checkout's data_schemas/."""
-    here = Path(__file__).resolve().parent
-    for folder in (here / "schemas", here.parents[1] / "data_schemas"):
-        if (folder / "poses.schema.json").is_file():
-            return folder
-    return here.parents[1] / "data_schemas"
-
-
-SCHEMA_DIR = _schema_dir()
-
-
-@cache
-def schema(name: str) -> dict[str, Any]:
-    """The JSON Schema of an artifact, by name (`measurements`, `poses`, ...)."""
-    path = SCHEMA_DIR / f"{name}.schema.json"
-    return dict(json.loads(path.read_text()))
-
-
-def validate_table(df: pd.DataFrame, name: str, path: Path | str) -> pd.DataFrame:
-    """Check a table against its row schema, column by column; raise InputError naming the problem."""
-    sch = schema(name)
-    props: dict[str, Any] = sch["properties"]
-    missing = [c for c in sch["required"] if c not in df.columns]
-    if missing:
-        raise InputError(path, f"missing column(s) {', '.join(missing)} (a {name} table needs them)")
-    specs = list(props.items())
-    for col in df.columns:  # patternProperties: a column no property names, by the first pattern it matches
-        pattern = next((v for k, v in sch.get("patternProperties", {}).items() if re.search(k, str(col))), None)
-        if col not in props and pattern is not None:
-            specs.append((str(col), pattern))
-    for col, spec in specs:
-        if col not in df.columns:
-            continue
-        s = df[col]
-        kind = spec["type"]
-        if kind == "integer":
-            if not pd.api.types.is_integer_dtype(s):
-                if pd.api.types.is_float_dtype(s) and s.notna().all() and (s % 1 == 0).all():
-                    df[col] = s.astype("int64")
-                    s = df[col]
-                else:
-                    raise InputError(path, f"column {col}: expected integers, found {s.dtype}")
-        elif kind == "number":
-            if not pd.api.types.is_numeric_dtype(s) or pd.api.types.is_bool_dtype(s):
-                raise InputError(path, f"column {col}: expected numbers, found {s.dtype}")
-            bad = ~np.isfinite(s.to_numpy(dtype=float))
-            if bad.any():
-                raise InputError(path, f"row {int(np.flatnonzero(bad)[0])}, column {col}: not a finite number")
-        elif kind == "string":
-            if not (pd.api.types.is_string_dtype(s) or s.dtype == object) or s.isna().any():
-                raise InputError(path, f"column {col}: expected strings")
-            df[col] = s.astype(str)
-        elif kind == "array":
-            _check_arrays(s, spec, col, path)
-            continue
-        vals = df[col]
-        if "minimum" in spec and (vals < spec["minimum"]).any():
-            row = int(np.flatnonzero((vals < spec["minimum"]).to_numpy())[0])
-            raise InputError(path, f"row {row}, column {col}: {vals.iloc[row]:g} is below {spec['minimum']:g}{_bound(spec)}")
-        if "maximum" in spec and (vals > spec["maximum"]).any():
-            row = int(np.flatnonzero((vals > spec["maximum"]).to_numpy())[0])
-            raise InputError(path, f"row {row}, column {col}: {vals.iloc[row]:g} is above {spec['maximum']:g}{_bound(spec)}")
-        if spec.get("x-unique") and vals.duplicated().any():
-            row = int(np.flatnonzero(vals.duplicated().to_numpy())[0])
-            raise InputError(path, f"row {row}, column {col}: duplicate value {vals.iloc[row]}")
-    return df
-
-
-def _bound(spec: dict[str, Any]) -> str:
-    return f" ({spec['x-bound']})" if "x-bound" in spec else ""
-
-
-def _check_arrays(s: pd.Series, spec: dict[str, Any], col: str, path: Path | str) -> None:
-    n = spec.get("minItems")
-    for row, v in enumerate(s):
-        arr = np.asarray(v, dtype=float) if v is not None else np.empty(0)
-        if n is not None and arr.shape != (n,):
-            raise InputError(path, f"row {row}, column {col}: expected {n} numbers, found {arr.size}")
-        if not np.isfinite(arr).all():
-            raise InputError(path, f"row {row}, column {col}: not finite")
-
-
-def read_user_table(path: Path) -> pd.DataFrame:
-    """A table a user gives (CSV, or Parquet by its suffix), unvalidated; one InputError when it cannot be read."""
-    try:
-        return pd.read_parquet(path) if Path(path).suffix.lower() == ".parquet" else pd.read_csv(path)
-    except Exception as exc:  # pandas/pyarrow raise many kinds
-        kind = Path(path).suffix.lower()[1:].upper() or "CSV"
-        raise InputError(path, f"not a readable {kind} table ({' '.join(str(exc).split())})") from exc
-
-
-def read_table(path: Path, name: str) -> pd.DataFrame:
-    """Read a Parquet artifact and validate it."""
-    if not path.is_file():
-        raise InputError(path, "file not found")
-    try:
-        df = pq.read_table(path).to_pandas()
-    except (pa.ArrowException, OSError) as exc:
-        raise InputError(path, f"not a readable Parquet file ({str(exc).splitlines()[0]})") from exc
-    return validate_table(df, name, path)
-
-
-def write_table(df: pd.DataFrame, path: Path, name: str) -> None:
-    """Validate and write a Parquet artifact (deterministic: no pandas index)."""
-    validate_table(df, name, path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    pq.write_table(pa.Table.from_pandas(df, preserve_index=False), path)
-
-
-def read_json(path: Path, name: str) -> dict[str, Any]:
-    """Read a JSON artifact and validate it with jsonschema."""
-    if not path.is_file():
-        raise InputError(path, "file not found")
-    try:
-        data = json.loads(path.read_bytes().decode("utf-8"))
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise InputError(path, f"not valid JSON ({exc})") from exc
-    check_document(data, path, name)
-    return dict(data)
-
-
-def _not_finite(data: Any, where: tuple[str, ...] = ()) -> tuple[tuple[str, ...], float] | None:
-    """The first NaN or infinite number in a JSON document (Python's json reads NaN, Infinity and 1e999)."""
-    if isinstance(data, float) and not math.isfinite(data):
-        return where, data
-    items = data.items() if isinstance(data, dict) else enumerate(data) if isinstance(data, list) else ()
-    for k, v in items:
-        hit = _not_finite(v, (*where, str(k)))
-        if hit is not None:
-            return hit
-    return None
-
-
-def check_document(data: Any, path: Path, name: str) -> None:
-    """A JSON document against its schema, with finite numbers only (a schema's bounds let NaN through); an
-    InputError naming `path` and the entry."""
-    bad = _not_finite(data)
-    if bad is not None:
-        raise InputError(path, f"{'/'.join(bad[0]) or 'top level'}: {bad[1]} is not a finite number")
-    try:
-        jsonschema.validate(data, schema(name))
-    except jsonschema.ValidationError as exc:
-        where = "/".join(str(p) for p in exc.absolute_path) or "top level"
-        raise InputError(path, f"{where}: {exc.message}") from exc
-
-
-def write_json(data: dict[str, Any], path: Path, name: str | None = None) -> None:
-    """Write a JSON artifact (validated when it has a schema)."""
-    if name is not None:
-        jsonschema.validate(data, schema(name))
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")
-
-
-@dataclass
-class MeasurementLog:
-    """What `simulate` and `detect-ingest` write and every later stage reads."""
-
-    measurements: pd.DataFrame
-    odometry: pd.DataFrame
-    dataset: dict[str, Any]
-    gt_poses: pd.DataFrame | None = None
-    gt_objects: pd.DataFrame | None = None
-    source: Path | None = field(default=None, compare=False)
-
-    def __repr__(self) -> str:  # counts and names, not the DataFrames (io.display)
-        from npslam_cli.io.display import log_repr
-
-        return log_repr(self)
-
-    def _repr_html_(self) -> str:
-        from npslam_cli.io.display import log_html
-
-        return log_html(self)
-
-    @property
-    def planar(self) -> bool:
-        return bool(self.dataset["planar"])
-
-    @property
-    def has_gt_objects(self) -> bool:
-        m = self.measurements
-        return "gt_object" in m.columns and self.gt_objects is not None
-
+from npslam_cli.io.checks import QUAT_TOL, check_log, check_poses
+from npslam_cli.io.records import MapResult, MeasurementLog
+from npslam_cli.io.table_files import (  # noqa: F401 (their public paths were artifacts')
+    SCHEMA_DIR,
+    check_document,
+    read_json,
+    read_table,
+    read_user_table,
+    schema,
+    validate_table,
+    write_json,
+    write_table,
+)
 
 LOG_FILES = ("measurements.parquet", "odometry.parquet", "dataset.json")
+
 # objects.parquet: the marginal covariance of each object's position (map frame, m²; optional in the schema)
 COV_COLUMNS = ("cov_xx", "cov_xy", "cov_xz", "cov_yy", "cov_yz", "cov_zz")
 
@@ -227,8 +44,6 @@ def read_log(folder: Path) -> MeasurementLog:
         gt_poses = read_table(gt_dir / "poses.parquet", "poses")
     if (gt_dir / "objects.parquet").exists():
         gt_objects = read_table(gt_dir / "objects.parquet", "gt_objects")
-    from npslam_cli.io.checks import check_log
-
     return check_log(MeasurementLog(meas, odom, dataset, gt_poses, gt_objects, source=folder), folder)
 
 
@@ -248,35 +63,6 @@ def write_log(log: MeasurementLog, folder: Path) -> list[Path]:
         written.append(folder / "ground_truth" / "objects.parquet")
         write_table(log.gt_objects, written[-1], "gt_objects")
     return written
-
-
-@dataclass
-class MapResult:
-    """What `fbf-init` and `optimize` write: a trajectory, objects and the association."""
-
-    poses: pd.DataFrame
-    objects: pd.DataFrame
-    associations: pd.DataFrame
-    iterations: pd.DataFrame | None = None
-    iteration_associations: pd.DataFrame | None = None
-    iteration_objects: pd.DataFrame | None = None
-    method: str = "ol"
-    iteration_poses: pd.DataFrame | None = None
-    timing: dict[str, Any] | None = None  # wall seconds per part and per iteration (timing.json, never hashed)
-    noise: dict[str, Any] | None = None  # the noise the method estimated, beside the stated (noise.json; np-graph)
-    log_digest: str | None = None  # the API's: `log_digest` of the in-memory log it was made from (a folder: its manifest)
-    notes: dict[str, Any] | None = None  # what the solver had to do to go on (solver_notes.json; core.optimize.held_notes)
-    config: dict[str, Any] | None = field(default=None, compare=False)  # the API's optimize section, for npslam.save
-
-    def __repr__(self) -> str:  # method and counts, not the DataFrames (io.display)
-        from npslam_cli.io.display import map_repr
-
-        return map_repr(self)
-
-    def _repr_html_(self) -> str:
-        from npslam_cli.io.display import map_html
-
-        return map_html(self)
 
 
 NOTES_FILE = "solver_notes.json"  # MapResult.notes, when the solver held a variable
@@ -327,8 +113,6 @@ def read_map(folder: Path) -> MapResult:
     folder = Path(folder)
     if not folder.is_dir():
         raise InputError(folder, "not a folder (expected an fbf-init or optimize output)")
-    from npslam_cli.io.checks import check_poses
-
     poses = check_poses(read_table(folder / "poses.parquet", "poses"), folder, "poses.parquet")
     objects = read_table(folder / "objects.parquet", "objects")
     assoc = read_table(folder / "associations.parquet", "associations")

@@ -5,12 +5,18 @@ sane bounds, known ground-truth ids, a pose and a measurement at least."""
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
 
 from npslam_cli.errors import InputError
-from npslam_cli.io.artifacts import QUAT_TOL, MeasurementLog, check_document
+from npslam_cli.io.table_files import check_document
+
+if TYPE_CHECKING:
+    from npslam_cli.io.records import MeasurementLog
+
+QUAT_TOL = 0.01  # a quaternion norm this close to 1 is rounding (normalised); further off, not a rotation
 
 MIN_VARIANCE = 1e-10  # m^2: bounds on a measurement covariance's eigenvalues (10 um .. 1 km sigma)
 MAX_VARIANCE = 1e6

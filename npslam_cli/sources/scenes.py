@@ -1,11 +1,86 @@
-"""Scene geometry for the simulate presets beyond the paper's: the perceptual-aliasing office and
-the paper's world repeated as tiles. Only layouts and true trajectories; the sensor, noise and
-log are in `npslam_cli.sources.simulate`."""
+"""Scene geometry for the simulate presets: the paper's world (objects placed at random on the plane, the
+class names, the back-and-forth path through them), the perceptual-aliasing office and the paper's world
+repeated as tiles. Only layouts and true trajectories; the sensor, noise and log are in
+`npslam_cli.sources.simulate`."""
 
 from __future__ import annotations
 
 import numpy as np
 import pandas as pd
+
+from npslam_cli.config import SimulateConfig
+from npslam_cli.errors import ConfigError
+
+MAX_DRAWS_PER_OBJECT = 1000  # place_objects gives up after this many draws per object
+CLASS_NAMES = ["chair", "screen", "keyboard", "cup", "toy_car", "lamp", "plant", "book", "bottle", "bag"]
+
+
+def place_objects(cfg: SimulateConfig, rng: np.random.Generator) -> pd.DataFrame:
+    """Objects uniformly in the square, at least `min_object_separation` apart, round-robin classes."""
+    n = cfg.n_classes * cfg.objects_per_class
+    pts = np.zeros((n, 2))
+    placed = 0
+    # rejection sampling, bounded: a scene too crowded for the separation would otherwise draw for ever
+    for _ in range(MAX_DRAWS_PER_OBJECT * n):
+        if placed == n:
+            break
+        p = rng.uniform(0.0, cfg.area, size=2)
+        if (np.linalg.norm(pts[:placed] - p, axis=1) >= cfg.min_object_separation).all():
+            pts[placed] = p
+            placed += 1
+    if placed < n:
+        raise ConfigError(f"simulate: could not place {n} objects ({cfg.n_classes} classes x {cfg.objects_per_class}) "
+                          f"at least {cfg.min_object_separation:g} m apart in a {cfg.area:g} m square (placed {placed} "
+                          f"in {MAX_DRAWS_PER_OBJECT * n} draws): enlarge simulate.area, or lower "
+                          "simulate.min_object_separation or simulate.objects_per_class")
+    xy = pts
+    labels = [class_names(cfg)[k % cfg.n_classes] for k in range(n)]
+    return pd.DataFrame({"object": np.arange(n, dtype=np.int64), "label": labels,
+                         "x": xy[:, 0], "y": xy[:, 1], "z": np.zeros(n)})
+
+
+def class_names(cfg: SimulateConfig) -> list[str]:
+    if cfg.n_classes <= len(CLASS_NAMES):
+        return CLASS_NAMES[: cfg.n_classes]
+    return [f"class{k}" for k in range(cfg.n_classes)]
+
+
+def lawnmower_path(cfg: SimulateConfig) -> np.ndarray:
+    """True planar poses (x, y, yaw), `step` apart by arc length, along back-and-forth rows.
+
+    Rows run along x at y = 12.5%, 37.5%, 62.5%, 87.5% of the area (up), then 75%, 50%, 25%
+    (down, between the first ones), and so on, joined by half circles. Every object is passed
+    by several rows from both directions, so the loops close row by row as in the paper.
+    """
+    a = cfg.area
+    pattern = [0.125, 0.375, 0.625, 0.875, 0.75, 0.5, 0.25]
+    x0, x1 = 0.15 * a, 0.85 * a
+    need = cfg.n_poses * cfg.step + 1.0
+    pts: list[np.ndarray] = []
+    length, row, heading = 0.0, 0, 1.0
+    while length < need:
+        y = pattern[row % len(pattern)] * a
+        xs = np.linspace(x0, x1, 200) if heading > 0 else np.linspace(x1, x0, 200)
+        pts.append(np.column_stack([xs, np.full_like(xs, y)]))
+        y_next = pattern[(row + 1) % len(pattern)] * a
+        r = (y_next - y) / 2.0
+        phi = np.linspace(-np.pi / 2, np.pi / 2, 100)[1:-1]
+        cx = xs[-1]
+        arc_x = cx + heading * abs(r) * np.cos(phi)
+        arc_y = y + r + r * np.sin(phi)
+        pts.append(np.column_stack([arc_x, arc_y]))
+        length += (x1 - x0) + np.pi * abs(r)
+        row, heading = row + 1, -heading
+    curve = np.vstack(pts)
+    seg = np.linalg.norm(np.diff(curve, axis=0), axis=1)
+    arc = np.concatenate([[0.0], np.cumsum(seg)])
+    want = np.arange(cfg.n_poses) * cfg.step
+    x = np.interp(want, arc, curve[:, 0])
+    y = np.interp(want, arc, curve[:, 1])
+    ahead = want + 0.05
+    yaw = np.arctan2(np.interp(ahead, arc, curve[:, 1]) - y, np.interp(ahead, arc, curve[:, 0]) - x)
+    return np.column_stack([x, y, yaw])
+
 
 # The aliasing office (m): two rows of five identical chairs, a row of four identical screens and
 # three objects of their own, inside a rounded-rectangle loop the robot drives around.

@@ -17,7 +17,6 @@ positives, or seen too little) are not in the map: they are matched with their o
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -27,31 +26,14 @@ from npslam_cli.core.class_model import class_posterior
 from npslam_cli.core.optimize.closures import Pending
 from npslam_cli.core.optimize.negative import log_missed
 from npslam_cli.core.optimize.scores import class_join, class_new, crp_join, crp_new
+from npslam_cli.core.optimize.state import Look
 
 if TYPE_CHECKING:
-    from npslam_cli.core.optimize.replay import _Replay
+    from npslam_cli.core.optimize.state import ReplayState
 
 # Objects are prefiltered on where they were when last read (`_Replay.positions`): this much (m) is
 # allowed for the map's corrections since then; the test itself uses their position now.
 MARGIN = 1.0
-
-
-@dataclass
-class Look:
-    """A ready tracklet as the map sees it now."""
-
-    t: int
-    upto: int
-    wm: np.ndarray  # world mean
-    Cm: np.ndarray  # its covariance (measurement noise only)
-    rf: int  # reference pose
-    Jx: np.ndarray  # d(world mean)/d(reference pose tangent)
-    frames: frozenset[int]
-    new_score: float
-    cand: list[int]
-    prior: np.ndarray
-    false_alone: bool  # its own label-0 posterior exceeds tau: a likely false positive
-    miss0: float = 0.0  # the negative evidence (a) in new_score (`negative`)
 
 
 def jacobian(planar: bool, R: np.ndarray, o: np.ndarray) -> np.ndarray:
@@ -62,7 +44,7 @@ def jacobian(planar: bool, R: np.ndarray, o: np.ndarray) -> np.ndarray:
     return np.hstack([-R @ sk, R])
 
 
-def look(rp: _Replay, t: int, upto: int) -> Look:
+def look(rp: ReplayState, t: int, upto: int) -> Look:
     """Tracklet t's known members against the map: summary and prefiltered candidates."""
     d, cfg = rp.d, rp.cfg
     dets = rp.tr.members[t][:upto]
@@ -117,7 +99,7 @@ def look(rp: _Replay, t: int, upto: int) -> Look:
     return Look(t, upto, wm, Cm, rf, Jx, frames, new + miss0, cand, np.array(prior), bool(post0 > cfg.tau), miss0)
 
 
-def group(rp: _Replay, looks: list[Look], thresh: float | None = None,
+def group(rp: ReplayState, looks: list[Look], thresh: float | None = None,
           local_only: bool = False) -> tuple[list[Pending], np.ndarray]:
     """The looks as pending decisions with the joint covariance G of all their pairings, each pairing
     gated at `thresh` (default: the search gate) on its relative covariance; with `local_only` the

@@ -19,10 +19,10 @@ from npslam_cli.core.optimize.candidates import MARGIN
 from npslam_cli.core.optimize.scores import merge_log_odds
 
 if TYPE_CHECKING:
-    from npslam_cli.core.optimize.replay import _Replay
+    from npslam_cli.core.optimize.state import ReplayState
 
 
-def merge_online(rp: _Replay, touched: set[int]) -> set[int]:
+def merge_online(rp: ReplayState, touched: set[int]) -> set[int]:
     """Tie each touched object to a same-class object it is one with; returns the survivors that changed."""
     cfg = rp.cfg
     ix, K = rp.ix, len(rp.objects)

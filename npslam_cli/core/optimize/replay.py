@@ -4,7 +4,7 @@ tracklet's progress, with what the candidate test (`candidates`), the joint deci
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -14,28 +14,18 @@ from npslam_cli.core.geometry import from_matrices, sensor_to_world, to_matrices
 from npslam_cli.core.graph import IncrementalGraph
 from npslam_cli.core.optimize.candidates import group, look
 from npslam_cli.core.optimize.closures import NEW, decide
-from npslam_cli.core.optimize.negative import Evidence, View
+from npslam_cli.core.optimize.negative import Evidence
 from npslam_cli.core.optimize.object_index import ObjectIndex
 from npslam_cli.core.optimize.problem import Problem
 from npslam_cli.core.optimize.scores import Drift, chi2
+from npslam_cli.core.optimize.state import MapObject
 from npslam_cli.core.optimize.tracklets import Tracklets
+from npslam_cli.core.optimize.view import View
 
 RECENT = 500  # frames: solved objects seen this recently are read again after every update (positions)
 FULL_REFRESH = 25  # updates: every object's position is read again this often
 READY = 8  # a tracklet this long is decided before it ends (its later detections follow it)
 SEARCH_GATE = 1.0 - 1e-9  # candidates: the gate bounds the search; the joint posterior decides
-
-
-@dataclass
-class MapObject:
-    members: list[int] = field(default_factory=list)
-    counts: np.ndarray | None = None
-    frames: set[int] = field(default_factory=set)
-    in_graph: bool = False
-    n_tracklets: int = 0
-    last: int = 0
-    bound: float = 0.0  # largest eigenvalue of its absolute marginal when last refreshed (an upper bound)
-    merged_into: int = -1
 
 
 @dataclass

@@ -21,7 +21,7 @@ this differs from the data folder's README in three places):
   the authors' code attaches it to frame j, one step early (0.1 m along the path).
 
 Scores: the file has none, every detection scores 1.0; its label (1-5) is the object's class + 1.
-Class names are the first five of `npslam_cli.sources.simulate.CLASS_NAMES`. Stamps are frame * 0.1 s.
+Class names are the first five of `npslam_cli.sources.scenes.CLASS_NAMES`. Stamps are frame * 0.1 s.
 """
 
 from __future__ import annotations
@@ -35,7 +35,7 @@ import pandas as pd
 from npslam_cli.core.geometry import planar
 from npslam_cli.errors import InputError
 from npslam_cli.io.artifacts import MeasurementLog, validate_table
-from npslam_cli.sources.simulate import CLASS_NAMES
+from npslam_cli.sources.scenes import CLASS_NAMES
 
 FILE = "simulation.mat"
 VARIABLES = ("node_edge", "lm_edge", "truth_traj", "truth_objects")

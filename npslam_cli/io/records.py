@@ -1,16 +1,69 @@
-"""Short text and HTML views of the artifacts for notebooks: counts, classes, frames and the first rows, never
-whole tables (a log's `repr` was its DataFrames, ~5 KB)."""
+"""The in-memory artifacts: a measurement log (`MeasurementLog`) and a map (`MapResult`), as every stage
+takes and returns them, with short text and HTML views for notebooks (never whole tables)."""
 
 from __future__ import annotations
 
 import html
-from typing import TYPE_CHECKING, Any
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
 
 import pandas as pd
 
-if TYPE_CHECKING:
-    from npslam_cli.io.artifacts import MapResult, MeasurementLog
 
+@dataclass
+class MeasurementLog:
+    """What `simulate` and `detect-ingest` write and every later stage reads."""
+
+    measurements: pd.DataFrame
+    odometry: pd.DataFrame
+    dataset: dict[str, Any]
+    gt_poses: pd.DataFrame | None = None
+    gt_objects: pd.DataFrame | None = None
+    source: Path | None = field(default=None, compare=False)
+
+    def __repr__(self) -> str:  # counts and names, not the DataFrames (the views below)
+        return log_repr(self)
+
+    def _repr_html_(self) -> str:
+        return log_html(self)
+
+    @property
+    def planar(self) -> bool:
+        return bool(self.dataset["planar"])
+
+    @property
+    def has_gt_objects(self) -> bool:
+        m = self.measurements
+        return "gt_object" in m.columns and self.gt_objects is not None
+
+
+@dataclass
+class MapResult:
+    """What `fbf-init` and `optimize` write: a trajectory, objects and the association."""
+
+    poses: pd.DataFrame
+    objects: pd.DataFrame
+    associations: pd.DataFrame
+    iterations: pd.DataFrame | None = None
+    iteration_associations: pd.DataFrame | None = None
+    iteration_objects: pd.DataFrame | None = None
+    method: str = "ol"
+    iteration_poses: pd.DataFrame | None = None
+    timing: dict[str, Any] | None = None  # wall seconds per part and per iteration (timing.json, never hashed)
+    noise: dict[str, Any] | None = None  # the noise the method estimated, beside the stated (noise.json; np-graph)
+    log_digest: str | None = None  # the API's: `log_digest` of the in-memory log it was made from (a folder: its manifest)
+    notes: dict[str, Any] | None = None  # what the solver had to do to go on (solver_notes.json; core.optimize.held_notes)
+    config: dict[str, Any] | None = field(default=None, compare=False)  # the API's optimize section, for npslam.save
+
+    def __repr__(self) -> str:  # method and counts, not the DataFrames (the views below)
+        return map_repr(self)
+
+    def _repr_html_(self) -> str:
+        return map_html(self)
+
+
+# -- the views (a log's `repr` was its DataFrames, ~5 KB) ----------------------------------------------
 HEAD_ROWS = 5
 MEASUREMENT_COLUMNS = ["det", "frame", "stamp", "label", "score", "x", "y", "z"]
 OBJECT_COLUMNS = ["object", "label", "x", "y", "z", "n_measurements", "p_false"]

@@ -323,7 +323,7 @@ def test_9_a_reused_cell_whose_map_is_gone_is_computed_again(tmp_path, threads_c
 def test_13_an_interrupted_first_sweep_resumes(tmp_path, threads_cluster, monkeypatch):
     """Interrupted after its cells, before its table (as SIGTERM or SIGKILL would): the rerun is no stranger's
     folder, and reuses the finished cells."""
-    from npslam_cli import sweep
+    from npslam_cli.sweep import execute as sweep  # run_sweep and the _write_outputs it calls
 
     spec, out = _small_spec(tmp_path), tmp_path / "sweep"
 

@@ -48,12 +48,12 @@ reproduce-paper: $(STAMP)
 	for s in 0 1 2; do $(VENV)/bin/npslam run --out runs/reproduce-paper/seed$$s --preset mu2016 --seed $$s --force || exit 1; done
 
 # logs that lie about their noise (examples/mismatch.yaml: 11 true/stated settings x every preset, np-graph / oracle /
-# ol, 1,485 cells on Dask), then the acceptance table of the README's "Noise that is not what the log says"
+# ol, 1,485 cells on Dask), then the acceptance table of docs/reproductions.md's "Noise that is not what the log says"
 reproduce-mismatch: $(STAMP)
 	$(VENV)/bin/npslam sweep examples/mismatch.yaml --out runs/reproduce-mismatch
 	$(PY) -m npslam_cli.mismatch runs/reproduce-mismatch/cells.parquet --markdown
 
-# the same on seeds 0-1 (tiles: seed 0), 297 cells: the README's table
+# the same on seeds 0-1 (tiles: seed 0), 297 cells: docs/reproductions.md's table
 reproduce-mismatch-quick: $(STAMP)
 	$(VENV)/bin/npslam sweep examples/mismatch-quick.yaml --out runs/reproduce-mismatch-quick
 	$(PY) -m npslam_cli.mismatch runs/reproduce-mismatch-quick/cells.parquet --markdown
@@ -64,7 +64,7 @@ reproduce-office: $(STAMP)
 
 # TUM fr3/cabinet keyframes: detect-ingest (RGB-D odometry, the surveyed cuboid as the true object) -> fbf-init ->
 # optimize (each method) -> report.
-# Hard label counts: YOLOv2's scores at its 0.15 threshold are not probabilities (see the README).
+# Hard label counts: YOLOv2's scores at its 0.15 threshold are not probabilities (see docs/reproductions.md).
 CAB := $(SHARED)/tum_fr3_cabinet_cubeslam
 CAB_OUT := runs/reproduce-cabinet
 CAB_SET := --set optimize.soft_counts=false
@@ -82,7 +82,7 @@ reproduce-cabinet: $(STAMP)
 # (once, in the ground-truth run; the others re-ingest its detections.json), detect-ingest with each odometry
 # (the true poses, whose np-graph map is the reference map; the RGB-D VO; the true poses plus a seeded drift
 # of 0.3 m at the end, npslam_cli/sources/ingest/drift.py) -> fbf-init -> optimize (each method) -> report;
-# then the README's table (npslam_cli/sources/ingest/kitchen.py)
+# then docs/reproductions.md's table (npslam_cli/sources/ingest/kitchen.py)
 KIT := $(SHARED)/7scenes_redkitchen
 KIT_OUT := runs/reproduce-kitchen
 MODELS ?= $(dir $(SHARED:%/=%))models

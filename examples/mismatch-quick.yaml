@@ -1,4 +1,4 @@
-# make reproduce-mismatch-quick: examples/mismatch.yaml on seeds 0-1 (tiles K = 10: seed 0), 297 cells: the README's
+# make reproduce-mismatch-quick: examples/mismatch.yaml on seeds 0-1 (tiles K = 10: seed 0), 297 cells: docs/reproductions.md's
 # table "Noise that is not what the log says" (the full spec, 1,485 cells, did not fit the session that made it).
 # `python -m npslam_cli.mismatch DIR/cells.parquet` prints the acceptance table.
 # input names: PRESET m=MEAS_SCALE o=ODOM_SCALE off=OFFSET (true / stated)

@@ -4,7 +4,7 @@
 # 11 settings per seed: true/stated 0.5, 1.5, 2 for the measurements alone and the odometry alone, (1.5, 1.5),
 # (2, 2), 1 (the control), and a detection offset of 1 frame at (1, 1) and (1.5, 1.5).
 # Seeds 0-9 (tiles K = 10: 0-4): 1,485 cells. `python -m npslam_cli.mismatch DIR/cells.parquet` prints the
-# acceptance table (README "Noise that is not what the log says").
+# acceptance table (docs/reproductions.md, "Noise that is not what the log says").
 # input names: PRESET m=MEAS_SCALE o=ODOM_SCALE off=OFFSET (true / stated)
 inputs:
   - {name: 'paper m=1 o=1 off=0', simulate: {preset: paper, seeds: 0-9}}

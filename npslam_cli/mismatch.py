@@ -67,7 +67,7 @@ def acceptance(checks: pd.DataFrame) -> pd.DataFrame:
 
 
 def markdown(table: pd.DataFrame) -> str:
-    """A GitHub table (the README's)."""
+    """A GitHub table (docs/reproductions.md's)."""
     cols = list(table.columns)
     lines = ["| " + " | ".join(cols) + " |", "|" + "|".join("---" if c in ("preset", "setting") else "---:" for c in cols) + "|"]
     lines += ["| " + " | ".join(str(v) for v in row) + " |" for row in table.itertuples(index=False)]

@@ -1,0 +1,5 @@
+"""`python -m npslam_cli.cli ...`: the npslam command."""
+
+from npslam_cli.cli import app
+
+app()

@@ -1,49 +1,27 @@
-"""`npslam report`: metrics, the paper's figures, report.html / report.md and map.mcap from runs.
-
-A run is an `optimize` output, an `fbf-init` output, or an `npslam run` folder (which stands
-for every method inside it). All runs must come from the same measurement log.
-"""
+"""`npslam report`: metrics, the paper's figures, report.html / report.md and map.mcap from runs."""
 
 from __future__ import annotations
 
 import base64
-import dataclasses
 import html
 import json
 import math
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pandas as pd
 
-from npslam_cli.config import METHOD_NAMES, NpslamConfig
-from npslam_cli.errors import InputError
-from npslam_cli.io.artifacts import MapResult, MeasurementLog, read_json, read_map
-from npslam_cli.stage import read_manifest, resolve_recorded
-
-FIGURES = {
-    "ground_truth.png": "Figure 1: the ground-truth scene",
-    "fbf_init.png": "Figure 2: the frame-by-frame initialization",
-    "iterations.png": "Figure 3: np-graph after each iteration",
-    "methods.png": "Figure 4: the methods on one scene",
-    "errors.png": "Figure 5: errors per method",
-    "iteration_curves.png": "Figure 6: objects, graph error and ATE per iteration",
-    "association_frames.png": "Figure 7: frames of the recording, each box coloured by the object it was associated to",
-}
-# a sentence under a figure's caption, read with it
-FIGURE_NOTES = {
-    "iteration_curves.png": "The graph error is 0.5 Σ‖r‖² summed over the factors in the graph after the batch solve. "
-                            "The graph error rises over the iterations because more measurements enter the graph: fewer "
-                            "are outliers, so more measurement factors add their squared residuals to the sum; and as "
-                            "objects merge, each object is a compromise between many detections instead of sitting "
-                            "exactly on one (the FbF graph, one object per detection on the dead reckoning, fits every "
-                            "factor exactly: error 0). A larger sum over more "
-                            "factors is not divergence: the trajectory error (ATE, right) is what says whether the map "
-                            "got better. Iterations without a batch solve (np-graph's tracklets, 1, and incremental "
-                            "association, 2) have no point.",
-}
+from npslam_cli.config import NpslamConfig
+from npslam_cli.io.artifacts import MapResult, MeasurementLog
+from npslam_cli.reporting.figure_set import FIGURE_NOTES, FIGURES, draw_figures
+from npslam_cli.reporting.runs import (  # noqa: F401 (public paths: npslam_cli.reporting.pages)
+    Report,
+    collect_runs,
+    fbf_init_of,
+    map_folders,
+    recorded_logs,
+)
 
 COLUMNS = [("n_objects", "objects"), ("n_inliers", "inliers"), ("iterations", "iters"),
            ("ate_rmse", "ATE [m]"), ("ate_rot_rmse", "ATE rot [°]"), ("ate_poses", "ATE poses"), ("rpe_rmse", "RPE [m]"),
@@ -51,221 +29,6 @@ COLUMNS = [("n_objects", "objects"), ("n_inliers", "inliers"), ("iterations", "i
            ("matched", "matched"), ("mean_matched_distance", "obj err [m]"), ("false_objects", "false"),
            ("missed_objects", "missed"), ("count_error", "count err"), ("class_accuracy", "class acc"),
            ("ari", "ARI"), ("nmi", "NMI"), ("purity", "purity"), ("mean_object_variance", "obj var [m²]")]
-
-
-@dataclass
-class Report:
-    """What `report` computed and wrote."""
-
-    log: MeasurementLog
-    results: dict[str, MapResult]
-    metrics: dict[str, dict[str, Any]]
-    figures: list[str] = field(default_factory=list)
-    skipped: dict[str, str] = field(default_factory=dict)
-
-
-def _stage_of(folder: Path) -> dict[str, Any]:
-    manifest = folder / "manifest.json"
-    if not manifest.exists():
-        raise InputError(folder, "no manifest.json (expected an npslam optimize, fbf-init or run output)")
-    return read_json(manifest, "manifest")
-
-
-def collect_runs(paths: list[Path]) -> tuple[dict[str, MapResult], Path | None]:
-    """The map results named by method (folder name added on a clash), and the log they share."""
-    found: list[tuple[str, Path]] = []
-    for p in map(Path, paths):
-        meta = _stage_of(p)
-        if meta["stage"] == "run":
-            subs = sorted(p.glob("optimize-*"))
-            if not subs:
-                raise InputError(p, "an npslam run folder without optimize-* results")
-            named = [(str(_stage_of(s)["config"]["optimize"]["method"]), s) for s in subs]
-            order = list(METHOD_NAMES)
-            found += sorted(named, key=lambda ns: order.index(ns[0]) if ns[0] in order else len(order))
-        elif meta["stage"] == "optimize":
-            found.append((str(meta["config"]["optimize"]["method"]), p))
-        elif meta["stage"] == "fbf-init":
-            found.append(("fbf", p))
-        else:
-            raise InputError(p, f"a {meta['stage']} output, not a run (pass optimize, fbf-init or run outputs)")
-    results: dict[str, MapResult] = {}
-    logs: set[str] = set()
-    for name, folder in found:
-        key = name if name not in results else f"{name} ({folder.name})"
-        results[key] = read_map(folder)
-        log = _stage_of(folder).get("log")
-        if log is not None:
-            logs.add(str(resolve_recorded(str(log), folder).resolve()))
-    if len(logs) > 1:
-        raise InputError(paths[0], f"the runs come from different logs ({', '.join(sorted(logs))}): report one log at a time")
-    return results, Path(logs.pop()) if logs else None
-
-
-def map_folders(runs: list[Path]) -> list[Path]:
-    """The map folders `report` reads: each run, a `run` folder standing for its optimize-* results."""
-    out: list[Path] = []
-    for p in runs:
-        meta = read_manifest(p) if Path(p).is_dir() else None
-        out += sorted(Path(p).glob("optimize-*")) if meta is not None and meta["stage"] == "run" else [Path(p)]
-    return out
-
-
-def recorded_logs(folders: list[Path]) -> list[Path]:
-    """The measurement logs these map folders' manifests name."""
-    logs = []
-    for f in folders:
-        meta = read_manifest(f) if f.is_dir() else None
-        if meta is not None and "log" in meta:
-            logs.append(resolve_recorded(str(meta["log"]), f))
-    return logs
-
-
-def _manifest(folder: Path) -> dict[str, Any] | None:
-    """A folder's manifest, or None when it has none or an unreadable one (`collect_runs` says why, for a run)."""
-    try:
-        return read_manifest(folder) if folder.is_dir() else None
-    except InputError:
-        return None
-
-
-def fbf_init_of(folders: list[Path]) -> Path | None:
-    """The fbf-init output among these map folders, else the one the first optimize output started from (a
-    folder among its manifest's inputs) if it is still there."""
-    metas = [(f, _manifest(f)) for f in folders]
-    for f, meta in metas:
-        if meta is not None and meta["stage"] == "fbf-init":
-            return f
-    for f, meta in metas:
-        if meta is None or meta["stage"] != "optimize":
-            continue
-        for parent in dict.fromkeys(resolve_recorded(str(k), f).parent for k in meta["inputs"]):
-            init = _manifest(parent)
-            if init is not None and init["stage"] == "fbf-init":
-                return parent
-    return None
-
-
-def _ate_by_iteration(result: MapResult, log: MeasurementLog) -> list[float]:
-    from npslam_cli.reporting.metrics import trajectory_errors
-
-    assert result.iteration_poses is not None and log.gt_poses is not None
-    return [float(trajectory_errors(poses, log.gt_poses, planar=log.planar)["ate_rmse"])
-            for _, poses in result.iteration_poses.groupby("iteration")]
-
-
-def _transform_poses(df: pd.DataFrame, T: np.ndarray) -> pd.DataFrame:
-    from npslam_cli.core.geometry import POSE_COLUMNS, from_matrices, to_matrices
-
-    out = df.copy()
-    out[POSE_COLUMNS] = from_matrices(T[None] @ to_matrices(df[POSE_COLUMNS].to_numpy(dtype=float)))
-    return out
-
-
-def _transform_points(df: pd.DataFrame, T: np.ndarray) -> pd.DataFrame:
-    out = df.copy()
-    out[["x", "y", "z"]] = df[["x", "y", "z"]].to_numpy(dtype=float) @ T[:3, :3].T + T[:3, 3]
-    return out
-
-
-def aligned(result: MapResult, log: MeasurementLog, align: str = "always") -> tuple[MapResult, str]:
-    """The result in the ground truth's frame (evo's alignment, as for the ATE; see metrics.alignment)."""
-    from npslam_cli.reporting.metrics import alignment
-
-    if log.gt_poses is None:
-        return result, "none"
-    kind, T = alignment(result.poses, log.gt_poses, align, log.planar)
-    if T is None:
-        return result, kind
-    return dataclasses.replace(
-        result, poses=_transform_poses(result.poses, T), objects=_transform_points(result.objects, T),
-        iteration_objects=None if result.iteration_objects is None else _transform_points(result.iteration_objects, T),
-        iteration_poses=None if result.iteration_poses is None else _transform_poses(result.iteration_poses, T)), kind
-
-
-def fbf_map(results: dict[str, MapResult], fbf: MapResult | None = None) -> MapResult | None:
-    """The frame-by-frame map Figure 2 shows: the fbf-init output given, else a run of it, else ol (the
-    same map: dead reckoning, one object per detection). Never computed here: report runs no solver."""
-    return fbf if fbf is not None else results.get("fbf") or results.get("ol")
-
-
-def draw_figures(log: MeasurementLog, results: dict[str, MapResult], metrics: dict[str, dict[str, Any]],
-                 folder: Path, align: str = "always", fbf: MapResult | None = None) -> tuple[list[str], dict[str, str]]:
-    """Every figure the runs allow, into `folder`; the names drawn and, for the rest, why not (`fbf`: the
-    fbf-init output the runs started from, see `fbf_map`)."""
-    from npslam_cli.reporting import figures
-
-    folder.mkdir(parents=True, exist_ok=True)
-    drawn: list[str] = []
-    skipped: dict[str, str] = {}
-    init = fbf_map(results, fbf)
-    results = {n: aligned(r, log, align)[0] for n, r in results.items()}
-    if log.gt_poses is not None:
-        figures.ground_truth_scene(log, folder / "ground_truth.png")
-        drawn.append("ground_truth.png")
-    else:
-        skipped["ground_truth.png"] = "the log has no ground-truth poses"
-    if init is not None:
-        figures.fbf_scene(log, aligned(init, log, align)[0], folder / "fbf_init.png")
-        drawn.append("fbf_init.png")
-    else:
-        skipped["fbf_init.png"] = "no fbf-init output: pass it among the runs (npslam report FBF RUN ...)"
-    iterative = {n: r for n, r in results.items() if r.iterations is not None and len(r.iterations) > 2}
-    if iterative:
-        name = "np-graph" if "np-graph" in iterative else next(iter(iterative))
-        figures.iteration_scenes(log, iterative[name], folder / "iterations.png")
-        drawn.append("iterations.png")
-    else:
-        skipped["iterations.png"] = "no run iterates (np-graph does)"
-    figures.methods_scenes(log, results, folder / "methods.png")
-    drawn.append("methods.png")
-    if figures.error_bars(metrics, folder / "errors.png") is not None:
-        drawn.append("errors.png")
-    else:
-        skipped["errors.png"] = "no error metric is available"
-    ate = {}
-    if log.gt_poses is not None:
-        ate = {n: _ate_by_iteration(r, log) for n, r in iterative.items() if r.iteration_poses is not None}
-    if iterative:
-        figures.iteration_curves(iterative, ate, folder / "iteration_curves.png")
-        drawn.append("iteration_curves.png")
-    else:
-        skipped["iteration_curves.png"] = "no run iterates (np-graph does)"
-    why = _association_frames(log, results, folder / "association_frames.png")
-    if why is None:
-        drawn.append("association_frames.png")
-    else:
-        skipped["association_frames.png"] = why
-    return drawn, skipped
-
-
-def _association_frames(log: MeasurementLog, results: dict[str, MapResult], path: Path) -> str | None:
-    """Figure `association_frames.png` from the recording's own images; None when drawn, else why not."""
-    from npslam_cli.config import IngestConfig
-    from npslam_cli.errors import NpslamError
-    from npslam_cli.reporting import figures
-    from npslam_cli.sources.ingest import read_recording
-
-    meas = log.measurements
-    if not {"x1", "y1", "x2", "y2"} <= set(meas.columns):
-        return "the measurements have no image boxes (a simulation)"
-    source = log.dataset.get("source")
-    if not source or not Path(source).is_dir():
-        return "the log's recording folder (dataset.json source) is not there"
-    name = "np-graph" if "np-graph" in results else next(iter(results))
-    try:  # a detector placeholder: the frames are wanted, not a detection log
-        rec = read_recording(Path(source), IngestConfig(detector="-"))
-    except NpslamError as exc:
-        return f"the recording does not read ({exc})"
-    images = {}
-    for k in figures.pick_frames(meas):
-        rgb = rec.frames[k].load_rgb() if k < len(rec.frames) else None
-        if rgb is not None:
-            images[k] = rgb
-    if not images:
-        return "no frame image decodes"
-    figures.association_frames(meas, results[name].associations, images, name, path)
-    return None
 
 
 def _fmt(v: Any) -> str:

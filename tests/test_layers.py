@@ -95,3 +95,9 @@ def test_no_import_cycles():
     graph = {name: imports_of(name, path, known) for name, path in known.items()}
     assert sum(len(v) for v in graph.values()) > 100  # the graph was read (every module imports some others)
     assert cycles(graph) == []
+
+
+def test_no_module_over_350_lines():
+    """A module a newcomer can read in one sitting (issue 24): none of npslam_cli's is over 350 lines."""
+    long = {str(f.relative_to(PACKAGE)): n for f in PACKAGE.rglob("*.py") if (n := len(f.read_text().splitlines())) > 350}
+    assert long == {}

@@ -21,14 +21,13 @@ from npslam_cli.core.geometry import POSE_COLUMNS, to_matrices, world_to_sensor
 from npslam_cli.core.graph import L, PoseGraph, X
 from npslam_cli.core.optimize import METHODS, prepare, run_ol
 from npslam_cli.core.optimize.baselines import run_oracle
-from npslam_cli.core.optimize.problem import (
-    GraphNoise,
+from npslam_cli.core.optimize.covariances import (
     chain_object_covariances,
     chain_pose_covariances,
     object_covariances,
-    solve,
     solved_object_covariances,
 )
+from npslam_cli.core.optimize.problem import GraphNoise, solve
 from npslam_cli.core.optimize.tables import COV_COLUMNS, final_covariances
 from npslam_cli.errors import InputError
 from npslam_cli.io.artifacts import MeasurementLog, read_map, write_map

@@ -7,13 +7,12 @@ import pandas as pd
 
 from npslam_cli.core.class_model import class_posterior
 from npslam_cli.core.geometry import POSE_COLUMNS
-from npslam_cli.core.optimize.problem import (
-    GraphNoise,
-    Problem,
+from npslam_cli.core.optimize.covariances import (
     chain_object_covariances,
     object_covariances,
     solved_object_covariances,
 )
+from npslam_cli.core.optimize.problem import GraphNoise, Problem
 from npslam_cli.io.artifacts import COV_COLUMNS, MapResult
 from npslam_cli.timing import current_parts, timed
 

@@ -62,7 +62,8 @@ class Evidence:
 
     def new_term(self, i: int, delta: np.ndarray | None) -> float:
         """(a) for pending tracklet i made a new object under offset delta (cached on a 1 cm grid)."""
-        key = (i, *(np.round(delta[:2] / 0.01).astype(int).tolist() if delta is not None else (0, 0)))
+        cell = np.round(delta[:2] / 0.01).astype(int) if delta is not None else np.zeros(2, int)
+        key = (i, int(cell[0]), int(cell[1]))
         if key not in self._new:
             pt = self.wm[i] + (delta[:2] if delta is not None else 0.0)
             n = self.view.misses(pt[None], np.arange(self.before[i]))[0]

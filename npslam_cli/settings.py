@@ -97,6 +97,9 @@ class NoiseConfig(_Section):
                            "false: trust the stated noise")
     estimate_bound: float = Field(10.0, gt=1, description="an estimate is kept within this factor of the stated sigma "
                                   "(one that reaches it is reported)")
+    look_error: bool = Field(True, description="np-graph: estimate an error that the detections of one pass over an "
+                             "object share (the same partial view) from the differences between passes, and weigh "
+                             "each pass by its mean in the graph (docs/method.md, \"The error a pass shares\")")
 
 
 class OptimizeConfig(_Section):

@@ -61,7 +61,7 @@ def object_covariances(p: Problem, poses: np.ndarray, rows: np.ndarray, location
     own_odom = noise.odom_sigma_xy is None and noise.odom_sigma_theta is None
     sig_xy = p.sigma_xy if noise.odom_sigma_xy is None else noise.odom_sigma_xy
     sig_th = p.sigma_theta if noise.odom_sigma_theta is None else noise.odom_sigma_theta
-    meas_cov = p.cov if noise.meas_sigma is None else np.broadcast_to(np.eye(3) * noise.meas_sigma**2, p.cov.shape)
+    meas_cov = _factor_covariances(p, noise)
     out = np.zeros((K, d, d))
     if len(multi):
         g = PoseGraph(p.planar)
@@ -103,7 +103,7 @@ def chain_object_covariances(p: Problem, poses: np.ndarray, rows: np.ndarray, n_
     on = np.flatnonzero(rows >= 0)
     sig_xy = p.sigma_xy if noise.odom_sigma_xy is None else noise.odom_sigma_xy
     sig_th = p.sigma_theta if noise.odom_sigma_theta is None else noise.odom_sigma_theta
-    meas_cov = p.cov if noise.meas_sigma is None else np.broadcast_to(np.eye(3) * noise.meas_sigma**2, p.cov.shape)
+    meas_cov = _factor_covariances(p, noise)
     frames = p.frame_index[on]
     Sx = chain_pose_covariances(poses, p.planar, p.prior_sigma, sig_xy, sig_th)[frames]
     T = to_matrices(poses)[frames]
@@ -113,6 +113,13 @@ def chain_object_covariances(p: Problem, poses: np.ndarray, rows: np.ndarray, n_
     info = np.zeros((n_objects, d, d))
     np.add.at(info, rows[on], np.linalg.inv(each))
     return np.linalg.inv(info)
+
+
+def _factor_covariances(p: Problem, noise: GraphNoise) -> np.ndarray:
+    """The covariance of every measurement factor of a graph built with `noise`."""
+    if noise.meas_sigma is not None:
+        return np.broadcast_to(np.eye(3) * noise.meas_sigma**2, p.cov.shape)
+    return p.cov if p.graph_cov is None else p.graph_cov
 
 
 def chain_pose_covariances(poses: np.ndarray, planar: bool, prior_sigma: float, sigma_xy: float,

@@ -28,6 +28,7 @@ import numpy as np
 from scipy.stats import chi2
 
 from npslam_cli.config import OptimizeConfig
+from npslam_cli.core.optimize.looks import look_component, with_looks
 from npslam_cli.core.optimize.problem import Problem
 from npslam_cli.core.optimize.tracklets import Tracklets, build_tracklets
 
@@ -57,6 +58,7 @@ class NoiseEstimate:
     at_bound: tuple[str, ...] = ()
     note: str = ""
     class_scale: dict[str, float] = field(default_factory=dict, repr=False)  # variance scales s_c
+    look_scale: float = 0.0  # s_b: the variance (a scale of the stated) of the error a look shares (looks.py)
 
     def model_scale(self) -> dict[str, float]:
         """The measurement variance scales the model uses: the estimate, never below the stated (1). A scatter
@@ -76,8 +78,12 @@ class NoiseEstimate:
                 "estimate": {"meas_sigma": self.meas_sigma, "odom_sigma_xy": self.odom_sigma_xy,
                              "odom_sigma_theta": self.odom_sigma_theta},
                 "meas_sigma_per_class": dict(self.class_meas_sigma), "n_pairs": self.n_pairs,
-                "n_tracklets": self.n_tracklets, "rounds": self.rounds, "at_bound": list(self.at_bound),
+                "look_sigma": self.look_sigma(), "n_tracklets": self.n_tracklets, "rounds": self.rounds, "at_bound": list(self.at_bound),
                 "meas_floored": self.floored(), "summary": self.sentence()}
+
+    def look_sigma(self) -> float:
+        """The error a look shares, as a sigma (m) at the median stated covariance; 0 when there is none."""
+        return float(np.sqrt(self.look_scale) * self.stated_meas_sigma)
 
     def sentence(self) -> str:
         """One line for the summary: what was estimated against what the log says."""
@@ -87,6 +93,8 @@ class NoiseEstimate:
         if self.floored():
             bound += (f"; below the stated for {', '.join(self.floored())}: the model keeps the stated there (errors a "
                       "pass shares are not in the scatter within it)")
+        if self.look_scale > 0.0:
+            bound += f"; a pass shares an error of {self.look_sigma():.3g} m (the view it had of the object)"
         return (f"noise: centroids scatter {self.meas_sigma:.3g} m, the log says {self.stated_meas_sigma:.3g} m; odometry "
                 f"{self.odom_sigma_xy:.3g} m / {self.odom_sigma_theta:.3g} rad per step, the log says "
                 f"{self.stated_odom_sigma_xy:.3g} m / {self.stated_odom_sigma_theta:.3g} rad{bound}")
@@ -98,16 +106,18 @@ def stated_noise(p: Problem, note: str = "not estimated") -> NoiseEstimate:
     return NoiseEstimate(s, s, {}, p.sigma_xy, p.sigma_theta, p.sigma_xy, p.sigma_theta, False, note=note)
 
 
-def with_noise(p: Problem, est: NoiseEstimate) -> Problem:
-    """The problem with the estimated noise (each measurement's covariance scaled by its class's variance scale)."""
+def with_noise(p: Problem, est: NoiseEstimate, looks: np.ndarray | None = None) -> Problem:
+    """The problem with the estimated noise (each measurement's covariance scaled by its class's variance scale;
+    the graph's factors with the error a look shares, when there is one: `looks` gives each detection's look)."""
     scale = np.ones(len(p.det))
     for c, s in est.model_scale().items():
         scale[p.label == p.classes.index(c) + 1] = s
     cov = p.cov * scale[:, None, None]
     if p.planar:
         cov[:, 2, 2] = 1.0
-    return replace(p, cov=cov, sigma_xy=est.odom_sigma_xy, sigma_theta=est.odom_sigma_theta, _factors={},
-                   last_solution=None)
+    q = replace(p, cov=cov, sigma_xy=est.odom_sigma_xy, sigma_theta=est.odom_sigma_theta, _factors={},
+                last_solution=None, graph_cov=None)
+    return with_looks(q, est, looks)
 
 
 def tracklet_pairs(members: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
@@ -127,24 +137,32 @@ def tracklet_pairs(members: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     return np.concatenate(ii), np.concatenate(jj)
 
 
-def closure_pairs(assign: np.ndarray, of: np.ndarray, frame_index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Detection pairs across the passes of one object: the last detection of each pass with the first of the
-    object's next pass (the drift over a loop)."""
+def closure_pairs(assign: np.ndarray, of: np.ndarray, frame_index: np.ndarray,
+                  later: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """Detection pairs across the passes of one object: the last detection of each pass with the first of each of
+    the object's next `later` passes (the drift over a loop, at several gaps: the drift grows with the gap, an
+    error a pass shares does not)."""
     on = np.flatnonzero(assign >= 0)
     if not len(on):
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
     order = on[np.lexsort((frame_index[on], assign[on]))]
     ii, jj = [], []
-    for a, b in zip(order[:-1], order[1:], strict=True):
-        if assign[a] == assign[b] and of[a] != of[b]:
-            ii.append(a)
-            jj.append(b)
+    starts = np.flatnonzero(np.r_[True, (assign[order][1:] != assign[order][:-1]) | (of[order][1:] != of[order][:-1])])
+    ends = np.r_[starts[1:], len(order)] - 1
+    obj = assign[order][starts]
+    for n in range(len(starts)):
+        for m in range(n + 1, min(n + 1 + later, len(starts))):
+            if obj[m] != obj[n]:
+                break
+            ii.append(order[ends[n]])
+            jj.append(order[starts[m]])
     return np.array(ii, np.int64), np.array(jj, np.int64)
 
 
 def fit_noise(p: Problem, poses: np.ndarray, ii: np.ndarray, jj: np.ndarray, bound: float,
-              n_tracklets: int = 0) -> NoiseEstimate:
-    """The variance components from detection pairs (module docstring), the log's noise as the start."""
+              n_tracklets: int = 0, cross: np.ndarray | None = None) -> NoiseEstimate:
+    """The variance components from detection pairs (module docstring), the log's noise as the start; with
+    `cross` (a pair's two detections are of two looks), the error a look shares too (looks.py)."""
     if len(ii) < MIN_PAIRS:
         return stated_noise(p, f"too little to estimate from: {len(ii)} detection pairs in passes, {MIN_PAIRS} needed")
     d = p.dim
@@ -152,6 +170,7 @@ def fit_noise(p: Problem, poses: np.ndarray, ii: np.ndarray, jj: np.ndarray, bou
     a, b = p.frame_index[ii], p.frame_index[jj]
     swap = a > b
     ii, jj = np.where(swap, jj, ii), np.where(swap, ii, jj)
+    looks = cross is not None and int(np.count_nonzero(cross)) >= MIN_PAIRS
     a, b = np.minimum(a, b), np.maximum(a, b)
     r = w[jj] - w[ii]
     odo_xy, odo_th = _drift_components(poses[:, :d], a, b, w[jj])
@@ -166,6 +185,9 @@ def fit_noise(p: Problem, poses: np.ndarray, ii: np.ndarray, jj: np.ndarray, bou
     lo = np.array([1.0 / bound**2] * len(groups) + [(p.sigma_xy / bound) ** 2, (p.sigma_theta / bound) ** 2])
     hi = np.array([bound**2] * len(groups) + [(p.sigma_xy * bound) ** 2, (p.sigma_theta * bound) ** 2])
     theta0 = np.array([1.0] * len(groups) + [p.sigma_xy**2, p.sigma_theta**2])
+    if looks:  # the last component: the error a look shares, from 0 (none) up
+        B.append(look_component(c, ii, jj, np.asarray(cross)))
+        lo, hi, theta0 = np.append(lo, 0.0), np.append(hi, bound**2), np.append(theta0, 0.1)
     theta, F, keep = _fisher_scoring(r, np.stack(B), theta0, lo, hi, d)
     # relative standard error of each sigma: se(v) / (2 v), doubled because the pairs overlap
     rse = np.sqrt(np.maximum(np.diag(np.linalg.pinv(F)), 0.0)) / np.maximum(theta, 1e-300)
@@ -175,14 +197,21 @@ def fit_noise(p: Problem, poses: np.ndarray, ii: np.ndarray, jj: np.ndarray, bou
     together = False
     if max(rse[g], rse[g + 1]) > MAX_RSE:
         # the data cannot separate translation from rotation drift: one scale for both, in the stated ratio
-        B1 = np.concatenate([np.stack(B[:g]), (p.sigma_xy**2 * odo_xy + p.sigma_theta**2 * odo_th)[None]])
-        t1, F1, keep1 = _fisher_scoring(r, B1, np.append(theta[:g], 1.0), np.append(lo[:g], 1.0 / bound**2),
-                                        np.append(hi[:g], bound**2), d)
+        B1 = np.stack([*B[:g], p.sigma_xy**2 * odo_xy + p.sigma_theta**2 * odo_th, *B[g + 2:]])
+        t1, F1, keep1 = _fisher_scoring(r, B1, np.concatenate([theta[:g], [1.0], theta[g + 2:]]),
+                                        np.concatenate([lo[:g], [1.0 / bound**2], lo[g + 2:]]),
+                                        np.concatenate([hi[:g], [bound**2], hi[g + 2:]]), d)
         rse1 = np.sqrt(max(np.linalg.pinv(F1)[g, g], 0.0)) / max(t1[g], 1e-300)
         if rse1 <= MAX_RSE:
-            theta, keep, together = np.concatenate([t1[:g], [p.sigma_xy**2 * t1[g], p.sigma_theta**2 * t1[g]]]), keep1, True
+            theta = np.concatenate([t1[:g], [p.sigma_xy**2 * t1[g], p.sigma_theta**2 * t1[g]], t1[g + 1:]])
+            keep, together = keep1, True
             sxy, sth = p.sigma_xy * float(np.sqrt(t1[g])), p.sigma_theta * float(np.sqrt(t1[g]))
             rse[g] = rse[g + 1] = rse1
+    # the look's shared error, where the data shows one (its estimate 1 / MAX_RSE standard errors from 0)
+    look_scale = 0.0
+    if looks:
+        Fl, m = (F1, g + 1) if together else (F, g + 2)
+        look_scale = float(theta[g + 2]) if np.sqrt(max(np.linalg.pinv(Fl)[m, m], 0.0)) <= MAX_RSE * theta[g + 2] else 0.0
     class_scale = {p.classes[k - 1]: float(theta[n]) for n, grp in enumerate(groups) for k in grp}
     at = [f"meas_sigma[{', '.join(p.classes[k - 1] for k in grp)}]" for n, grp in enumerate(groups)
           if np.isclose(theta[n], lo[n]) or np.isclose(theta[n], hi[n])]
@@ -203,7 +232,7 @@ def fit_noise(p: Problem, poses: np.ndarray, ii: np.ndarray, jj: np.ndarray, bou
         note += f"; the data does not determine {', '.join(unsupported)}: stated value kept"
     return NoiseEstimate(_median_sigma(p), _median_sigma(p, scale=scale), per_class, p.sigma_xy, p.sigma_theta,
                          sxy, sth, True, n_pairs=int(keep.sum()), n_tracklets=n_tracklets, at_bound=tuple(at),
-                         note=note, class_scale=class_scale)
+                         note=note, class_scale=class_scale, look_scale=look_scale)
 
 
 def _fisher_scoring(r: np.ndarray, B: np.ndarray, theta: np.ndarray, lo: np.ndarray, hi: np.ndarray,
@@ -293,6 +322,7 @@ def agree(a: NoiseEstimate, b: NoiseEstimate, tol: float = 0.03) -> bool:
     pairs = [(a.odom_sigma_xy, b.odom_sigma_xy), (a.odom_sigma_theta, b.odom_sigma_theta)]
     sa, sb = a.model_scale(), b.model_scale()
     pairs += [(np.sqrt(sa.get(k, 1.0)), np.sqrt(sb.get(k, 1.0))) for k in set(sa) | set(sb)]
+    pairs += [(np.sqrt(a.look_scale), np.sqrt(b.look_scale))]
     return all(abs(x - y) <= tol * max(abs(y), 1e-300) for x, y in pairs)
 
 
@@ -300,7 +330,16 @@ def estimate_with_closures(p: Problem, poses: np.ndarray, tr: Tracklets, assign:
                            cfg: OptimizeConfig) -> NoiseEstimate:
     """The estimate again with the loop closures of an association too: the last detection of each pass of an
     object paired with the first of its next pass, under dead reckoning (`poses`), adds the drift over every
-    loop, which is what determines the odometry's noise (within a pass it is small beside the measurements')."""
+    loop, which is what determines the odometry's noise (within a pass it is small beside the measurements').
+    With `optimize.noise.look_error`, the error a pass shares is fitted too, from each pass paired with the next
+    two (looks.py); that model is taken only where the data shows such an error (else the estimate without it)."""
     ii, jj = tracklet_pairs(tr.members)
-    ci, cj = closure_pairs(assign, tr.of, p.frame_index)
-    return fit_noise(p, poses, np.concatenate([ii, ci]), np.concatenate([jj, cj]), cfg.noise.estimate_bound, len(tr))
+    ci, cj = closure_pairs(assign, tr.of, p.frame_index, later=1)
+    plain = fit_noise(p, poses, np.concatenate([ii, ci]), np.concatenate([jj, cj]), cfg.noise.estimate_bound, len(tr))
+    if not cfg.noise.look_error or not plain.estimated:
+        return plain
+    ci, cj = closure_pairs(assign, tr.of, p.frame_index, later=2)
+    cross = np.concatenate([np.zeros(len(ii), bool), np.ones(len(ci), bool)])
+    shared = fit_noise(p, poses, np.concatenate([ii, ci]), np.concatenate([jj, cj]), cfg.noise.estimate_bound,
+                       len(tr), cross)
+    return shared if shared.look_scale > 0.0 else plain

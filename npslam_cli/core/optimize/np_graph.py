@@ -110,10 +110,11 @@ def run_np_graph(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: P
             break
         settled = agree(again, noise, REASSOCIATE)
         noise = replace(again, rounds=noise.rounds + 1)
-        p = with_noise(stated, noise)
+        p = with_noise(stated, noise, tr.of)
         if settled:
             break
         tr = build_tracklets(p, poses, ev, alpha, cfg.dp_concentration, log_p0, cfg.gate_chi2, cfg.pass_gap, cfg.soft_counts)
+        p = with_noise(stated, noise, tr.of)  # the looks are the new tracklets
         inc = associate_incremental(p, poses, tr, ev, alpha, cfg, log_p0, progress)
     assign, poses = inc.assign, inc.poses
     keep = keep_flags(assign, ev, alpha, cfg)
@@ -152,7 +153,7 @@ def run_np_graph(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: P
         noise = final  # (when close, within RESOLVE of the noise the map was solved with)
         if close:
             break
-        p = with_noise(stated, noise)
+        p = with_noise(stated, noise, tr.of)
         sol = solve(p, sol.poses, prune_false_positives(assign, keep), cfg)  # the map again, with the noise it shows
     locs = _locations(p, sol.poses, assign, sol.locations)
     last = hist.rows.pop()  # the last iteration's row now holds the final map (and keeps its count of changes)

@@ -46,6 +46,9 @@ class Problem:
     sensor_range: float | None = None  # dataset.json sensor: where an object can be seen from a pose
     sensor_fov: float | None = None  # full horizontal field of view (rad)
     p_detect: float | None = None  # chance such an object is detected in a frame (None: no negative evidence)
+    # the covariance each measurement factor is built with, where it is not `cov` (looks.with_looks: the error a
+    # look shares, spread over its factors); the association always uses `cov`
+    graph_cov: np.ndarray | None = field(default=None, repr=False)
     _factors: dict[str, list[Any]] = field(default_factory=dict, repr=False)
     # the last `solve`'s result: its graph gives the final map's object marginals (tables.finish) without a
     # second factorisation when the map is that solve's
@@ -55,8 +58,12 @@ class Problem:
         """gtsam's bearing, range and noise of measurement i (built once, shared by every solve)."""
         cache = self._factors.setdefault("meas", [None] * len(self.det))
         if cache[i] is None:
-            cache[i] = PoseGraph(self.planar).bearing_range(self.offset[i], self.cov[i])
+            cache[i] = PoseGraph(self.planar).bearing_range(self.offset[i], self.factor_cov(i))
         return cache[i]
+
+    def factor_cov(self, i: int) -> np.ndarray:
+        """The covariance of measurement i's factor in the graph."""
+        return self.cov[i] if self.graph_cov is None else self.graph_cov[i]
 
     def odometry_step(self, t: int) -> Any:
         """gtsam's relative motion and noise from frame t-1 to frame t (built once)."""
@@ -155,7 +162,7 @@ def solve(p: Problem, poses: np.ndarray, assign: np.ndarray, cfg: OptimizeConfig
         g.add_object(int(k), loc)
     k_robust = cfg.robust_k if robust_k is None else robust_k
     for i in np.flatnonzero(assign >= 0):
-        g.add_measurement(int(p.frame_index[i]), int(assign[i]), p.offset[i], p.cov[i], robust, k_robust,
+        g.add_measurement(int(p.frame_index[i]), int(assign[i]), p.offset[i], p.factor_cov(int(i)), robust, k_robust,
                           p.measurement_model(int(i)))
     err = g.optimize(cfg.lm_max_iterations)
     objs = g.objects()
@@ -204,7 +211,7 @@ def solve_incremental(p: Problem, poses: np.ndarray, assign: np.ndarray, cfg: Op
                 Ti = g.pose_matrix(int(p.frame_index[i]))
                 g.add_object(k, Ti[:3, :3] @ p.offset[i] + Ti[:3, 3])
                 seen.add(k)
-            g.add_measurement(int(p.frame_index[i]), k, p.offset[i], p.cov[i], model=p.measurement_model(i))
+            g.add_measurement(int(p.frame_index[i]), k, p.offset[i], p.factor_cov(i), model=p.measurement_model(i))
             pos += 1
         g.update()
     g.solve_all()

@@ -133,7 +133,7 @@ class _Replay:
 
     def _factors(self, k: int, dets: list[int]) -> None:
         for i in dets:
-            self.g.add_measurement(int(self.p.frame_index[i]), k, self.p.offset[i], self.p.cov[i],
+            self.g.add_measurement(int(self.p.frame_index[i]), k, self.p.offset[i], self.p.factor_cov(i),
                                    model=self.p.measurement_model(i))
 
     def commit(self, t: int, k: int, upto: int) -> int:

@@ -1,0 +1,57 @@
+"""The error a look shares: a detector's centroid of one object seen in one pass (the same partial view, frame
+after frame: the front of a chair, the near half of a table) is off by nearly the same amount in every frame of
+the pass, and by another amount on the next pass. Within a pass such an error cancels between two detections;
+between passes it does not, and a model without it reads the differences between passes as drift, so the
+objects bend an exact trajectory to fit them.
+
+The shared error is a variance component of its own, s_b C (C the detection's stated covariance, which ingest
+scales with the object's size), in the pairs' fit (`noise.fit_noise`): a pair of detections from two passes has
+cov(w_j - w_i) = (s_c + s_b)(C_i + C_j) + drift(b - a), a pair within one pass (s_c (C_i + C_j) + drift); the
+drift grows with the gap between the frames and the shared error does not, which is what separates them.
+
+In the graph, a look of n detections with a shared error is worth its mean: cov = C (s_c / n + s_b). Each of its
+n factors is therefore built with the covariance C (s_c + n s_b), which gives the look's n factors together
+exactly that information about the object (`with_looks`). The association keeps the per-detection covariance
+(a detection of a new pass is compared with an object by its own noise)."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from npslam_cli.core.optimize.noise import NoiseEstimate
+    from npslam_cli.core.optimize.problem import Problem
+
+
+def look_component(c: np.ndarray, ii: np.ndarray, jj: np.ndarray, cross: np.ndarray) -> np.ndarray:
+    """d(cov of w_j - w_i) / d(s_b): C_i + C_j for a pair from two looks, 0 within one."""
+    return np.asarray((c[ii] + c[jj]) * cross[:, None, None])
+
+
+def look_sizes(looks: np.ndarray) -> np.ndarray:
+    """The number of detections in each detection's look (a look id < 0: a look of its own)."""
+    n = np.ones(len(looks))
+    on = looks >= 0
+    if on.any():
+        _, inv, counts = np.unique(looks[on], return_inverse=True, return_counts=True)
+        n[on] = counts[inv]
+    return n
+
+
+def with_looks(p: Problem, est: NoiseEstimate, looks: np.ndarray | None) -> Problem:
+    """`p` with its graph factors built for the error each look shares (module docstring): each detection's
+    factor covariance is its covariance (the class's model scale applied, as in `p.cov`) times
+    (s_c + n s_b) / s_c, n its look's size. Without a shared error (s_b = 0) or looks, `p` itself."""
+    if est.look_scale <= 0.0 or looks is None:
+        return p
+    scale = np.ones(len(p.det))
+    for c, s in est.model_scale().items():
+        scale[p.label == p.classes.index(c) + 1] = s
+    inflate = (scale + look_sizes(looks) * est.look_scale) / scale
+    graph_cov = p.cov * inflate[:, None, None]
+    if p.planar:
+        graph_cov[:, 2, 2] = 1.0
+    return replace(p, graph_cov=graph_cov, _factors={}, last_solution=None)

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from functools import cache
 
 import numpy as np
@@ -11,7 +12,14 @@ import pytest
 from npslam_cli.config import OptimizeConfig, SimulateConfig
 from npslam_cli.core.class_model import dirichlet_prior, label_evidence
 from npslam_cli.core.optimize import optimize, prepare
-from npslam_cli.core.optimize.noise import closure_pairs, estimate_noise, fit_noise, tracklet_pairs, with_noise
+from npslam_cli.core.optimize.noise import (
+    closure_pairs,
+    estimate_noise,
+    estimate_with_closures,
+    fit_noise,
+    tracklet_pairs,
+    with_noise,
+)
 from npslam_cli.core.optimize.problem import Solution, base_log_density, solve
 from npslam_cli.core.optimize.verify import undo_inconsistent
 from npslam_cli.io.artifacts import MapResult
@@ -183,6 +191,42 @@ def test_oracle_keeps_the_better_basin():
     p = prepare(log, cfg)
     batch = solve(p, p.odometry, p.gt_object.astype(np.int64), cfg)
     assert float(res.iterations["graph_error"].iloc[-1]) <= batch.error * (1 + 1e-9)
+
+
+def _looks_with_a_shared_error(sigma: float, seed: int = 0):
+    """The paper preset (true association) with each pass's detections moved by one error of its own (world,
+    `sigma` per axis): what a detector's partial view of an object does."""
+    log = _log(seed=seed)
+    p, _, _, tr = _estimate(log)
+    poses = p.odometry.copy()
+    yaw = 2.0 * np.arctan2(poses[p.frame_index, 5], poses[p.frame_index, 6])
+    b = np.random.default_rng(seed).normal(0.0, sigma, (int(tr.of.max()) + 1, 2))[tr.of]
+    c, s = np.cos(yaw), np.sin(yaw)  # the world error in each detection's sensor frame
+    off = p.offset.copy()
+    off[:, 0] += c * b[:, 0] + s * b[:, 1]
+    off[:, 1] += -s * b[:, 0] + c * b[:, 1]
+    return replace(p, offset=off, _factors={}), poses, tr, p.gt_object.astype(np.int64)
+
+
+@pytest.mark.parametrize("sigma", [0.0, 0.3])
+def test_an_error_a_pass_shares_is_found_and_weighed_by_the_pass(sigma):
+    """Passes that share an error: its sigma is estimated (within 35 %; none where there is none) without the
+    odometry taking it for drift (the paper's 0.01 rad within 25 %), and each pass's factors are widened so the
+    pass counts as its mean: C (s_c + n s_b) for a pass of n detections."""
+    p, poses, tr, gt = _looks_with_a_shared_error(sigma)
+    est = estimate_with_closures(p, poses, tr, gt, OptimizeConfig())
+    if sigma == 0.0:
+        assert est.look_scale == 0.0 and with_noise(p, est, tr.of).graph_cov is None
+        return
+    assert est.look_sigma() == pytest.approx(sigma, rel=0.35)
+    assert est.odom_sigma_theta == pytest.approx(0.01, rel=0.25)
+    assert "a pass shares an error" in est.sentence()
+    q = with_noise(p, est, tr.of)
+    n = np.bincount(tr.of)[tr.of]
+    scale = q.cov[:, 0, 0] / p.cov[:, 0, 0]
+    np.testing.assert_allclose(q.graph_cov[:, 0, 0], q.cov[:, 0, 0] * (scale + n * est.look_scale) / scale)
+    off = estimate_with_closures(p, poses, tr, gt, OptimizeConfig(noise={"look_error": False}))
+    assert off.look_scale == 0.0
 
 
 def test_with_noise_leaves_the_stated_problem_alone():

@@ -194,9 +194,10 @@ def test_oracle_keeps_the_better_basin():
 
 
 def _looks_with_a_shared_error(sigma: float, seed: int = 0):
-    """The paper preset (true association) with each pass's detections moved by one error of its own (world,
-    `sigma` per axis): what a detector's partial view of an object does."""
-    log = _log(seed=seed)
+    """The paper preset (true association) as a detector of partial views gives it: the scatter within a pass a
+    third of the stated noise, and each pass's detections moved by one error of its own (world, `sigma` per
+    axis)."""
+    log = _log(seed=seed, meas_noise_scale=0.3)
     p, _, _, tr = _estimate(log)
     poses = p.odometry.copy()
     yaw = 2.0 * np.arctan2(poses[p.frame_index, 5], poses[p.frame_index, 6])
@@ -208,11 +209,12 @@ def _looks_with_a_shared_error(sigma: float, seed: int = 0):
     return replace(p, offset=off, _factors={}), poses, tr, p.gt_object.astype(np.int64)
 
 
-@pytest.mark.parametrize("sigma", [0.0, 0.3])
+@pytest.mark.parametrize("sigma", [0.0, 0.2])
 def test_an_error_a_pass_shares_is_found_and_weighed_by_the_pass(sigma):
     """Passes that share an error: its sigma is estimated (within 35 %; none where there is none) without the
     odometry taking it for drift (the paper's 0.01 rad within 25 %), and each pass's factors are widened so the
-    pass counts as its mean: C (s_c + n s_b) for a pass of n detections."""
+    pass counts as its mean: C (s_c + n s_b) for a pass of n detections. A log whose scatter within passes is its
+    stated noise is not searched for one (a wrong loop closure must not pass for it)."""
     p, poses, tr, gt = _looks_with_a_shared_error(sigma)
     est = estimate_with_closures(p, poses, tr, gt, OptimizeConfig())
     if sigma == 0.0:
@@ -227,6 +229,9 @@ def test_an_error_a_pass_shares_is_found_and_weighed_by_the_pass(sigma):
     np.testing.assert_allclose(q.graph_cov[:, 0, 0], q.cov[:, 0, 0] * (scale + n * est.look_scale) / scale)
     off = estimate_with_closures(p, poses, tr, gt, OptimizeConfig(noise={"look_error": False}))
     assert off.look_scale == 0.0
+    honest = _log(seed=0, meas_noise_scale=1.5)  # noisier than stated within passes: no room for a shared error
+    q, _, _, tr2 = _estimate(honest)
+    assert estimate_with_closures(q, q.odometry, tr2, q.gt_object.astype(np.int64), OptimizeConfig()).look_scale == 0.0
 
 
 def test_with_noise_leaves_the_stated_problem_alone():

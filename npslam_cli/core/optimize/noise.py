@@ -332,14 +332,18 @@ def estimate_with_closures(p: Problem, poses: np.ndarray, tr: Tracklets, assign:
     object paired with the first of its next pass, under dead reckoning (`poses`), adds the drift over every
     loop, which is what determines the odometry's noise (within a pass it is small beside the measurements').
     With `optimize.noise.look_error`, the error a pass shares is fitted too, from each pass paired with the next
-    two (looks.py); that model is taken only where the data shows such an error (else the estimate without it)."""
+    two (looks.py), for the classes whose scatter within passes is below the stated noise (`floored`): there the
+    stated noise is not in the scatter, and what is missing is what a pass shares. A class whose scatter is its
+    stated noise shows no room for one (and a wrong loop closure must not pass for one). The model with it is
+    taken where the data shows such an error; otherwise the estimate without it stands."""
     ii, jj = tracklet_pairs(tr.members)
     ci, cj = closure_pairs(assign, tr.of, p.frame_index, later=1)
     plain = fit_noise(p, poses, np.concatenate([ii, ci]), np.concatenate([jj, cj]), cfg.noise.estimate_bound, len(tr))
-    if not cfg.noise.look_error or not plain.estimated:
+    below = [p.classes.index(c) + 1 for c in plain.floored()]
+    if not cfg.noise.look_error or not plain.estimated or not below:
         return plain
     ci, cj = closure_pairs(assign, tr.of, p.frame_index, later=2)
-    cross = np.concatenate([np.zeros(len(ii), bool), np.ones(len(ci), bool)])
+    cross = np.concatenate([np.zeros(len(ii), bool), np.isin(p.label[ci], below) & np.isin(p.label[cj], below)])
     shared = fit_noise(p, poses, np.concatenate([ii, ci]), np.concatenate([jj, cj]), cfg.noise.estimate_bound,
                        len(tr), cross)
     return shared if shared.look_scale > 0.0 else plain

@@ -77,11 +77,12 @@ class Problem:
     def dim(self) -> int:
         return 2 if self.planar else 3
 
-    def world(self, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """World points and world covariances of every measurement under `poses`."""
+    def world(self, poses: np.ndarray, factors: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """World points and world covariances of every measurement under `poses` (`factors`: the covariances the
+        graph's factors are built with, `factor_cov`)."""
         T = to_matrices(poses)[self.frame_index]
         w = sensor_to_world(T, self.offset)
-        c = rotate_covariances(T, self.cov)
+        c = rotate_covariances(T, self.graph_cov if factors and self.graph_cov is not None else self.cov)
         d = self.dim
         return w[:, :d], c[:, :d, :d]
 

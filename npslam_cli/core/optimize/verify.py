@@ -2,7 +2,8 @@
 
 A loop closure, merge or tracklet join puts one more pass of detections on an object. After the batch solve
 each pass of an object must still fit it: the mean of its world points (under the solved poses) lies at the
-object within its noise, r = mean_i (w_i - l_k) ~ N(0, mean_i C_i / n + sigma_local^2 I). A wrong closure the
+object within its noise, r = mean_i (w_i - l_k) ~ N(0, mean_i C_i / n + sigma_local^2 I), C_i the covariance of
+i's factor in the graph (with an error the pass shares, looks.py, its mean's covariance is C (s_c / n + s_b)). A wrong closure the
 solve could not bend the trajectory far enough to fit leaves its pass (or the passes it was forced onto) far
 off; the worst such pass of each object is detached, a new object of its own, and the next round's solve,
 association and merge decide it again (`np_graph.run_np_graph`).
@@ -29,7 +30,7 @@ def undo_inconsistent(p: Problem, sol: Solution, assign: np.ndarray, passes: np.
     if not len(idx):
         return assign, 0
     d = p.dim
-    w, c = p.world(sol.poses)
+    w, c = p.world(sol.poses, factors=True)  # a pass's mean: C (s_c / n + s_b) with the error it shares (looks.py)
     bound = chi2.ppf(1.0 - significance, d)
     keys = np.stack([assign[idx], passes[idx]], axis=1)
     groups, inv = np.unique(keys, axis=0, return_inverse=True)

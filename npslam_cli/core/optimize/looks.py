@@ -22,7 +22,6 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 if TYPE_CHECKING:
-    from npslam_cli.core.optimize.noise import NoiseEstimate
     from npslam_cli.core.optimize.problem import Problem
 
 
@@ -41,16 +40,16 @@ def look_sizes(looks: np.ndarray) -> np.ndarray:
     return n
 
 
-def with_looks(p: Problem, est: NoiseEstimate, looks: np.ndarray | None) -> Problem:
+def with_looks(p: Problem, look_scale: float, class_scale: dict[str, float], looks: np.ndarray | None) -> Problem:
     """`p` with its graph factors built for the error each look shares (module docstring): each detection's
-    factor covariance is its covariance (the class's model scale applied, as in `p.cov`) times
-    (s_c + n s_b) / s_c, n its look's size. Without a shared error (s_b = 0) or looks, `p` itself."""
-    if est.look_scale <= 0.0 or looks is None:
+    factor covariance is its covariance (its class's scale s_c, `class_scale`, applied, as in `p.cov`) times
+    (s_c + n s_b) / s_c, n its look's size, s_b `look_scale`. Without a shared error (s_b = 0) or looks, `p`."""
+    if look_scale <= 0.0 or looks is None:
         return p
     scale = np.ones(len(p.det))
-    for c, s in est.model_scale().items():
+    for c, s in class_scale.items():
         scale[p.label == p.classes.index(c) + 1] = s
-    inflate = (scale + look_sizes(looks) * est.look_scale) / scale
+    inflate = (scale + look_sizes(looks) * look_scale) / scale
     graph_cov = p.cov * inflate[:, None, None]
     if p.planar:
         graph_cov[:, 2, 2] = 1.0

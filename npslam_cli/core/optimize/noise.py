@@ -29,6 +29,7 @@ from scipy.stats import chi2
 
 from npslam_cli.config import OptimizeConfig
 from npslam_cli.core.optimize.looks import look_component, with_looks
+from npslam_cli.core.optimize.pairs import closure_pairs, tracklet_pairs
 from npslam_cli.core.optimize.problem import Problem
 from npslam_cli.core.optimize.tracklets import Tracklets, build_tracklets
 
@@ -59,6 +60,7 @@ class NoiseEstimate:
     note: str = ""
     class_scale: dict[str, float] = field(default_factory=dict, repr=False)  # variance scales s_c
     look_scale: float = 0.0  # s_b: the variance (a scale of the stated) of the error a look shares (looks.py)
+    clearly_below: tuple[str, ...] = ()  # classes whose scale is below the stated by 1 / MAX_RSE standard errors
 
     def model_scale(self) -> dict[str, float]:
         """The measurement variance scales the model uses: the estimate, never below the stated (1). A scatter
@@ -117,46 +119,7 @@ def with_noise(p: Problem, est: NoiseEstimate, looks: np.ndarray | None = None) 
         cov[:, 2, 2] = 1.0
     q = replace(p, cov=cov, sigma_xy=est.odom_sigma_xy, sigma_theta=est.odom_sigma_theta, _factors={},
                 last_solution=None, graph_cov=None)
-    return with_looks(q, est, looks)
-
-
-def tracklet_pairs(members: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-    """Detection pairs (earlier, later) of each tracklet of 3 or more detections, at lags 1, 2, 4, ... in it."""
-    ii: list[np.ndarray] = []
-    jj: list[np.ndarray] = []
-    for m in members:
-        if len(m) < 3:
-            continue
-        lag = 1
-        while lag < len(m):
-            ii.append(m[:-lag])
-            jj.append(m[lag:])
-            lag *= 2
-    if not ii:
-        return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    return np.concatenate(ii), np.concatenate(jj)
-
-
-def closure_pairs(assign: np.ndarray, of: np.ndarray, frame_index: np.ndarray,
-                  later: int = 1) -> tuple[np.ndarray, np.ndarray]:
-    """Detection pairs across the passes of one object: the last detection of each pass with the first of each of
-    the object's next `later` passes (the drift over a loop, at several gaps: the drift grows with the gap, an
-    error a pass shares does not)."""
-    on = np.flatnonzero(assign >= 0)
-    if not len(on):
-        return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    order = on[np.lexsort((frame_index[on], assign[on]))]
-    ii, jj = [], []
-    starts = np.flatnonzero(np.r_[True, (assign[order][1:] != assign[order][:-1]) | (of[order][1:] != of[order][:-1])])
-    ends = np.r_[starts[1:], len(order)] - 1
-    obj = assign[order][starts]
-    for n in range(len(starts)):
-        for m in range(n + 1, min(n + 1 + later, len(starts))):
-            if obj[m] != obj[n]:
-                break
-            ii.append(order[ends[n]])
-            jj.append(order[starts[m]])
-    return np.array(ii, np.int64), np.array(jj, np.int64)
+    return with_looks(q, est.look_scale, est.model_scale(), looks)
 
 
 def fit_noise(p: Problem, poses: np.ndarray, ii: np.ndarray, jj: np.ndarray, bound: float,
@@ -213,6 +176,7 @@ def fit_noise(p: Problem, poses: np.ndarray, ii: np.ndarray, jj: np.ndarray, bou
         Fl, m = (F1, g + 1) if together else (F, g + 2)
         look_scale = float(theta[g + 2]) if np.sqrt(max(np.linalg.pinv(Fl)[m, m], 0.0)) <= MAX_RSE * theta[g + 2] else 0.0
     class_scale = {p.classes[k - 1]: float(theta[n]) for n, grp in enumerate(groups) for k in grp}
+    below = tuple(p.classes[k - 1] for n, grp in enumerate(groups) for k in grp if 1.0 - theta[n] >= rse[n] * theta[n] / MAX_RSE)
     at = [f"meas_sigma[{', '.join(p.classes[k - 1] for k in grp)}]" for n, grp in enumerate(groups)
           if np.isclose(theta[n], lo[n]) or np.isclose(theta[n], hi[n])]
     at += [n for n, v, i in (("odom_sigma_xy", sxy, g), ("odom_sigma_theta", sth, g + 1))
@@ -232,7 +196,7 @@ def fit_noise(p: Problem, poses: np.ndarray, ii: np.ndarray, jj: np.ndarray, bou
         note += f"; the data does not determine {', '.join(unsupported)}: stated value kept"
     return NoiseEstimate(_median_sigma(p), _median_sigma(p, scale=scale), per_class, p.sigma_xy, p.sigma_theta,
                          sxy, sth, True, n_pairs=int(keep.sum()), n_tracklets=n_tracklets, at_bound=tuple(at),
-                         note=note, class_scale=class_scale, look_scale=look_scale)
+                         note=note, class_scale=class_scale, look_scale=look_scale, clearly_below=below)
 
 
 def _fisher_scoring(r: np.ndarray, B: np.ndarray, theta: np.ndarray, lo: np.ndarray, hi: np.ndarray,
@@ -332,14 +296,15 @@ def estimate_with_closures(p: Problem, poses: np.ndarray, tr: Tracklets, assign:
     object paired with the first of its next pass, under dead reckoning (`poses`), adds the drift over every
     loop, which is what determines the odometry's noise (within a pass it is small beside the measurements').
     With `optimize.noise.look_error`, the error a pass shares is fitted too, from each pass paired with the next
-    two (looks.py), for the classes whose scatter within passes is below the stated noise (`floored`): there the
+    two (looks.py), for the classes whose scatter within passes is clearly below the stated noise (by 1 / MAX_RSE
+    standard errors of its estimate): there the
     stated noise is not in the scatter, and what is missing is what a pass shares. A class whose scatter is its
     stated noise shows no room for one (and a wrong loop closure must not pass for one). The model with it is
     taken where the data shows such an error; otherwise the estimate without it stands."""
     ii, jj = tracklet_pairs(tr.members)
     ci, cj = closure_pairs(assign, tr.of, p.frame_index, later=1)
     plain = fit_noise(p, poses, np.concatenate([ii, ci]), np.concatenate([jj, cj]), cfg.noise.estimate_bound, len(tr))
-    below = [p.classes.index(c) + 1 for c in plain.floored()]
+    below = [p.classes.index(c) + 1 for c in plain.clearly_below]
     if not cfg.noise.look_error or not plain.estimated or not below:
         return plain
     ci, cj = closure_pairs(assign, tr.of, p.frame_index, later=2)

@@ -39,7 +39,7 @@ TRIM = 0.999  # pairs beyond this chi-square bound are left out of a fit (wrong 
 CONVERGED = 0.15  # tracklets built with a noise this close (relative, every sigma) to their estimate are kept: the
 # 0.999 gate then cuts at most a chi-square 0.995 of the true noise (a 15 % wider noise moves 13.8 to 10.4)
 MAX_RSE = 0.35  # an odometry component whose relative standard error exceeds this is not supported by the data
-LOOK_ROOM = 0.5  # an error a pass shares is looked for where the scatter within passes holds at most this share of
+LOOK_ROOM = 0.2  # an error a pass shares is looked for where the scatter within passes holds at most this share of
 # the stated variance (most of the stated noise is not in it)
 
 
@@ -299,7 +299,7 @@ def estimate_with_closures(p: Problem, poses: np.ndarray, tr: Tracklets, assign:
     object paired with the first of its next pass, under dead reckoning (`poses`), adds the drift over every
     loop, which is what determines the odometry's noise (within a pass it is small beside the measurements').
     With `optimize.noise.look_error`, the error a pass shares is fitted too, from each pass paired with the next
-    two (looks.py), for the classes whose scatter within passes holds at most half the stated variance
+    two (looks.py), for the classes whose scatter within passes holds at most a fifth of the stated variance
     (`LOOK_ROOM`, and below it by 1 / MAX_RSE standard errors of its estimate): there the
     stated noise is not in the scatter, and what is missing is what a pass shares. A class whose scatter is its
     stated noise shows no room for one (and a wrong loop closure must not pass for one). The model with it is

@@ -39,8 +39,8 @@ TRIM = 0.999  # pairs beyond this chi-square bound are left out of a fit (wrong 
 CONVERGED = 0.15  # tracklets built with a noise this close (relative, every sigma) to their estimate are kept: the
 # 0.999 gate then cuts at most a chi-square 0.995 of the true noise (a 15 % wider noise moves 13.8 to 10.4)
 MAX_RSE = 0.35  # an odometry component whose relative standard error exceeds this is not supported by the data
-LOOK_ROOM = 0.2  # an error a pass shares is looked for where the scatter within passes holds at most this share of
-# the stated variance (most of the stated noise is not in it)
+LOOK_ROOM = 0.2  # an error a pass shares is looked for in a log whose scatter within passes (the median over its
+# measurements) holds at most this share of the stated variance: most of the stated noise is not in it
 
 
 @dataclass(frozen=True)
@@ -62,7 +62,7 @@ class NoiseEstimate:
     note: str = ""
     class_scale: dict[str, float] = field(default_factory=dict, repr=False)  # variance scales s_c
     look_scale: float = 0.0  # s_b: the variance (a scale of the stated) of the error a look shares (looks.py)
-    clearly_below: tuple[str, ...] = ()  # classes whose scale is at most LOOK_ROOM, 1 / MAX_RSE standard errors below 1
+    clearly_below: tuple[str, ...] = ()  # classes whose scale is below 1 by 1 / MAX_RSE standard errors
 
     def model_scale(self) -> dict[str, float]:
         """The measurement variance scales the model uses: the estimate, never below the stated (1). A scatter
@@ -179,7 +179,7 @@ def fit_noise(p: Problem, poses: np.ndarray, ii: np.ndarray, jj: np.ndarray, bou
         look_scale = float(theta[g + 2]) if np.sqrt(max(np.linalg.pinv(Fl)[m, m], 0.0)) <= MAX_RSE * theta[g + 2] else 0.0
     class_scale = {p.classes[k - 1]: float(theta[n]) for n, grp in enumerate(groups) for k in grp}
     below = tuple(p.classes[k - 1] for n, grp in enumerate(groups) for k in grp
-                  if theta[n] <= LOOK_ROOM and 1.0 - theta[n] >= rse[n] * theta[n] / MAX_RSE)
+                  if 1.0 - theta[n] >= rse[n] * theta[n] / MAX_RSE)
     at = [f"meas_sigma[{', '.join(p.classes[k - 1] for k in grp)}]" for n, grp in enumerate(groups)
           if np.isclose(theta[n], lo[n]) or np.isclose(theta[n], hi[n])]
     at += [n for n, v, i in (("odom_sigma_xy", sxy, g), ("odom_sigma_theta", sth, g + 1))
@@ -299,8 +299,8 @@ def estimate_with_closures(p: Problem, poses: np.ndarray, tr: Tracklets, assign:
     object paired with the first of its next pass, under dead reckoning (`poses`), adds the drift over every
     loop, which is what determines the odometry's noise (within a pass it is small beside the measurements').
     With `optimize.noise.look_error`, the error a pass shares is fitted too, from each pass paired with the next
-    two (looks.py), for the classes whose scatter within passes holds at most a fifth of the stated variance
-    (`LOOK_ROOM`, and below it by 1 / MAX_RSE standard errors of its estimate): there the
+    two (looks.py), in a log whose scatter within passes holds at most a fifth of the stated variance
+    (`LOOK_ROOM`), for the classes below their stated noise by 1 / MAX_RSE standard errors of the estimate: there the
     stated noise is not in the scatter, and what is missing is what a pass shares. A class whose scatter is its
     stated noise shows no room for one (and a wrong loop closure must not pass for one). The model with it is
     taken where the data shows such an error; otherwise the estimate without it stands."""
@@ -308,7 +308,8 @@ def estimate_with_closures(p: Problem, poses: np.ndarray, tr: Tracklets, assign:
     ci, cj = closure_pairs(assign, tr.of, p.frame_index, later=1)
     plain = fit_noise(p, poses, np.concatenate([ii, ci]), np.concatenate([jj, cj]), cfg.noise.estimate_bound, len(tr))
     below = [p.classes.index(c) + 1 for c in plain.clearly_below]
-    if not cfg.noise.look_error or not plain.estimated or not below:
+    room = (plain.meas_sigma / plain.stated_meas_sigma) ** 2 <= LOOK_ROOM
+    if not cfg.noise.look_error or not plain.estimated or not below or not room:
         return plain
     ci, cj = closure_pairs(assign, tr.of, p.frame_index, later=2)
     cross = np.concatenate([np.zeros(len(ii), bool), np.isin(p.label[ci], below) & np.isin(p.label[cj], below)])

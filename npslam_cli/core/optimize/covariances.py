@@ -119,7 +119,7 @@ def _factor_covariances(p: Problem, noise: GraphNoise) -> np.ndarray:
     """The covariance of every measurement factor of a graph built with `noise`."""
     if noise.meas_sigma is not None:
         return np.broadcast_to(np.eye(3) * noise.meas_sigma**2, p.cov.shape)
-    return p.cov if p.graph_cov is None else p.graph_cov
+    return p.factor_covs
 
 
 def chain_pose_covariances(poses: np.ndarray, planar: bool, prior_sigma: float, sigma_xy: float,

@@ -11,18 +11,12 @@ drift grows with the gap between the frames and the shared error does not, which
 
 In the graph, a look of n detections with a shared error is worth its mean: cov = C (s_c / n + s_b). Each of its
 n factors is therefore built with the covariance C (s_c + n s_b), which gives the look's n factors together
-exactly that information about the object (`with_looks`). The association keeps the per-detection covariance
+exactly that information about the object (`look_factor_covariances`). The association keeps the per-detection covariance
 (a detection of a new pass is compared with an object by its own noise)."""
 
 from __future__ import annotations
 
-from dataclasses import replace
-from typing import TYPE_CHECKING
-
 import numpy as np
-
-if TYPE_CHECKING:
-    from npslam_cli.core.optimize.problem import Problem
 
 
 def look_component(c: np.ndarray, ii: np.ndarray, jj: np.ndarray, cross: np.ndarray) -> np.ndarray:
@@ -40,17 +34,14 @@ def look_sizes(looks: np.ndarray) -> np.ndarray:
     return n
 
 
-def with_looks(p: Problem, look_scale: float, class_scale: dict[str, float], looks: np.ndarray | None) -> Problem:
-    """`p` with its graph factors built for the error each look shares (module docstring): each detection's
-    factor covariance is its covariance (its class's scale s_c, `class_scale`, applied, as in `p.cov`) times
-    (s_c + n s_b) / s_c, n its look's size, s_b `look_scale`. Without a shared error (s_b = 0) or looks, `p`."""
+def look_factor_covariances(cov: np.ndarray, scale: np.ndarray, look_scale: float, looks: np.ndarray | None,
+                            planar: bool) -> np.ndarray | None:
+    """The factor covariances for the error each look shares (module docstring): each detection's covariance
+    `cov` (its class's variance scale s_c, `scale`, applied) times (s_c + n s_b) / s_c, n its look's size, s_b
+    `look_scale`. None (the factors use `cov`) without a shared error or looks."""
     if look_scale <= 0.0 or looks is None:
-        return p
-    scale = np.ones(len(p.det))
-    for c, s in class_scale.items():
-        scale[p.label == p.classes.index(c) + 1] = s
-    inflate = (scale + look_sizes(looks) * look_scale) / scale
-    graph_cov = p.cov * inflate[:, None, None]
-    if p.planar:
-        graph_cov[:, 2, 2] = 1.0
-    return replace(p, graph_cov=graph_cov, _factors={}, last_solution=None)
+        return None
+    out = cov * ((scale + look_sizes(looks) * look_scale) / scale)[:, None, None]
+    if planar:
+        out[:, 2, 2] = 1.0
+    return out

@@ -28,7 +28,7 @@ import numpy as np
 from scipy.stats import chi2
 
 from npslam_cli.config import OptimizeConfig
-from npslam_cli.core.optimize.looks import look_component, with_looks
+from npslam_cli.core.optimize.looks import look_component, look_factor_covariances
 from npslam_cli.core.optimize.pairs import closure_pairs, tracklet_pairs
 from npslam_cli.core.optimize.problem import Problem
 from npslam_cli.core.optimize.tracklets import Tracklets, build_tracklets
@@ -119,9 +119,8 @@ def with_noise(p: Problem, est: NoiseEstimate, looks: np.ndarray | None = None) 
     cov = p.cov * scale[:, None, None]
     if p.planar:
         cov[:, 2, 2] = 1.0
-    q = replace(p, cov=cov, sigma_xy=est.odom_sigma_xy, sigma_theta=est.odom_sigma_theta, _factors={},
-                last_solution=None, graph_cov=None)
-    return with_looks(q, est.look_scale, est.model_scale(), looks)
+    return replace(p, cov=cov, sigma_xy=est.odom_sigma_xy, sigma_theta=est.odom_sigma_theta, _factors={},
+                   last_solution=None, graph_cov=look_factor_covariances(cov, scale, est.look_scale, looks, p.planar))
 
 
 def fit_noise(p: Problem, poses: np.ndarray, ii: np.ndarray, jj: np.ndarray, bound: float,

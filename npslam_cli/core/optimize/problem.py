@@ -46,8 +46,8 @@ class Problem:
     sensor_range: float | None = None  # dataset.json sensor: where an object can be seen from a pose
     sensor_fov: float | None = None  # full horizontal field of view (rad)
     p_detect: float | None = None  # chance such an object is detected in a frame (None: no negative evidence)
-    # the covariance each measurement factor is built with, where it is not `cov` (looks.with_looks: the error a
-    # look shares, spread over its factors); the association always uses `cov`
+    # the covariance each measurement factor is built with, where it is not `cov` (looks.look_factor_covariances:
+    # the error a look shares, spread over its factors); the association always uses `cov`
     graph_cov: np.ndarray | None = field(default=None, repr=False)
     _factors: dict[str, list[Any]] = field(default_factory=dict, repr=False)
     # the last `solve`'s result: its graph gives the final map's object marginals (tables.finish) without a
@@ -61,9 +61,14 @@ class Problem:
             cache[i] = PoseGraph(self.planar).bearing_range(self.offset[i], self.factor_cov(i))
         return cache[i]
 
+    @property
+    def factor_covs(self) -> np.ndarray:
+        """(N, 3, 3) the covariance of each measurement's factor in the graph."""
+        return self.cov if self.graph_cov is None else self.graph_cov
+
     def factor_cov(self, i: int) -> np.ndarray:
         """The covariance of measurement i's factor in the graph."""
-        return self.cov[i] if self.graph_cov is None else self.graph_cov[i]
+        return self.factor_covs[i]
 
     def odometry_step(self, t: int) -> Any:
         """gtsam's relative motion and noise from frame t-1 to frame t (built once)."""
@@ -82,7 +87,7 @@ class Problem:
         graph's factors are built with, `factor_cov`)."""
         T = to_matrices(poses)[self.frame_index]
         w = sensor_to_world(T, self.offset)
-        c = rotate_covariances(T, self.graph_cov if factors and self.graph_cov is not None else self.cov)
+        c = rotate_covariances(T, self.factor_covs if factors else self.cov)
         d = self.dim
         return w[:, :d], c[:, :d, :d]
 

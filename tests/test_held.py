@@ -122,3 +122,32 @@ def test_tables_only(stages):
     assert r.exit_code == 0, r.stderr
     for d in (fbf, opt):
         assert (d / "objects.parquet").exists() and not (d / "map.mcap").exists()
+
+
+
+def test_isam2_does_not_run_away_on_a_log_noisier_than_stated():
+    """The tiles preset (K = 10, seed 0) drawn at 1.5 times its stated noise, the detections one frame late: with
+    Gauss-Newton steps ISAM2's estimate ran away during np-graph's incremental association (poses 100 m out by
+    frame 3,000, 10^9 m at its end, in a world 50 m across), and the batch marginals after it found pose x5669
+    indeterminate: the run died. With dog-leg steps the association's poses stay in the world."""
+    from npslam_cli.config import OptimizeConfig, SimulateConfig
+    from npslam_cli.core.class_model import dirichlet_prior, label_evidence
+    from npslam_cli.core.geometry import POSE_COLUMNS
+    from npslam_cli.core.optimize import prepare
+    from npslam_cli.core.optimize.incremental import associate_incremental
+    from npslam_cli.core.optimize.noise import estimate_noise
+    from npslam_cli.core.optimize.problem import base_log_density
+    from npslam_cli.sources.simulate import simulate
+
+    log = simulate(SimulateConfig(preset="tiles", seed=0, tiles=10, meas_noise_scale=1.5, odom_noise_scale=1.5,
+                                  detection_offset=1))
+    cfg = OptimizeConfig(method="np-graph")
+    p = prepare(log, cfg)
+    poses = log.odometry.sort_values("frame")[POSE_COLUMNS].to_numpy(dtype=float)
+    alpha = dirichlet_prior(len(p.classes), cfg.alpha_false, cfg.alpha_class)
+    ev = label_evidence(p.label, p.score, len(p.classes), cfg.soft_counts)
+    log_p0 = base_log_density(p.world(poses)[0], cfg.base_margin)
+    p, _, tr = estimate_noise(p, poses, ev, alpha, cfg, log_p0)
+    inc = associate_incremental(p, poses, tr, ev, alpha, cfg, log_p0, None)
+    extent = float(log.gt_poses[["x", "y"]].abs().max().max())
+    assert float(np.abs(inc.poses[:, :2]).max()) < 2 * extent

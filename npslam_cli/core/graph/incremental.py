@@ -27,6 +27,11 @@ class IncrementalGraph(PoseGraph):
         super().__init__(planar)
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(relinearize_threshold)
+        # Powell's dog leg, not Gauss-Newton: a loop closure whose error is large beside the noise (a long loop
+        # under odometry noisier than stated) makes a Gauss-Newton step overshoot on the headings, and the
+        # estimate runs away (the tiles preset at twice the stated noise: poses 10 km out within 1,000 frames,
+        # then a pose gtsam cannot eliminate). The trust region keeps each step where the linearization holds.
+        params.setOptimizationParams(gtsam.ISAM2DoglegParams())
         self._params = params
         self.isam = gtsam.ISAM2(params)
         self.estimate = gtsam.Values()

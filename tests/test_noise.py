@@ -14,6 +14,7 @@ from npslam_cli.core.class_model import dirichlet_prior, label_evidence
 from npslam_cli.core.optimize import optimize, prepare
 from npslam_cli.core.optimize.noise import (
     closure_pairs,
+    estimate_frame_offset,
     estimate_noise,
     estimate_with_closures,
     fit_noise,
@@ -105,6 +106,39 @@ def test_a_scatter_below_the_stated_is_reported_not_trusted():
     assert set(est.floored()) == set(p.classes)
     np.testing.assert_allclose(q.cov, p.cov)
     assert "the model keeps the stated" in est.sentence()
+
+
+@pytest.mark.parametrize(("kw", "expected"), [
+    ({"seed": 0, "detection_offset": 1}, -1),
+    ({"seed": 1, "detection_offset": 2, "meas_noise_scale": 1.5, "odom_noise_scale": 1.5}, -2),
+    ({"seed": 0}, 0),
+    ({"preset": "hard", "seed": 0, "meas_noise_scale": 2.0, "odom_noise_scale": 2.0}, 0),
+    ({"preset": "aliasing", "seed": 0, "detection_offset": 1}, -1),
+])
+def test_a_clock_error_between_detections_and_poses_is_found(kw, expected):
+    """Detections logged N frames after the pose they were seen from: the tracklets' pairs fit best with each one
+    attached N frames earlier, and np-graph's estimate says so; a log without one keeps its frames (hard at twice
+    the stated noise: the best shift's raw gain, 10 nats at +1, is the pairs' overlap counted several times over)."""
+    p, _, est, tr = _estimate(_log(**kw))
+    assert est.frame_offset == expected
+    off, gain = estimate_frame_offset(p, p.odometry, tr.members, est, 3)
+    assert off == expected and (gain >= 10.8 if expected else gain < 10.8)
+    assert estimate_frame_offset(p, p.odometry, tr.members, est, 0) == (0, 0.0)
+    if expected:  # the noise then is the drawn, not the clock error read as odometry noise
+        drawn = _log(**kw).dataset["drawn_noise"]
+        assert est.odom_sigma_theta == pytest.approx(drawn["odom_sigma_theta"], rel=0.25)
+        assert "logged" in est.sentence() and est.as_dict()["frame_offset"] == expected
+
+
+def test_np_graph_on_a_late_detector_beats_the_oracle_that_trusts_the_frames():
+    """The paper's scene, every detection logged one frame late: np-graph attaches each to the pose it was seen from
+    and ends below the oracle, which has the true association but the log's frames."""
+    log = _log(seed=0, detection_offset=1)
+    res = optimize(log, log.odometry, OptimizeConfig(method="np-graph"))
+    ora = optimize(log, log.odometry, OptimizeConfig(method="oracle"))
+    e, eo = evaluate(res, log), evaluate(ora, log)
+    assert res.noise["frame_offset"] == -1 and e["n_objects"] == 15 and e["matched"] == 15
+    assert e["ate_rmse"] < 0.8 * eo["ate_rmse"]
 
 
 def test_too_short_a_log_keeps_the_stated_noise():

@@ -17,6 +17,14 @@ p_k; first order), l the object's position. The covariance is linear in the vari
 chi-square 0.999 bound (a wrong pairing must not inflate the noise). Tracklets are built with the noise they
 estimate, so the two are iterated until they agree: a gate too narrow for the true noise cuts a tracklet's
 tail and biases the estimate low; the next round's wider gate lets it back.
+
+A clock error between the detector and the odometry (every detection logged a constant number of frames after the
+pose it was seen from) is not noise, but read as noise it looks like odometry noise (a detection moves with the
+robot's step and turn). Tracklets show it: within a pass the robot's motion changes, and the pairs fit best with
+each detection attached to the pose it was seen from. `estimate_frame_offset` scores the pairs with every
+detection shifted by one frame more at a time (up to D) while their likelihood under the fitted noise rises, and
+keeps the shift whose gain over none passes a chi-square 0.999 test, the gain divided by the pairs' overlap (lags
+1, 2, 4, ... of one tracklet share detections; `_overlap`).
 """
 
 from __future__ import annotations
@@ -63,6 +71,8 @@ class NoiseEstimate:
     class_scale: dict[str, float] = field(default_factory=dict, repr=False)  # variance scales s_c
     look_scale: float = 0.0  # s_b: the variance (a scale of the stated) of the error a look shares (looks.py)
     clearly_below: tuple[str, ...] = ()  # classes whose scale is below 1 by 1 / MAX_RSE standard errors
+    frame_offset: int = 0  # each detection is attached to the pose this many frames from the one it is logged at
+    offset_gain: float = 0.0  # the likelihood gain (overlap-corrected) that took it
 
     def model_scale(self) -> dict[str, float]:
         """The measurement variance scales the model uses: the estimate, never below the stated (1). A scatter
@@ -83,7 +93,7 @@ class NoiseEstimate:
                              "odom_sigma_theta": self.odom_sigma_theta},
                 "meas_sigma_per_class": dict(self.class_meas_sigma), "n_pairs": self.n_pairs,
                 "look_sigma": self.look_sigma(), "n_tracklets": self.n_tracklets, "rounds": self.rounds, "at_bound": list(self.at_bound),
-                "meas_floored": self.floored(), "summary": self.sentence()}
+                "meas_floored": self.floored(), "frame_offset": self.frame_offset, "summary": self.sentence()}
 
     def look_sigma(self) -> float:
         """The error a look shares, as a sigma (m) at the median stated covariance; 0 when there is none."""
@@ -99,6 +109,10 @@ class NoiseEstimate:
                       "pass shares are not in the scatter within it)")
         if self.look_scale > 0.0:
             bound += f"; a pass shares an error of {self.look_sigma():.3g} m (the view it had of the object)"
+        if self.frame_offset:
+            n = -self.frame_offset
+            bound += (f"; the detections are logged {abs(n)} frame{'s' if abs(n) > 1 else ''} "
+                      f"{'after' if n > 0 else 'before'} the pose they were seen from: each is attached to that pose")
         return (f"noise: centroids scatter {self.meas_sigma:.3g} m, the log says {self.stated_meas_sigma:.3g} m; odometry "
                 f"{self.odom_sigma_xy:.3g} m / {self.odom_sigma_theta:.3g} rad per step, the log says "
                 f"{self.stated_odom_sigma_xy:.3g} m / {self.stated_odom_sigma_theta:.3g} rad{bound}")
@@ -119,8 +133,65 @@ def with_noise(p: Problem, est: NoiseEstimate, looks: np.ndarray | None = None) 
     cov = p.cov * scale[:, None, None]
     if p.planar:
         cov[:, 2, 2] = 1.0
-    return replace(p, cov=cov, sigma_xy=est.odom_sigma_xy, sigma_theta=est.odom_sigma_theta, _factors={},
-                   last_solution=None, graph_cov=look_factor_covariances(cov, scale, est.look_scale, looks, p.planar))
+    return replace(shift_frames(p, est.frame_offset), cov=cov, sigma_xy=est.odom_sigma_xy,
+                   sigma_theta=est.odom_sigma_theta, _factors={}, last_solution=None,
+                   graph_cov=look_factor_covariances(cov, scale, est.look_scale, looks, p.planar))
+
+
+def shift_frames(p: Problem, offset: int) -> Problem:
+    """The problem with every detection attached to the pose `offset` frames from its own (clipped to the log)."""
+    if not offset:
+        return p
+    return replace(p, frame_index=np.clip(p.frame_index + offset, 0, len(p.odometry) - 1), _factors={},
+                   last_solution=None)
+
+
+def _overlap(members: list[np.ndarray], n_pairs: int) -> float:
+    """How many times the pairs of `tracklet_pairs` count each independent difference in a tracklet (its n - 1)."""
+    independent = sum(len(m) - 1 for m in members if len(m) >= 3)
+    return max(n_pairs / max(independent, 1), 1.0)
+
+
+def estimate_frame_offset(p: Problem, poses: np.ndarray, members: list[np.ndarray], est: NoiseEstimate,
+                          max_offset: int, start: int = 0) -> tuple[int, float]:
+    """The shift (frames, within +-max_offset) that attaches each detection to the pose it was seen from, and its
+    overlap-corrected likelihood gain over none (module docstring), under the noise `est` (fitted at `start`): a
+    climb from `start` one frame at a time while the pairs' likelihood rises; 0 where no shift passes the test."""
+    ii, jj = tracklet_pairs(members)
+    if max_offset <= 0 or len(ii) < MIN_PAIRS or not est.estimated:
+        return 0, 0.0
+    ll: dict[int, float] = {}
+
+    def at(d: int) -> float:
+        if d not in ll:
+            ll[d] = _pair_loglik(shift_frames(p, d), poses, ii, jj, est)
+        return ll[d]
+
+    for step in (-1, 1):
+        d = start
+        while abs(d + step) <= max_offset and at(d + step) > at(d):
+            d += step
+    best = max(ll, key=lambda d: (ll[d], -abs(d)))
+    gain = (ll[best] - at(0)) / _overlap(members, len(ii))
+    return (best, float(gain)) if gain >= chi2.ppf(TRIM, 1) else (0, float(gain))
+
+
+def _pair_loglik(p: Problem, poses: np.ndarray, ii: np.ndarray, jj: np.ndarray, est: NoiseEstimate) -> float:
+    """The pairs' log-likelihood under the noise of `est`, trimmed (a pair beyond the chi-square TRIM bound counts
+    the bound, so that a wrong pairing weighs the same at every shift)."""
+    w, c = p.world(poses)
+    a, b = p.frame_index[ii], p.frame_index[jj]
+    ii, jj = np.where(a > b, jj, ii), np.where(a > b, ii, jj)
+    a, b = np.minimum(a, b), np.maximum(a, b)
+    scale = np.ones(len(p.det))
+    for name, v in est.class_scale.items():
+        scale[p.label == p.classes.index(name) + 1] = v
+    odo_xy, odo_th = _drift_components(poses[:, :p.dim], a, b, w[jj])
+    C = (scale[ii, None, None] * c[ii] + scale[jj, None, None] * c[jj] + est.odom_sigma_xy**2 * odo_xy
+         + est.odom_sigma_theta**2 * odo_th)
+    r = w[jj] - w[ii]
+    m2 = np.einsum("pi,pij,pj->p", r, np.linalg.inv(C), r)
+    return float(-0.5 * np.minimum(m2, chi2.ppf(TRIM, p.dim)).sum() - 0.5 * np.linalg.slogdet(C)[1].sum())
 
 
 def fit_noise(p: Problem, poses: np.ndarray, ii: np.ndarray, jj: np.ndarray, bound: float,
@@ -272,11 +343,15 @@ def estimate_noise(p: Problem, poses: np.ndarray, ev: np.ndarray, alpha: np.ndar
     used = stated_noise(p)
     for r in range(1, rounds + 1):
         ii, jj = tracklet_pairs(tr.members)
-        est = fit_noise(p, poses, ii, jj, cfg.noise.estimate_bound, len(tr))
+        est = fit_noise(shift_frames(p, used.frame_offset), poses, ii, jj, cfg.noise.estimate_bound, len(tr))
         if not est.estimated:
             return (p, est, tr) if not used.estimated else (p, est, tracklets(p))
-        est = replace(est, rounds=r)
-        if agree(est, used, CONVERGED) or r == rounds:
+        # the clock error (a tracklet cut short by it, or by a gate too narrow, comes back next round)
+        offset, gain = estimate_frame_offset(p, poses, tr.members, est, cfg.noise.max_frame_offset, used.frame_offset)
+        if offset != used.frame_offset:
+            est = fit_noise(shift_frames(p, offset), poses, ii, jj, cfg.noise.estimate_bound, len(tr))
+        est = replace(est, rounds=r, frame_offset=offset, offset_gain=gain)
+        if (agree(est, used, CONVERGED) and offset == used.frame_offset) or r == rounds:
             break
         used = est
         tr = tracklets(with_noise(p, est))
@@ -293,7 +368,7 @@ def agree(a: NoiseEstimate, b: NoiseEstimate, tol: float = 0.03) -> bool:
 
 
 def estimate_with_closures(p: Problem, poses: np.ndarray, tr: Tracklets, assign: np.ndarray,
-                           cfg: OptimizeConfig) -> NoiseEstimate:
+                           cfg: OptimizeConfig, offset: int = 0, gain: float = 0.0) -> NoiseEstimate:
     """The estimate again with the loop closures of an association too: the last detection of each pass of an
     object paired with the first of its next pass, under dead reckoning (`poses`), adds the drift over every
     loop, which is what determines the odometry's noise (within a pass it is small beside the measurements').
@@ -302,7 +377,15 @@ def estimate_with_closures(p: Problem, poses: np.ndarray, tr: Tracklets, assign:
     (`LOOK_ROOM`), for the classes below their stated noise by 1 / MAX_RSE standard errors of the estimate: there the
     stated noise is not in the scatter, and what is missing is what a pass shares. A class whose scatter is its
     stated noise shows no room for one (and a wrong loop closure must not pass for one). The model with it is
-    taken where the data shows such an error; otherwise the estimate without it stands."""
+    taken where the data shows such an error; otherwise the estimate without it stands. `offset`: the frame offset
+    estimated with the tracklets (`estimate_frame_offset`), kept."""
+    p = shift_frames(p, offset)
+    est = _with_closures(p, poses, tr, assign, cfg)
+    return replace(est, frame_offset=offset, offset_gain=gain) if est.estimated else est
+
+
+def _with_closures(p: Problem, poses: np.ndarray, tr: Tracklets, assign: np.ndarray, cfg: OptimizeConfig) -> NoiseEstimate:
+    """`estimate_with_closures` on a problem whose detections are on their poses."""
     ii, jj = tracklet_pairs(tr.members)
     ci, cj = closure_pairs(assign, tr.of, p.frame_index, later=1)
     plain = fit_noise(p, poses, np.concatenate([ii, ci]), np.concatenate([jj, cj]), cfg.noise.estimate_bound, len(tr))

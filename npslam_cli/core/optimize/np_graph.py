@@ -105,7 +105,7 @@ def run_np_graph(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: P
     t0 = time.perf_counter()
     inc = associate_incremental(p, poses, tr, ev, alpha, cfg, log_p0, progress)
     for _ in range(ASSOCIATION_ROUNDS if noise.estimated else 0):
-        again = estimate_with_closures(stated, poses, tr, inc.assign, cfg)
+        again = estimate_with_closures(stated, poses, tr, inc.assign, cfg, noise.frame_offset, noise.offset_gain)
         if not again.estimated:
             break
         settled = agree(again, noise, REASSOCIATE)

@@ -129,7 +129,8 @@ def test_isam2_does_not_run_away_on_a_log_noisier_than_stated():
     """The tiles preset (K = 10, seed 0) drawn at 1.5 times its stated noise, the detections one frame late: with
     Gauss-Newton steps ISAM2's estimate ran away during np-graph's incremental association (poses 100 m out by
     frame 3,000, 10^9 m at its end, in a world 50 m across), and the batch marginals after it found pose x5669
-    indeterminate: the run died. With dog-leg steps the association's poses stay in the world."""
+    indeterminate: the run died (before np-graph looked for a clock error, which now undoes the offset). With
+    dog-leg steps the association's poses stay in the world."""
     from npslam_cli.config import OptimizeConfig, SimulateConfig
     from npslam_cli.core.class_model import dirichlet_prior, label_evidence
     from npslam_cli.core.geometry import POSE_COLUMNS
@@ -141,7 +142,7 @@ def test_isam2_does_not_run_away_on_a_log_noisier_than_stated():
 
     log = simulate(SimulateConfig(preset="tiles", seed=0, tiles=10, meas_noise_scale=1.5, odom_noise_scale=1.5,
                                   detection_offset=1))
-    cfg = OptimizeConfig(method="np-graph")
+    cfg = OptimizeConfig(method="np-graph", noise={"max_frame_offset": 0})  # the offset kept, as when it ran away
     p = prepare(log, cfg)
     poses = log.odometry.sort_values("frame")[POSE_COLUMNS].to_numpy(dtype=float)
     alpha = dirichlet_prior(len(p.classes), cfg.alpha_false, cfg.alpha_class)

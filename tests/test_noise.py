@@ -12,9 +12,9 @@ import pytest
 from npslam_cli.config import OptimizeConfig, SimulateConfig
 from npslam_cli.core.class_model import dirichlet_prior, label_evidence
 from npslam_cli.core.optimize import optimize, prepare
+from npslam_cli.core.optimize.clock import estimate_frame_offset
 from npslam_cli.core.optimize.noise import (
     closure_pairs,
-    estimate_frame_offset,
     estimate_noise,
     estimate_with_closures,
     fit_noise,
@@ -121,9 +121,9 @@ def test_a_clock_error_between_detections_and_poses_is_found(kw, expected):
     the stated noise: the best shift's raw gain, 10 nats at +1, is the pairs' overlap counted several times over)."""
     p, _, est, tr = _estimate(_log(**kw))
     assert est.frame_offset == expected
-    off, gain = estimate_frame_offset(p, p.odometry, tr.members, est, 3)
+    off, gain = estimate_frame_offset(p, p.odometry, tr.members, est.pair_noise(), 3)
     assert off == expected and (gain >= 10.8 if expected else gain < 10.8)
-    assert estimate_frame_offset(p, p.odometry, tr.members, est, 0) == (0, 0.0)
+    assert estimate_frame_offset(p, p.odometry, tr.members, est.pair_noise(), 0) == (0, 0.0)
     if expected:  # the noise then is the drawn, not the clock error read as odometry noise
         drawn = _log(**kw).dataset["drawn_noise"]
         assert est.odom_sigma_theta == pytest.approx(drawn["odom_sigma_theta"], rel=0.25)

@@ -5,6 +5,8 @@
 - `tracklets`, `closures`, `refine`: its association levels (detections to tracklets, tracklets
   to objects with jointly consistent loop closures, batch refinement) and `scores` (pure numpy)
 - `associate`: the detection-level CRP sweep; `baselines`, `mu2016`: the methods compared
+- `noise`, `components`, `looks`, `clock`: the noise estimated from the data (detection pairs, the solved graph's
+  residuals, the error a pass shares, a clock offset between detections and poses)
 - `tables`: the result tables
 """
 

@@ -18,13 +18,7 @@ chi-square 0.999 bound (a wrong pairing must not inflate the noise). Tracklets a
 estimate, so the two are iterated until they agree: a gate too narrow for the true noise cuts a tracklet's
 tail and biases the estimate low; the next round's wider gate lets it back.
 
-A clock error between the detector and the odometry (every detection logged a constant number of frames after the
-pose it was seen from) is not noise, but read as noise it looks like odometry noise (a detection moves with the
-robot's step and turn). Tracklets show it: within a pass the robot's motion changes, and the pairs fit best with
-each detection attached to the pose it was seen from. `estimate_frame_offset` scores the pairs with every
-detection shifted by one frame more at a time (up to D) while their likelihood under the fitted noise rises, and
-keeps the shift whose gain over none passes a chi-square 0.999 test, the gain divided by the pairs' overlap (lags
-1, 2, 4, ... of one tracklet share detections; `_overlap`).
+A clock error between the detections and the poses is found with the tracklets too (`clock.py`).
 """
 
 from __future__ import annotations
@@ -36,8 +30,9 @@ import numpy as np
 from scipy.stats import chi2
 
 from npslam_cli.config import OptimizeConfig
+from npslam_cli.core.optimize.clock import estimate_frame_offset, shift_frames
 from npslam_cli.core.optimize.looks import look_component, look_factor_covariances
-from npslam_cli.core.optimize.pairs import closure_pairs, tracklet_pairs
+from npslam_cli.core.optimize.pairs import closure_pairs, drift_components, tracklet_pairs
 from npslam_cli.core.optimize.problem import Problem
 from npslam_cli.core.optimize.tracklets import Tracklets, build_tracklets
 
@@ -95,6 +90,10 @@ class NoiseEstimate:
                 "look_sigma": self.look_sigma(), "n_tracklets": self.n_tracklets, "rounds": self.rounds, "at_bound": list(self.at_bound),
                 "meas_floored": self.floored(), "frame_offset": self.frame_offset, "summary": self.sentence()}
 
+    def pair_noise(self) -> tuple[dict[str, float], float, float] | None:
+        """What the clock-error test scores pairs with (`clock.estimate_frame_offset`); None when not estimated."""
+        return (self.class_scale, self.odom_sigma_xy, self.odom_sigma_theta) if self.estimated else None
+
     def look_sigma(self) -> float:
         """The error a look shares, as a sigma (m) at the median stated covariance; 0 when there is none."""
         return float(np.sqrt(self.look_scale) * self.stated_meas_sigma)
@@ -138,62 +137,6 @@ def with_noise(p: Problem, est: NoiseEstimate, looks: np.ndarray | None = None) 
                    graph_cov=look_factor_covariances(cov, scale, est.look_scale, looks, p.planar))
 
 
-def shift_frames(p: Problem, offset: int) -> Problem:
-    """The problem with every detection attached to the pose `offset` frames from its own (clipped to the log)."""
-    if not offset:
-        return p
-    return replace(p, frame_index=np.clip(p.frame_index + offset, 0, len(p.odometry) - 1), _factors={},
-                   last_solution=None)
-
-
-def _overlap(members: list[np.ndarray], n_pairs: int) -> float:
-    """How many times the pairs of `tracklet_pairs` count each independent difference in a tracklet (its n - 1)."""
-    independent = sum(len(m) - 1 for m in members if len(m) >= 3)
-    return max(n_pairs / max(independent, 1), 1.0)
-
-
-def estimate_frame_offset(p: Problem, poses: np.ndarray, members: list[np.ndarray], est: NoiseEstimate,
-                          max_offset: int, start: int = 0) -> tuple[int, float]:
-    """The shift (frames, within +-max_offset) that attaches each detection to the pose it was seen from, and its
-    overlap-corrected likelihood gain over none (module docstring), under the noise `est` (fitted at `start`): a
-    climb from `start` one frame at a time while the pairs' likelihood rises; 0 where no shift passes the test."""
-    ii, jj = tracklet_pairs(members)
-    if max_offset <= 0 or len(ii) < MIN_PAIRS or not est.estimated:
-        return 0, 0.0
-    ll: dict[int, float] = {}
-
-    def at(d: int) -> float:
-        if d not in ll:
-            ll[d] = _pair_loglik(shift_frames(p, d), poses, ii, jj, est)
-        return ll[d]
-
-    for step in (-1, 1):
-        d = start
-        while abs(d + step) <= max_offset and at(d + step) > at(d):
-            d += step
-    best = max(ll, key=lambda d: (ll[d], -abs(d)))
-    gain = (ll[best] - at(0)) / _overlap(members, len(ii))
-    return (best, float(gain)) if gain >= chi2.ppf(TRIM, 1) else (0, float(gain))
-
-
-def _pair_loglik(p: Problem, poses: np.ndarray, ii: np.ndarray, jj: np.ndarray, est: NoiseEstimate) -> float:
-    """The pairs' log-likelihood under the noise of `est`, trimmed (a pair beyond the chi-square TRIM bound counts
-    the bound, so that a wrong pairing weighs the same at every shift)."""
-    w, c = p.world(poses)
-    a, b = p.frame_index[ii], p.frame_index[jj]
-    ii, jj = np.where(a > b, jj, ii), np.where(a > b, ii, jj)
-    a, b = np.minimum(a, b), np.maximum(a, b)
-    scale = np.ones(len(p.det))
-    for name, v in est.class_scale.items():
-        scale[p.label == p.classes.index(name) + 1] = v
-    odo_xy, odo_th = _drift_components(poses[:, :p.dim], a, b, w[jj])
-    C = (scale[ii, None, None] * c[ii] + scale[jj, None, None] * c[jj] + est.odom_sigma_xy**2 * odo_xy
-         + est.odom_sigma_theta**2 * odo_th)
-    r = w[jj] - w[ii]
-    m2 = np.einsum("pi,pij,pj->p", r, np.linalg.inv(C), r)
-    return float(-0.5 * np.minimum(m2, chi2.ppf(TRIM, p.dim)).sum() - 0.5 * np.linalg.slogdet(C)[1].sum())
-
-
 def fit_noise(p: Problem, poses: np.ndarray, ii: np.ndarray, jj: np.ndarray, bound: float,
               n_tracklets: int = 0, cross: np.ndarray | None = None) -> NoiseEstimate:
     """The variance components from detection pairs (module docstring), the log's noise as the start; with
@@ -208,7 +151,7 @@ def fit_noise(p: Problem, poses: np.ndarray, ii: np.ndarray, jj: np.ndarray, bou
     looks = cross is not None and int(np.count_nonzero(cross)) >= MIN_PAIRS
     a, b = np.minimum(a, b), np.maximum(a, b)
     r = w[jj] - w[ii]
-    odo_xy, odo_th = _drift_components(poses[:, :d], a, b, w[jj])
+    odo_xy, odo_th = drift_components(poses[:, :d], a, b, w[jj])
     labels = p.label
     counts = np.bincount(np.concatenate([labels[ii], labels[jj]]), minlength=len(p.classes) + 1)
     own = [k for k in range(1, len(p.classes) + 1) if counts[k] >= 2 * MIN_CLASS_PAIRS]
@@ -305,23 +248,6 @@ def _class_component(c: np.ndarray, labels: np.ndarray, ii: np.ndarray, jj: np.n
     return np.asarray(c[ii] * gi + c[jj] * gj)
 
 
-def _drift_components(pos: np.ndarray, a: np.ndarray, b: np.ndarray, obj: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """d(cov) / d(v_xy) = (b - a) I and d(cov) / d(v_theta) = sum_{k=a}^{b-1} |v_k|^2 I - v_k v_k^T, v_k = obj - p_k,
-    from prefix sums of p_k, |p_k|^2 and p_k p_k^T."""
-    d = pos.shape[1]
-    z = np.zeros((1, d))
-    s1 = np.vstack([z, np.cumsum(pos, axis=0)])
-    s2 = np.concatenate([[0.0], np.cumsum((pos**2).sum(axis=1))])
-    spp = np.concatenate([np.zeros((1, d, d)), np.cumsum(pos[:, :, None] * pos[:, None, :], axis=0)])
-    n = (b - a).astype(float)
-    S1 = s1[b] - s1[a]
-    sq = n * (obj**2).sum(axis=1) - 2.0 * (obj * S1).sum(axis=1) + (s2[b] - s2[a])
-    outer = (n[:, None, None] * obj[:, :, None] * obj[:, None, :] - obj[:, :, None] * S1[:, None, :] - S1[:, :, None] * obj[:, None, :]
-             + spp[b] - spp[a])
-    eye = np.eye(d)[None]
-    return n[:, None, None] * eye, sq[:, None, None] * eye - outer
-
-
 def _median_sigma(p: Problem, mask: np.ndarray | None = None, scale: np.ndarray | None = None) -> float:
     """The median over measurements (`mask`) of sqrt(trace(C) / d), the isotropic sigma a covariance amounts to,
     each C times its variance `scale`."""
@@ -347,7 +273,8 @@ def estimate_noise(p: Problem, poses: np.ndarray, ev: np.ndarray, alpha: np.ndar
         if not est.estimated:
             return (p, est, tr) if not used.estimated else (p, est, tracklets(p))
         # the clock error (a tracklet cut short by it, or by a gate too narrow, comes back next round)
-        offset, gain = estimate_frame_offset(p, poses, tr.members, est, cfg.noise.max_frame_offset, used.frame_offset)
+        offset, gain = estimate_frame_offset(p, poses, tr.members, est.pair_noise(), cfg.noise.max_frame_offset,
+                                             used.frame_offset, MIN_PAIRS, TRIM)
         if offset != used.frame_offset:
             est = fit_noise(shift_frames(p, offset), poses, ii, jj, cfg.noise.estimate_bound, len(tr))
         est = replace(est, rounds=r, frame_offset=offset, offset_gain=gain)

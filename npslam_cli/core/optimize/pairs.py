@@ -43,3 +43,20 @@ def closure_pairs(assign: np.ndarray, of: np.ndarray, frame_index: np.ndarray,
             ii.append(order[ends[n]])
             jj.append(order[starts[m]])
     return np.array(ii, np.int64), np.array(jj, np.int64)
+
+
+def drift_components(pos: np.ndarray, a: np.ndarray, b: np.ndarray, obj: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """d(cov) / d(v_xy) = (b - a) I and d(cov) / d(v_theta) = sum_{k=a}^{b-1} |v_k|^2 I - v_k v_k^T, v_k = obj - p_k,
+    from prefix sums of p_k, |p_k|^2 and p_k p_k^T."""
+    d = pos.shape[1]
+    z = np.zeros((1, d))
+    s1 = np.vstack([z, np.cumsum(pos, axis=0)])
+    s2 = np.concatenate([[0.0], np.cumsum((pos**2).sum(axis=1))])
+    spp = np.concatenate([np.zeros((1, d, d)), np.cumsum(pos[:, :, None] * pos[:, None, :], axis=0)])
+    n = (b - a).astype(float)
+    S1 = s1[b] - s1[a]
+    sq = n * (obj**2).sum(axis=1) - 2.0 * (obj * S1).sum(axis=1) + (s2[b] - s2[a])
+    outer = (n[:, None, None] * obj[:, :, None] * obj[:, None, :] - obj[:, :, None] * S1[:, None, :] - S1[:, :, None] * obj[:, None, :]
+             + spp[b] - spp[a])
+    eye = np.eye(d)[None]
+    return n[:, None, None] * eye, sq[:, None, None] * eye - outer

@@ -102,8 +102,8 @@ class NoiseConfig(_Section):
                              "each pass by its mean in the graph (docs/method.md, \"The error a pass shares\")")
     max_frame_offset: int = Field(3, ge=0, le=30, description="np-graph: look for a constant offset of up to this "
                                   "many frames between a detection's frame and the pose it was seen from (a clock "
-                                  "error between detector and odometry) and attach each detection to its pose; 0: "
-                                  "never (docs/method.md, \"A clock error between detections and poses\")")
+                                  "error between detector and odometry) and attach each detection to its pose, with "
+                                  "optimize.noise.estimate; 0: never (docs/method.md, \"A clock error between detections and poses\")")
 
 
 class OptimizeConfig(_Section):

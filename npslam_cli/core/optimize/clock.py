@@ -15,7 +15,7 @@ from dataclasses import replace
 import numpy as np
 from scipy.stats import chi2
 
-from npslam_cli.core.optimize.pairs import drift_components, tracklet_pairs
+from npslam_cli.core.optimize.pairs import drift_components, in_time_order, tracklet_pairs
 from npslam_cli.core.optimize.problem import Problem
 
 PairNoise = tuple[dict[str, float], float, float] | None  # class variance scales, odometry sigmas (None: no estimate)
@@ -64,13 +64,9 @@ def _pair_loglik(p: Problem, poses: np.ndarray, ii: np.ndarray, jj: np.ndarray,
     """The pairs' log-likelihood under `noise` (class variance scales, odometry sigmas), trimmed: a pair beyond the
     chi-square `trim` bound counts the bound, so that a wrong pairing weighs the same at every shift."""
     w, c = p.world(poses)
-    a, b = p.frame_index[ii], p.frame_index[jj]
-    ii, jj = np.where(a > b, jj, ii), np.where(a > b, ii, jj)
-    a, b = np.minimum(a, b), np.maximum(a, b)
+    ii, jj, a, b = in_time_order(p.frame_index, ii, jj)
     class_scale, sigma_xy, sigma_theta = noise
-    scale = np.ones(len(p.det))
-    for name, v in class_scale.items():
-        scale[p.label == p.classes.index(name) + 1] = v
+    scale = p.per_class(class_scale)
     odo_xy, odo_th = drift_components(poses[:, :p.dim], a, b, w[jj])
     C = (scale[ii, None, None] * c[ii] + scale[jj, None, None] * c[jj] + sigma_xy**2 * odo_xy
          + sigma_theta**2 * odo_th)

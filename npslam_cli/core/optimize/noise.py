@@ -32,7 +32,7 @@ from scipy.stats import chi2
 from npslam_cli.config import OptimizeConfig
 from npslam_cli.core.optimize.clock import estimate_frame_offset, shift_frames
 from npslam_cli.core.optimize.looks import look_component, look_factor_covariances
-from npslam_cli.core.optimize.pairs import closure_pairs, drift_components, tracklet_pairs
+from npslam_cli.core.optimize.pairs import closure_pairs, drift_components, in_time_order, tracklet_pairs
 from npslam_cli.core.optimize.problem import Problem
 from npslam_cli.core.optimize.tracklets import Tracklets, build_tracklets
 
@@ -126,9 +126,7 @@ def stated_noise(p: Problem, note: str = "not estimated") -> NoiseEstimate:
 def with_noise(p: Problem, est: NoiseEstimate, looks: np.ndarray | None = None) -> Problem:
     """The problem with the estimated noise (each measurement's covariance scaled by its class's variance scale;
     the graph's factors with the error a look shares, when there is one: `looks` gives each detection's look)."""
-    scale = np.ones(len(p.det))
-    for c, s in est.model_scale().items():
-        scale[p.label == p.classes.index(c) + 1] = s
+    scale = p.per_class(est.model_scale())
     cov = p.cov * scale[:, None, None]
     if p.planar:
         cov[:, 2, 2] = 1.0
@@ -145,11 +143,8 @@ def fit_noise(p: Problem, poses: np.ndarray, ii: np.ndarray, jj: np.ndarray, bou
         return stated_noise(p, f"too little to estimate from: {len(ii)} detection pairs in passes, {MIN_PAIRS} needed")
     d = p.dim
     w, c = p.world(poses)
-    a, b = p.frame_index[ii], p.frame_index[jj]
-    swap = a > b
-    ii, jj = np.where(swap, jj, ii), np.where(swap, ii, jj)
+    ii, jj, a, b = in_time_order(p.frame_index, ii, jj)
     looks = cross is not None and int(np.count_nonzero(cross)) >= MIN_PAIRS
-    a, b = np.minimum(a, b), np.maximum(a, b)
     r = w[jj] - w[ii]
     odo_xy, odo_th = drift_components(poses[:, :d], a, b, w[jj])
     labels = p.label
@@ -197,9 +192,7 @@ def fit_noise(p: Problem, poses: np.ndarray, ii: np.ndarray, jj: np.ndarray, bou
           if np.isclose(theta[n], lo[n]) or np.isclose(theta[n], hi[n])]
     at += [n for n, v, i in (("odom_sigma_xy", sxy, g), ("odom_sigma_theta", sth, g + 1))
            if np.isclose(v**2, lo[i]) or np.isclose(v**2, hi[i])]
-    scale = np.ones(len(p.det))
-    for name, v in class_scale.items():
-        scale[p.label == p.classes.index(name) + 1] = v
+    scale = p.per_class(class_scale)
     per_class = {}
     if g > 1:  # the classes with a scale of their own
         per_class = {p.classes[grp[0] - 1]: float(np.sqrt(theta[n]) * _median_sigma(p, p.label == grp[0]))

@@ -45,6 +45,13 @@ def closure_pairs(assign: np.ndarray, of: np.ndarray, frame_index: np.ndarray,
     return np.array(ii, np.int64), np.array(jj, np.int64)
 
 
+def in_time_order(frame_index: np.ndarray, ii: np.ndarray, jj: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The pairs with the earlier detection first, and their frames a <= b."""
+    a, b = frame_index[ii], frame_index[jj]
+    swap = a > b
+    return np.where(swap, jj, ii), np.where(swap, ii, jj), np.minimum(a, b), np.maximum(a, b)
+
+
 def drift_components(pos: np.ndarray, a: np.ndarray, b: np.ndarray, obj: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """d(cov) / d(v_xy) = (b - a) I and d(cov) / d(v_theta) = sum_{k=a}^{b-1} |v_k|^2 I - v_k v_k^T, v_k = obj - p_k,
     from prefix sums of p_k, |p_k|^2 and p_k p_k^T."""

@@ -54,6 +54,13 @@ class Problem:
     # second factorisation when the map is that solve's
     last_solution: Solution | None = field(default=None, repr=False, compare=False)
 
+    def per_class(self, values: dict[str, float]) -> np.ndarray:
+        """One value per measurement from one per class name (1 for a class not named)."""
+        out = np.ones(len(self.det))
+        for name, v in values.items():
+            out[self.label == self.classes.index(name) + 1] = v
+        return out
+
     def measurement_model(self, i: int) -> Any:
         """gtsam's bearing, range and noise of measurement i (built once, shared by every solve)."""
         cache = self._factors.setdefault("meas", [None] * len(self.det))

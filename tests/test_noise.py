@@ -354,3 +354,32 @@ def test_a_graph_too_large_for_its_components_keeps_the_pairs_estimate(monkeypat
     res = optimize(log, log.odometry, OptimizeConfig(method="np-graph"))
     assert "odometry from detection pairs" in res.noise["note"]
     assert "solved graph's residuals" not in res.noise["note"]
+
+
+def test_the_association_weighs_a_pass_as_the_graph_does():
+    """With an error each pass shares (0.2 m per pass on the paper's scene, the scatter within passes a third of the
+    stated), the CRP sweeps compare a detection with an object by its own noise and its pass's shared error, and the
+    object by its factors' covariances (looks.py), as the graph does: from the true association they move almost
+    nothing. With each detection's own noise alone (the model before) they took the passes apart into 45 objects,
+    which the merges scored on the graph's marginals put together again, round after round (the kitchen's
+    refinement did that until max_iters)."""
+    from npslam_cli.core.optimize.associate import AssociationInput, associate, n_moved
+
+    p, poses, tr, gt = _looks_with_a_shared_error(0.2)
+    cfg = OptimizeConfig()
+    q = with_noise(p, estimate_with_closures(p, poses, tr, gt, cfg), tr.of)
+    assert q.shared_cov is not None
+    alpha = dirichlet_prior(len(q.classes), cfg.alpha_false, cfg.alpha_class)
+    ev = label_evidence(q.label, q.score, len(q.classes), cfg.soft_counts)
+    w, c = q.world(poses, shared=True)
+
+    def sweeps(cov, factor_cov):
+        inp = AssociationInput(w, cov, q.label, q.score, ev, alpha, cfg.dp_concentration,
+                               base_log_density(w, cfg.base_margin), cfg.gate_chi2, cfg.soft_counts, q.frame_index,
+                               factor_cov)
+        return associate(inp, gt, cfg.max_sweeps).assignment
+
+    kept = sweeps(c, q.world(poses, factors=True)[1])
+    assert n_moved(gt, kept) <= 0.05 * len(gt) and abs(len(np.unique(kept)) - 15) <= 2
+    apart = sweeps(q.world(poses)[1], None)
+    assert n_moved(gt, apart) > 0.3 * len(gt)

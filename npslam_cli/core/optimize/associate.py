@@ -1,8 +1,9 @@
 """Step 1 of the method: Dirichlet-process (Chinese restaurant) data association, in numpy.
 
 Poses are fixed; each measurement i is a world point w_i = x_t * o_i with a world covariance
-C_i (the measurement noise in the world frame). An object is the cluster of its measurements:
-location = their mean, covariance P_k = the mean's covariance (sum of C) / n^2.
+C_i (the measurement noise in the world frame, with the error its look shares: looks.py). An object is the
+cluster of its measurements: location = their mean, covariance P_k = the mean's covariance (sum of F) / n^2,
+F_i the covariance of i's factor in the graph (C_i without a shared error).
 Candidates come from a k-d tree over the measurements' world points and a chi-square gate,
 so a sweep costs O(N log N), never O(N K).
 """
@@ -34,6 +35,11 @@ class AssociationInput:
     gate_chi2: float  # gate probability
     soft: bool = True
     frames: np.ndarray | None = None  # (N,) frame of each measurement: one detection per object per frame
+    factor_cov: np.ndarray | None = None  # (N, d, d) F_i for the objects' covariance (None: `cov`)
+
+    @property
+    def object_cov(self) -> np.ndarray:
+        return self.cov if self.factor_cov is None else self.factor_cov
 
 
 @dataclass
@@ -93,7 +99,7 @@ def _unsettled(inp: AssociationInput, assign: np.ndarray, neighbours: list[np.nd
     own = k_ == assign[i_]
     nk = size[k_] - own
     sw = sum_w[k_] - own[:, None] * inp.world[i_]
-    sc_ = sum_c[k_] - own[:, None, None] * inp.cov[i_]
+    sc_ = sum_c[k_] - own[:, None, None] * inp.object_cov[i_]
     cnt = counts[k_] - own[:, None] * inp.evidence[i_]
     valid = nk > 0.5
     if inp.frames is not None:
@@ -133,7 +139,8 @@ def associate(inp: AssociationInput, init: np.ndarray, max_sweeps: int) -> Assoc
     counts = np.zeros((cap, inp.evidence.shape[1]))
     np.add.at(size, assign, 1.0)
     np.add.at(sum_w, assign, inp.world)
-    np.add.at(sum_c, assign, inp.cov)
+    obj_cov = inp.object_cov
+    np.add.at(sum_c, assign, obj_cov)
     np.add.at(counts, assign, inp.evidence)
     free = list(range(cap - 1, assign.max(), -1))  # unused cluster ids, popped from the end
     thresh = chi2.ppf(inp.gate_chi2, d)
@@ -163,7 +170,7 @@ def associate(inp: AssociationInput, init: np.ndarray, max_sweeps: int) -> Assoc
             k_old = assign[i]
             size[k_old] -= 1.0
             sum_w[k_old] -= inp.world[i]
-            sum_c[k_old] -= inp.cov[i]
+            sum_c[k_old] -= obj_cov[i]
             counts[k_old] -= inp.evidence[i]
             if inp.frames is not None:
                 seen[(int(k_old), int(inp.frames[i]))] -= 1
@@ -209,7 +216,7 @@ def associate(inp: AssociationInput, init: np.ndarray, max_sweeps: int) -> Assoc
                 seen[key] = seen.get(key, 0) + 1
             size[best_k] += 1.0
             sum_w[best_k] += inp.world[i]
-            sum_c[best_k] += inp.cov[i]
+            sum_c[best_k] += obj_cov[i]
             counts[best_k] += inp.evidence[i]
         total_changed += changed
         # only a detection next to a cluster that changed can change its mind in the next sweep

@@ -52,6 +52,9 @@ def look(rp: ReplayState, t: int, upto: int) -> Look:
     ci = np.linalg.inv(c)
     Cm = np.linalg.inv(ci.sum(axis=0))
     wm = Cm @ np.einsum("nij,nj->i", ci, w)
+    shared = rp.shared(dets)
+    if shared is not None:  # the error the look shares does not average out over its detections (looks.py)
+        Cm = Cm + shared
     e = rp.ev[dets].sum(axis=0)
     rf = int(rp.p.frame_index[dets[-1]])
     frames = frozenset(rp.p.frame_index[dets].tolist())

@@ -11,8 +11,11 @@ drift grows with the gap between the frames and the shared error does not, which
 
 In the graph, a look of n detections with a shared error is worth its mean: cov = C (s_c / n + s_b). Each of its
 n factors is therefore built with the covariance C (s_c + n s_b), which gives the look's n factors together
-exactly that information about the object (`look_factor_covariances`). The association keeps the per-detection covariance
-(a detection of a new pass is compared with an object by its own noise)."""
+exactly that information about the object (`look_factor_covariances`). The association compares a detection with an
+object by its own noise and the error its look shares, C (s_c + s_b) (`look_shared_covariances` is s_b C), and a
+look's mean with an object by C (s_c / n + s_b): the same model as the graph's factors, so a pass the graph (and the
+merge of two objects, scored on the graph's marginals) puts on an object is not taken off it again by the
+association, nor the other way round."""
 
 from __future__ import annotations
 
@@ -45,3 +48,11 @@ def look_factor_covariances(cov: np.ndarray, scale: np.ndarray, look_scale: floa
     if planar:
         out[:, 2, 2] = 1.0
     return out
+
+
+def look_shared_covariances(stated: np.ndarray, look_scale: float, planar: bool) -> np.ndarray:
+    """s_b C: the covariance of the error a detection's look shares, from the stated covariances C (module docstring)."""
+    out = stated * look_scale
+    if planar:
+        out[:, 2, 2] = 0.0
+    return np.asarray(out)

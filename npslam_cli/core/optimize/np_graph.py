@@ -26,7 +26,7 @@ import numpy as np
 
 from npslam_cli.config import OptimizeConfig
 from npslam_cli.core.class_model import dirichlet_prior, label_evidence
-from npslam_cli.core.optimize.associate import AssociationInput, associate, n_moved, same_partition
+from npslam_cli.core.optimize.associate import AssociationInput, associate, compact, n_moved, same_partition
 from npslam_cli.core.optimize.baselines import fbf_objects
 from npslam_cli.core.optimize.components import refine_odometry
 from npslam_cli.core.optimize.incremental import associate_incremental
@@ -35,7 +35,7 @@ from npslam_cli.core.optimize.problem import Problem, Solution, base_log_density
 from npslam_cli.core.optimize.refine import keep_flags, merge_duplicates
 from npslam_cli.core.optimize.tables import finish, iteration_frames, record, tables
 from npslam_cli.core.optimize.tracklets import build_tracklets
-from npslam_cli.core.optimize.verify import undo_inconsistent
+from npslam_cli.core.optimize.verify import undo_inconsistent, weigh_passes
 from npslam_cli.io.artifacts import MapResult
 from npslam_cli.progress import Progress
 
@@ -43,6 +43,7 @@ ASSOCIATION_ROUNDS = 2  # the incremental association is made again at most this
 REASSOCIATE = 0.2  # ... when the noise its loop closures show differs from the one it was made with by more
 GRAPH_ROUNDS = 3  # the final map's odometry noise from its own residuals, solved again at most this often ...
 RESOLVE = 0.05  # ... while it moves by more than this
+ROBUST_ROUNDS = 10  # the passes' weights (`_robust_passes`) reweighed at most this often
 
 
 class _History:
@@ -122,7 +123,8 @@ def run_np_graph(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: P
              n_moved(tr.of, assign))
     # 3+. batch refinement: solve, merge, re-associate, class posterior, prune
     sol: Solution | None = None
-    settled = False
+    settled = moved = False
+    seen = {_state(assign, keep)}
     for it in range(3, cfg.max_iters + 1):  # iterations 0-2 were the levels above
         if progress:
             progress("refine", it, cfg.max_iters)
@@ -130,12 +132,17 @@ def run_np_graph(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: P
         sol = solve(p, poses, prune_false_positives(assign, keep), cfg)
         poses = sol.poses
         prev, prev_keep = assign.copy(), keep
-        assign, _ = undo_inconsistent(p, sol, assign, tr.of, cfg.local_sigma, cfg.undo_p,
-                                      prune_false_positives(assign, keep) >= 0)
-        assign, _ = merge_duplicates(p, sol, assign, keep, ev, alpha, cfg, log_p0, tr.of)
-        w, c = p.world(poses)
+        assign, undone = undo_inconsistent(p, sol, assign, tr.of, cfg.local_sigma, cfg.undo_p,
+                                           prune_false_positives(assign, keep) >= 0)
+        assign, merged = merge_duplicates(p, sol, assign, keep, ev, alpha, cfg, log_p0, tr.of)
+        moved = bool(undone or merged)
+        if moved:  # the single detections are decided on a solve that has seen what moved
+            sol = solve(p, poses, prune_false_positives(assign, keep_flags(assign, ev, alpha, cfg)), cfg)
+            poses = sol.poses
+        w, c = p.world(poses, shared=True)
         inp = AssociationInput(w, c, p.label, p.score, ev, alpha, cfg.dp_concentration, log_p0, cfg.gate_chi2,
-                               cfg.soft_counts, p.frame_index if cfg.one_detection_per_frame else None)
+                               cfg.soft_counts, p.frame_index if cfg.one_detection_per_frame else None,
+                               None if p.graph_cov is None else p.world(poses, factors=True)[1])
         assign = associate(inp, assign, cfg.max_sweeps).assignment
         keep = keep_flags(assign, ev, alpha, cfg)
         hist.add(poses, assign, _locations(p, poses, assign, sol.locations), keep, sol.error,
@@ -143,10 +150,15 @@ def run_np_graph(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: P
         if same_partition(prev, assign):
             settled = _same_inliers(prev, prev_keep, assign, keep)
             break
+        if _state(assign, keep) in seen:  # back in an association it has been in: a cycle, with no fixed point
+            break
+        seen.add(_state(assign, keep))
     # the map: the Gaussian MAP given the final association (the last solve's, when nothing changed after it)
     t0 = time.perf_counter()
-    reuse = sol is not None and settled
-    sol = _relabelled(sol, prev, assign) if sol is not None and reuse else solve(p, poses, prune_false_positives(assign, keep), cfg)
+    reuse = sol is not None and settled and not moved
+    inliers = prune_false_positives(assign, keep)
+    sol = _relabelled(sol, prev, assign) if sol is not None and reuse else solve(p, poses, inliers, cfg)
+    q, sol = _robust_passes(p, sol, inliers, tr.of, cfg)
     for _ in range(GRAPH_ROUNDS if noise.estimated else 0):  # the odometry's noise from the solved graph's residuals
         final = refine_odometry(noise, sol.graph, p.sigma_xy, p.sigma_theta, cfg.noise.estimate_bound)
         close = agree(final, noise, RESOLVE)
@@ -154,7 +166,8 @@ def run_np_graph(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: P
         if close:
             break
         p = with_noise(stated, noise, tr.of)
-        sol = solve(p, sol.poses, prune_false_positives(assign, keep), cfg)  # the map again, with the noise it shows
+        q, sol = _robust_passes(p, solve(p, sol.poses, inliers, cfg), inliers, tr.of, cfg)  # again, with that noise
+    p = q
     locs = _locations(p, sol.poses, assign, sol.locations)
     last = hist.rows.pop()  # the last iteration's row now holds the final map (and keeps its count of changes)
     hist.tabs.pop()
@@ -162,6 +175,29 @@ def run_np_graph(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: P
     result = finish(p, sol.poses, assign, locs, keep, alpha, ev, "np-graph", hist.rows, hist.tabs)
     result.noise = noise.as_dict()
     return result
+
+
+def _robust_passes(p: Problem, sol: Solution, inliers: np.ndarray, passes: np.ndarray,
+                   cfg: OptimizeConfig) -> tuple[Problem, Solution]:
+    """With an error a pass shares (looks.py), the map solved again with each pass weighed by how well its mean fits
+    its object (`verify.weigh_passes`), until the weights settle: that error is heavy-tailed (a detector's view of
+    the far side of a chair is not a Gaussian draw about its view of the near side), and one pass that is far off
+    must not bend the trajectory. The weighted problem and its solution (the same ones without such an error)."""
+    if p.graph_cov is None:
+        return p, sol
+    q, last = p, None
+    for _ in range(ROBUST_ROUNDS):
+        q, w = weigh_passes(p, sol, inliers, passes)
+        sol = solve(q, sol.poses, inliers, cfg)
+        if last is not None and float(np.max(np.abs(w - last))) < 0.01:
+            break
+        last = w
+    return q, sol
+
+
+def _state(assign: np.ndarray, keep: dict[int, bool]) -> bytes:
+    """An association and the measurements it leaves in the graph, as a key (object ids do not matter)."""
+    return np.concatenate([compact(assign), prune_false_positives(assign, keep) >= 0]).tobytes()
 
 
 def _same_inliers(a: np.ndarray, keep_a: dict[int, bool], b: np.ndarray, keep_b: dict[int, bool]) -> bool:

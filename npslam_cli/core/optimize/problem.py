@@ -49,6 +49,9 @@ class Problem:
     # the covariance each measurement factor is built with, where it is not `cov` (looks.look_factor_covariances:
     # the error a look shares, spread over its factors); the association always uses `cov`
     graph_cov: np.ndarray | None = field(default=None, repr=False)
+    # (N, 3, 3) sensor frame: the covariance of the error each detection's look shares (looks.py; None: no such
+    # error). A detection against an object other looks made is off by its own noise plus this
+    shared_cov: np.ndarray | None = field(default=None, repr=False)
     _factors: dict[str, list[Any]] = field(default_factory=dict, repr=False)
     # the last `solve`'s result: its graph gives the final map's object marginals (tables.finish) without a
     # second factorisation when the map is that solve's
@@ -89,12 +92,17 @@ class Problem:
     def dim(self) -> int:
         return 2 if self.planar else 3
 
-    def world(self, poses: np.ndarray, factors: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    @property
+    def detection_covs(self) -> np.ndarray:
+        """(N, 3, 3) the noise of each detection against an object: its own and the error its look shares."""
+        return self.cov if self.shared_cov is None else self.cov + self.shared_cov
+
+    def world(self, poses: np.ndarray, factors: bool = False, shared: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """World points and world covariances of every measurement under `poses` (`factors`: the covariances the
-        graph's factors are built with, `factor_cov`)."""
+        graph's factors are built with, `factor_cov`; `shared`: with the error a look shares, `detection_covs`)."""
         T = to_matrices(poses)[self.frame_index]
         w = sensor_to_world(T, self.offset)
-        c = rotate_covariances(T, self.factor_covs if factors else self.cov)
+        c = rotate_covariances(T, self.factor_covs if factors else self.detection_covs if shared else self.cov)
         d = self.dim
         return w[:, :d], c[:, :d, :d]
 

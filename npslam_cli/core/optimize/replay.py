@@ -230,7 +230,15 @@ class _Replay:
         """The noise of object k's mean position alone: what an object outside the graph is matched with. It is not
         in the map, so it may not close a loop: a tracklet joins it only where it fits the estimate as it is."""
         o = self.objects[k]
-        return float(self.p.cov[o.members[0]][0, 0]) / len(o.members)
+        shared = 0.0 if self.p.shared_cov is None else float(self.p.shared_cov[o.members[0]][0, 0])
+        return float(self.p.cov[o.members[0]][0, 0]) / len(o.members) + shared
+
+    def shared(self, dets: np.ndarray) -> np.ndarray | None:
+        """The world covariance of the error the look of `dets` shares (the mean over them; None: no such error)."""
+        if self.p.shared_cov is None:
+            return None
+        R = self.pose_matrices(self.p.frame_index[dets])[:, : self.d, : self.d]
+        return np.asarray((R @ self.p.shared_cov[dets][:, : self.d, : self.d] @ np.transpose(R, (0, 2, 1))).mean(axis=0))
 
     def refresh(self, touched: set[int]) -> None:
         for k in touched:

@@ -11,6 +11,8 @@ association and merge decide it again (`np_graph.run_np_graph`).
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 from scipy.stats import chi2
 
@@ -29,20 +31,8 @@ def undo_inconsistent(p: Problem, sol: Solution, assign: np.ndarray, passes: np.
     idx = np.flatnonzero(on & np.isin(assign, list(sol.locations)))
     if not len(idx):
         return assign, 0
-    d = p.dim
-    w, c = p.world(sol.poses, factors=True)  # a pass's mean: C (s_c / n + s_b) with the error it shares (looks.py)
-    bound = chi2.ppf(1.0 - significance, d)
-    keys = np.stack([assign[idx], passes[idx]], axis=1)
-    groups, inv = np.unique(keys, axis=0, return_inverse=True)
-    inv = inv.ravel()
-    n = np.bincount(inv).astype(float)
-    mean_w = np.stack([np.bincount(inv, weights=w[idx, a]) for a in range(d)], axis=1) / n[:, None]
-    mean_c = np.stack([np.stack([np.bincount(inv, weights=c[idx, a, b]) for b in range(d)], axis=1) for a in range(d)],
-                      axis=1) / n[:, None, None]
-    loc = np.stack([sol.locations[int(k)][:d] for k in groups[:, 0]])
-    r = mean_w - loc
-    S = mean_c / n[:, None, None] + local_sigma**2 * np.eye(d)[None]
-    m2 = np.einsum("gi,gij,gj->g", r, np.linalg.inv(S), r)
+    groups, inv, m2 = pass_residuals(p, sol, assign, passes, idx, local_sigma)
+    bound = chi2.ppf(1.0 - significance, p.dim)
     out = assign.copy()
     next_id = int(assign.max()) + 1
     undone = 0
@@ -56,3 +46,38 @@ def undo_inconsistent(p: Problem, sol: Solution, assign: np.ndarray, passes: np.
         next_id += 1
         undone += 1
     return out, undone
+
+
+def pass_residuals(p: Problem, sol: Solution, assign: np.ndarray, passes: np.ndarray, idx: np.ndarray,
+                   local_sigma: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each (object, pass) among the detections `idx` of the solve: the groups (G, 2), each detection's group, and
+    the squared Mahalanobis distance of the pass's mean to its solved object (module docstring)."""
+    d = p.dim
+    w, c = p.world(sol.poses, factors=True)  # a pass's mean: C (s_c / n + s_b) with the error it shares (looks.py)
+    keys = np.stack([assign[idx], passes[idx]], axis=1)
+    groups, inv = np.unique(keys, axis=0, return_inverse=True)
+    inv = inv.ravel()
+    n = np.bincount(inv).astype(float)
+    mean_w = np.stack([np.bincount(inv, weights=w[idx, a]) for a in range(d)], axis=1) / n[:, None]
+    mean_c = np.stack([np.stack([np.bincount(inv, weights=c[idx, a, b]) for b in range(d)], axis=1) for a in range(d)],
+                      axis=1) / n[:, None, None]
+    loc = np.stack([sol.locations[int(k)][:d] for k in groups[:, 0]])
+    r = mean_w - loc
+    S = mean_c / n[:, None, None] + local_sigma**2 * np.eye(d)[None]
+    return groups, inv, np.einsum("gi,gij,gj->g", r, np.linalg.inv(S), r)
+
+
+def weigh_passes(p: Problem, sol: Solution, inliers: np.ndarray, passes: np.ndarray) -> tuple[Problem, np.ndarray]:
+    """`p` with each pass's factors widened by 1 / w, w = 1 / (1 + m2 / c^2) the Cauchy weight of its mean's
+    residual m2 in `sol` (c^2 = chi-square 0.95): one step of iteratively reweighted least squares, with the pass as
+    the unit, because the error a pass shares is where a detector's view of an object goes wrong (looks.py: the far
+    side of a chair is not the near side). And the weights, per detection (1 for those not in the solve)."""
+    wgt = np.ones(len(inliers))
+    idx = np.flatnonzero((inliers >= 0) & np.isin(inliers, list(sol.locations)))
+    if len(idx) and p.graph_cov is not None:
+        _, inv, m2 = pass_residuals(p, sol, inliers, passes, idx)
+        wgt[idx] = (1.0 / (1.0 + m2 / chi2.ppf(0.95, p.dim)))[inv]
+    cov = p.factor_covs / wgt[:, None, None]
+    if p.planar:
+        cov[:, 2, 2] = 1.0
+    return replace(p, graph_cov=cov, _factors={}, last_solution=None), wgt

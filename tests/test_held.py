@@ -129,8 +129,9 @@ def test_isam2_does_not_run_away_on_a_log_noisier_than_stated():
     """The tiles preset (K = 10, seed 0) drawn at 1.5 times its stated noise, the detections one frame late: with
     Gauss-Newton steps ISAM2's estimate ran away during np-graph's incremental association (poses 100 m out by
     frame 3,000, 10^9 m at its end, in a world 50 m across), and the batch marginals after it found pose x5669
-    indeterminate: the run died (before np-graph looked for a clock error, which now undoes the offset). With
-    dog-leg steps the association's poses stay in the world."""
+    indeterminate: the run died (before np-graph looked for a clock error, which now undoes the offset). The steps
+    were taken at a linearization point gtsam refreshed only every 10th update; relinearizing at every one, the
+    association's poses stay in the world (dog-leg steps kept them there too, in 1.6 times the time)."""
     from npslam_cli.config import OptimizeConfig, SimulateConfig
     from npslam_cli.core.class_model import dirichlet_prior, label_evidence
     from npslam_cli.core.geometry import POSE_COLUMNS

@@ -27,11 +27,13 @@ class IncrementalGraph(PoseGraph):
         super().__init__(planar)
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(relinearize_threshold)
-        # Powell's dog leg, not Gauss-Newton: a loop closure whose error is large beside the noise (a long loop
-        # under odometry noisier than stated) makes a Gauss-Newton step overshoot on the headings, and the
-        # estimate runs away (the tiles preset at twice the stated noise: poses 10 km out within 1,000 frames,
-        # then a pose gtsam cannot eliminate). The trust region keeps each step where the linearization holds.
-        params.setOptimizationParams(gtsam.ISAM2DoglegParams())
+        # Relinearize at every update (gtsam's default looks every 10th): a loop closure whose error is large beside
+        # the noise (a long loop under odometry noisier than stated) moves the headings far from where they were
+        # linearized, and Gauss-Newton steps taken at the stale point for nine more updates made the estimate run
+        # away (the tiles preset at 1.5 times the stated noise, the detections one frame late: poses 10^9 m out in a
+        # world 50 m across). Powell's dog leg kept it in the world too, at the price of the whole graph's error and
+        # gradient after every update (np-graph on the tiles preset at K = 10: 30 s against 21 s; docs/benchmarks.md).
+        params.relinearizeSkip = 1
         self._params = params
         self.isam = gtsam.ISAM2(params)
         self.estimate = gtsam.Values()

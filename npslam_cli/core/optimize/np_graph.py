@@ -13,7 +13,8 @@ each one a named step below and recorded as one iteration:
 3+. refine                  the paper's alternation on the whole log: solve, undo_inconsistent (a pass that
                             no longer fits its object after the solve is detached), merge_duplicates,
                             associate (single-detection CRP sweeps), class_posterior,
-                            prune_false_positives; until no assignment changes
+                            prune_false_positives; until no assignment changes and the noise its passes
+                            show (estimate_with_closures on the settled association) is the one it used
 The final map is the Gaussian MAP given the final association.
 """
 
@@ -30,11 +31,18 @@ from npslam_cli.core.optimize.associate import AssociationInput, associate, comp
 from npslam_cli.core.optimize.baselines import fbf_objects
 from npslam_cli.core.optimize.components import refine_odometry
 from npslam_cli.core.optimize.incremental import associate_incremental
-from npslam_cli.core.optimize.noise import agree, estimate_noise, estimate_with_closures, stated_noise, with_noise
+from npslam_cli.core.optimize.noise import (
+    NoiseEstimate,
+    agree,
+    estimate_noise,
+    estimate_with_closures,
+    stated_noise,
+    with_noise,
+)
 from npslam_cli.core.optimize.problem import Problem, Solution, base_log_density, solve
 from npslam_cli.core.optimize.refine import keep_flags, merge_duplicates
 from npslam_cli.core.optimize.tables import finish, iteration_frames, record, tables
-from npslam_cli.core.optimize.tracklets import build_tracklets
+from npslam_cli.core.optimize.tracklets import Tracklets, build_tracklets
 from npslam_cli.core.optimize.verify import undo_inconsistent, weigh_passes
 from npslam_cli.io.artifacts import MapResult
 from npslam_cli.progress import Progress
@@ -91,6 +99,7 @@ def run_np_graph(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: P
         return finish(p, poses, assign, {}, {}, alpha, ev, "np-graph", hist.rows, hist.tabs)
     w0, _ = p.world(poses)
     log_p0 = base_log_density(w0, cfg.base_margin)
+    dead_reckoning = poses
     # 1. tracklets (and the noise they show, iterated with them: noise.estimate_noise)
     t0 = time.perf_counter()
     stated = p
@@ -124,6 +133,7 @@ def run_np_graph(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: P
     # 3+. batch refinement: solve, merge, re-associate, class posterior, prune
     sol: Solution | None = None
     settled = moved = False
+    refits = 0
     seen = {_state(assign, keep)}
     for it in range(3, cfg.max_iters + 1):  # iterations 0-2 were the levels above
         if progress:
@@ -149,6 +159,13 @@ def run_np_graph(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: P
                  time.perf_counter() - t0, n_moved(prev, assign))
         if same_partition(prev, assign):
             settled = _same_inliers(prev, prev_keep, assign, keep)
+            if settled and noise.estimated and refits < ASSOCIATION_ROUNDS:
+                again = _measurements_again(stated, dead_reckoning, tr, prune_false_positives(assign, keep), cfg, noise)
+                if not agree(again, noise, REASSOCIATE):  # the measurements' noise its passes show is another
+                    noise, refits, settled = again, refits + 1, False
+                    p = with_noise(stated, noise, tr.of)
+                    seen = {_state(assign, keep)}
+                    continue
             break
         if _state(assign, keep) in seen:  # back in an association it has been in: a cycle, with no fixed point
             break
@@ -193,6 +210,21 @@ def _robust_passes(p: Problem, sol: Solution, inliers: np.ndarray, passes: np.nd
             break
         last = w
     return q, sol
+
+
+def _measurements_again(stated: Problem, poses: np.ndarray, tr: Tracklets, assign: np.ndarray, cfg: OptimizeConfig,
+                        noise: NoiseEstimate) -> NoiseEstimate:
+    """`noise` with the measurements' components (each class's scale, the error a pass shares) fitted again on the
+    pairs of a settled association (`estimate_with_closures`): the refinement joins passes the incremental level
+    left apart, and their pairs are what shows the error a pass shares (the kitchen with drift: 80 pairs after step
+    2, the component not supported at 0.37 standard errors per estimate; after the refinement 0.19). The odometry
+    stays the solved graph's business (`refine_odometry`)."""
+    again = estimate_with_closures(stated, poses, tr, assign, cfg, noise.frame_offset, noise.offset_gain)
+    if not again.estimated:
+        return noise
+    return replace(noise, meas_sigma=again.meas_sigma, class_meas_sigma=again.class_meas_sigma,
+                   class_scale=again.class_scale, look_scale=again.look_scale, clearly_below=again.clearly_below,
+                   rounds=noise.rounds + 1)
 
 
 def _state(assign: np.ndarray, keep: dict[int, bool]) -> bytes:

@@ -167,9 +167,10 @@ def run_np_graph(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: P
                     seen = {_state(assign, keep)}
                     continue
             break
-        if _state(assign, keep) in seen:  # back in an association it has been in: a cycle, with no fixed point
+        state = _state(assign, keep)
+        if state in seen:  # back in an association it has been in: a cycle, with no fixed point
             break
-        seen.add(_state(assign, keep))
+        seen.add(state)
     # the map: the Gaussian MAP given the final association (the last solve's, when nothing changed after it)
     t0 = time.perf_counter()
     reuse = sol is not None and settled and not moved

@@ -10,7 +10,11 @@ test use the *relative* covariance of the pairing, r = l_j - (R_ref o + t_ref):
     Cov(r_a, r_b) = P(l_a, l_b) - P(l_a, x_b) J_b^T - J_a P(x_a, l_b) + J_a P(x_a, x_b) J_b^T
 
 from one joint marginal over every reference pose and candidate object of the group (ISAM2's
-Bayes tree), so shared drift is counted once. Objects left out of the graph (likely false
+Bayes tree), so shared drift is counted once. That joint marginal costs what the Bayes tree's depth costs per object asked
+for, so the candidates are first cut with an upper bound on each pairing's relative covariance, and the
+tightest is held from the last group the object was in (`held_bound`): the exact joint marginal of the object
+and that group's reference pose, carried to the look's pose by the odometry between them. Data added since
+only shrinks a marginal, so the bound cuts only pairings the exact gate would refuse. Objects left out of the graph (likely false
 positives, or seen too little) are not in the map: they are matched with their own noise only
 (no drift, no cross terms), so they never close a loop.
 """
@@ -34,6 +38,9 @@ if TYPE_CHECKING:
 # Objects are prefiltered on where they were when last read (`_Replay.positions`): this much (m) is
 # allowed for the map's corrections since then; the test itself uses their position now.
 MARGIN = 1.0
+# `held_bound`'s allowance for what its model leaves out (relinearization since the marginal was taken, odometry
+# steps whose noise the drift model states as the log's one noise); the pairings it cuts are far outside the gate
+HELD_SAFETY = 2.0
 
 
 def jacobian(planar: bool, R: np.ndarray, o: np.ndarray) -> np.ndarray:
@@ -42,6 +49,42 @@ def jacobian(planar: bool, R: np.ndarray, o: np.ndarray) -> np.ndarray:
         return np.column_stack([R[:2, :2], R[:2, :2] @ np.array([-o[1], o[0]])])
     sk = np.array([[0.0, -o[2], o[1]], [o[2], 0.0, -o[0]], [-o[1], o[0], 0.0]])
     return np.hstack([-R @ sk, R])
+
+
+def jacobians(planar: bool, R: np.ndarray, o: np.ndarray) -> np.ndarray:
+    """`jacobian` for stacks R (m, d, d) and o (m, d)."""
+    if planar:
+        return np.concatenate([R, (R @ np.stack([-o[:, 1], o[:, 0]], axis=1)[:, :, None])], axis=2)
+    sk = np.zeros((len(o), 3, 3))
+    sk[:, 0, 1], sk[:, 0, 2], sk[:, 1, 2] = -o[:, 2], o[:, 1], -o[:, 0]
+    sk = sk - np.transpose(sk, (0, 2, 1))
+    return np.concatenate([-R @ sk, R], axis=2)
+
+
+def held_bound(rp: ReplayState, ids: np.ndarray, rf: int, wm: np.ndarray, o2: float) -> np.ndarray:
+    """Upper bounds on the largest eigenvalue of Cov(l_k - w) for the objects `ids` and a point w (world mean
+    wm, at distance sqrt(o2) from pose rf), from the joint marginal of l_k and the reference pose c of the last
+    group l_k was a candidate in (inf where it was in none):
+
+        Cov(l_k - w) <= A P(c, l_k) A^T + V(c -> rf),   A = [-J_c(w), I],
+
+    with J_c(w) the Jacobian of the point w rigidly attached to pose c, and V the variance the odometry alone
+    adds from c to rf (`Drift.point_variance`). It is the exact marginal of a graph with less information than
+    today's: the one of that group plus the odometry since, so it is an upper bound in the linearized model."""
+    ix, d = rp.ix, rp.d
+    out = np.full(len(ids), np.inf)
+    rc = ix.rel_rf[ids]
+    has = rc >= 0
+    if not has.any():
+        return out
+    rc = rc[has]
+    T = rp.pose_matrices(rc)
+    R, tc = T[:, :d, :d], T[:, :d, 3]
+    o = np.einsum("nji,nj->ni", R, wm[None, :] - tc)  # w in each pose c's frame
+    A = np.concatenate([-jacobians(rp.p.planar, R, o), np.broadcast_to(np.eye(d), (len(rc), d, d))], axis=2)
+    C = A @ ix.rel_P[ids[has]] @ np.transpose(A, (0, 2, 1))
+    out[has] = HELD_SAFETY * (np.linalg.eigvalsh(C)[:, -1] + rp.drift.point_variance(rc, rf, o2))
+    return out
 
 
 def look(rp: ReplayState, t: int, upto: int) -> Look:
@@ -62,6 +105,9 @@ def look(rp: ReplayState, t: int, upto: int) -> Look:
     o = Tr[:3, :3].T @ (np.append(wm, 0.0) if d == 2 else wm) - Tr[:3, :3].T @ Tr[:3, 3]
     Jx = jacobian(rp.p.planar, Tr[:3, :3], o)
     cn = class_new(rp.alpha, e)
+    post0 = class_posterior(rp.alpha, e)[0][0]
+    false_alone = bool(post0 > cfg.tau)
+    pruned = False
     cand: list[int] = []
     prior: list[float] = []
     ix, K = rp.ix, len(rp.objects)
@@ -79,19 +125,27 @@ def look(rp: ReplayState, t: int, upto: int) -> Look:
         solved = ix.solved[ids]
         drift = np.asarray(rp.drift.variance(ix.last[ids], rf)) + ix.local_var[ids]
         bound = np.where(solved, np.minimum(drift, 2.0 * (lever * px + ix.bound[ids])), ix.local_var[ids])
-        bound = bound + float(np.trace(Cm)) + cfg.local_sigma**2
+        extra = float(np.trace(Cm)) + cfg.local_sigma**2
+        bound = bound + extra
+        # the held bound only for a look that may close a loop (a likely false positive is tested on local noise)
+        held = bound if false_alone else np.where(solved, np.minimum(bound, held_bound(rp, ids, rf, wm, float(o @ o))
+                                                                     + extra), bound)
         r2 = ((rp.positions()[ids] - wm) ** 2).sum(axis=1)
         reach = np.sqrt(rp.thresh * bound) + MARGIN
         near = r2 <= reach**2
-        for k, cjk, bk in zip(ids[near].tolist(), cj_all[near].tolist(), bound[near].tolist(), strict=True):
+        held_near = r2 <= (np.sqrt(rp.thresh * held) + MARGIN) ** 2
+        for k, cjk, bk, hk, hn in zip(ids[near].tolist(), cj_all[near].tolist(), bound[near].tolist(),
+                                      held[near].tolist(), held_near[near].tolist(), strict=True):
             ob = rp.objects[k]
-            if ob.frames & frames:
+            if ob.frames & frames or (not hn and pruned):
                 continue
             r = rp.position(k) - wm
-            if float(r @ r) <= rp.thresh * bk:
+            q = float(r @ r)
+            if hn and q <= rp.thresh * hk:
                 cand.append(k)
                 prior.append(float(crp_join(np.array([ob.n_tracklets]))[0] + cjk))
-    post0 = class_posterior(rp.alpha, e)[0][0]
+            elif q <= rp.thresh * bk:
+                pruned = True  # a candidate before the held bound: the look is decided with the group as before
     new = crp_new(cfg.dp_concentration) + rp.log_p0 + cn
     miss0 = 0.0
     if rp.negative:
@@ -99,7 +153,23 @@ def look(rp: ReplayState, t: int, upto: int) -> Look:
         # detected nothing there was missed in each of them (`negative`)
         n = int(rp.view().misses(wm[None, :2], np.arange(max(min(frames) - cfg.pass_gap, 0)))[0])
         miss0 = float(log_missed(post0, n, rp.p.p_detect)) if n else 0.0  # type: ignore[arg-type]
-    return Look(t, upto, wm, Cm, rf, Jx, frames, new + miss0, cand, np.array(prior), bool(post0 > cfg.tau), miss0)
+    return Look(t, upto, wm, Cm, rf, Jx, frames, new + miss0, cand, np.array(prior), false_alone, miss0,
+                pruned)
+
+
+def hold(rp: ReplayState, looks: list[Look], pairs: list[tuple[int, int]], P: np.ndarray, col_x: dict[int, int],
+         col_l: dict[int, int]) -> None:
+    """Keep each solved candidate's joint marginal with its latest reference pose of the group (`held_bound`)."""
+    d, dp = rp.d, 3 if rp.p.planar else 6
+    latest: dict[int, int] = {}
+    for n, c in pairs:
+        k = looks[n].cand[c]
+        if k in col_l:
+            latest[k] = max(latest.get(k, -1), looks[n].rf)
+    for k, f in latest.items():
+        idx = np.r_[col_x[f]:col_x[f] + dp, col_l[k]:col_l[k] + d]
+        rp.ix.rel_P[k] = P[np.ix_(idx, idx)]
+        rp.ix.rel_rf[k] = f
 
 
 def group(rp: ReplayState, looks: list[Look], thresh: float | None = None,
@@ -134,6 +204,7 @@ def group(rp: ReplayState, looks: list[Look], thresh: float | None = None,
                 G[b * d:(b + 1) * d, b * d:(b + 1) * d] = rp.local_variance(k) * np.eye(d)
     else:
         P = rp.g.joint_covariance(refs, in_graph) if D else np.zeros((0, 0))
+        hold(rp, looks, pairs, P, col_x, col_l)
         As = csr_matrix(A)  # each row touches one object and one pose: A P A^T in O(nnz(A) D), not O(rows D^2)
         G = np.asarray(As @ (As @ P).T) + loose
         G = 0.5 * (G + G.T)

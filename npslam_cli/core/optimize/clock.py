@@ -13,10 +13,10 @@ from __future__ import annotations
 from dataclasses import replace
 
 import numpy as np
-from scipy.stats import chi2
 
 from npslam_cli.core.optimize.pairs import drift_components, in_time_order, tracklet_pairs
 from npslam_cli.core.optimize.problem import Problem
+from npslam_cli.core.optimize.scores import chi2
 
 PairNoise = tuple[dict[str, float], float, float] | None  # class variance scales, odometry sigmas (None: no estimate)
 

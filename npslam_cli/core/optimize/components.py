@@ -25,10 +25,10 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 
 import numpy as np
-from scipy.stats import chi2
 
 from npslam_cli.core.graph import PoseGraph
 from npslam_cli.core.optimize.noise import NoiseEstimate
+from npslam_cli.core.optimize.scores import chi2
 
 TRIM = 0.999  # factors beyond this chi-square bound (per their rows) are left out of the sums
 MAX_DENSE = 3e7  # poses x pose dim x objects x object dim above this: too large for the dense object columns

@@ -27,13 +27,13 @@ from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
-from scipy.stats import chi2
 
 from npslam_cli.config import OptimizeConfig
 from npslam_cli.core.optimize.clock import estimate_frame_offset, shift_frames
 from npslam_cli.core.optimize.looks import look_component, look_factor_covariances, look_shared_covariances
 from npslam_cli.core.optimize.pairs import closure_pairs, drift_components, in_time_order, tracklet_pairs
 from npslam_cli.core.optimize.problem import Problem
+from npslam_cli.core.optimize.scores import chi2
 from npslam_cli.core.optimize.tracklets import Tracklets, build_tracklets
 
 MIN_PAIRS = 30  # fewer than this and the stated noise is kept

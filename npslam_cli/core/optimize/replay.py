@@ -252,7 +252,7 @@ class _Replay:
         looks = [look(self, t, upto) for t, upto in ready]
         touched: set[int] = set()
         closures = 0
-        joint = [lk for lk in looks if lk.cand and not lk.false_alone]
+        joint = [lk for lk in looks if (lk.cand or lk.pruned) and not lk.false_alone]
         if joint:
             pend, G = group(self, joint)
             conflicts = {(a, b) for a in range(len(pend)) for b in range(a + 1, len(pend)) if pend[a].frames & pend[b].frames}
@@ -272,7 +272,7 @@ class _Replay:
         # positive never closes a loop: it joins an object only where it fits the map as it is, and never one
         # that this round already gave a detection in one of its frames.
         for lk in looks:
-            if not lk.cand or lk.false_alone:
+            if not (lk.cand or lk.pruned) or lk.false_alone:
                 k = NEW
                 if lk.cand:
                     pend1, G1 = group(self, [lk], self.gate, local_only=True)

@@ -93,6 +93,16 @@ class Drift:
         lever = n * (pb**2).sum(axis=-1) - 2.0 * (pb * s1).sum(axis=-1) + s2
         return np.asarray(n * self.vxy + self.vth * np.maximum(lever, 0.0))
 
+    def point_variance(self, a: np.ndarray, b: int, o2: float) -> np.ndarray:
+        """Isotropic variance of a point at distance sqrt(o2) from frame b, rigidly attached to it, relative to
+        frames a (an array), from the odometry between them alone: a heading error at step k moves the point by
+        e_k x (w - p_k), and |w - p_k|^2 <= 2 |p_b - p_k|^2 + 2 o2."""
+        lo, hi = np.minimum(a, b), np.maximum(a, b)
+        n = (hi - lo).astype(float)
+        pb = self.p[b]
+        lever = n * float(pb @ pb) - 2.0 * ((self.s1[hi] - self.s1[lo]) @ pb) + self.s2[hi] - self.s2[lo]
+        return np.asarray(n * self.vxy + 2.0 * self.vth * (np.maximum(lever, 0.0) + n * o2))
+
 
 def merge_log_odds(r: np.ndarray, S: np.ndarray, passes_a: int, passes_b: int, counts_a: np.ndarray,
                    counts_b: np.ndarray, alpha: np.ndarray, beta: float, log_p0: float) -> float:

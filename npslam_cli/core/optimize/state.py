@@ -48,6 +48,7 @@ class Look:
     prior: np.ndarray
     false_alone: bool  # its own label-0 posterior exceeds tau: a likely false positive
     miss0: float = 0.0  # the negative evidence (a) in new_score (`negative`)
+    pruned: bool = False  # candidates were cut by the held bound alone (`candidates.held_bound`): decided jointly
 
 
 class ReplayState(Protocol):

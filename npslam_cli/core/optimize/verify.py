@@ -14,9 +14,9 @@ from __future__ import annotations
 from dataclasses import replace
 
 import numpy as np
-from scipy.stats import chi2
 
 from npslam_cli.core.optimize.problem import Problem, Solution
+from npslam_cli.core.optimize.scores import chi2
 
 
 def undo_inconsistent(p: Problem, sol: Solution, assign: np.ndarray, passes: np.ndarray, local_sigma: float,

@@ -92,3 +92,36 @@ def test_the_held_bound_changes_no_decision(monkeypatch, scene):
     assert asked_cut <= asked_full
     if scene["preset"] == "tiles":
         assert asked_cut < 0.8 * asked_full, (asked_cut, asked_full)
+
+
+def test_the_path_bound_is_above_the_relative_marginal(monkeypatch):
+    """refine's gate on a pair of objects (`refine._path_bound`: one measurement of each, from the frames nearest
+    in time, and the odometry between them) is above the solved graph's relative covariance of every pair of
+    objects that never share a frame, on the paper's scene (planar) and the hand-held office (SE(3))."""
+    from npslam_cli.core.optimize import np_graph, refine
+
+    ratios: list[float] = []
+    merge = refine.merge_duplicates
+
+    def checking(p, sol, assign, keep, *args):
+        d = p.dim
+        kept = sorted(k for k, v in keep.items() if v and k in sol.locations)
+        drift = Drift(sol.poses[:, :d], p.sigma_xy, p.sigma_theta)
+        rows = {k: np.flatnonzero(assign == k) for k in kept}
+        for a in kept:
+            for b in kept:
+                ma, mb = rows[a], rows[b]
+                if a >= b or set(p.frame_index[ma].tolist()) & set(p.frame_index[mb].tolist()):
+                    continue
+                exact = np.linalg.eigvalsh(sol.graph.relative_object_covariance(a, b)[:d, :d])[-1]
+                var = [float(np.linalg.eigvalsh(p.factor_covs[m][:, :d, :d])[:, -1].max()) for m in (ma, mb)]
+                bound = refine._path_bound(drift, np.unique(p.frame_index[ma]), np.unique(p.frame_index[mb]), *var,
+                                           float((p.offset[mb] ** 2).sum(axis=1).max()))
+                ratios.append(exact / (bound / refine.PATH_SAFETY))
+        return merge(p, sol, assign, keep, *args)
+
+    monkeypatch.setattr(np_graph, "merge_duplicates", checking)
+    for scene in ({"preset": "paper", "seed": 0}, {"preset": "office3d", "seed": 0}):
+        log = simulate(SimulateConfig.model_validate(scene))
+        optimize(log, log.odometry, OptimizeConfig(method="np-graph", max_iters=4))
+    assert len(ratios) > 200 and max(ratios) < 1.0, (len(ratios), max(ratios))

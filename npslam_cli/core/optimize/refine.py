@@ -10,7 +10,10 @@ Bayes factor of one object over two is
     + log G(t_a + t_b) - log G(t_a) - log G(t_b) - log beta  (CRP over passes: t = tracklets)
     + log B(alpha + c_a + c_b) - log B(alpha + c_a) - log B(alpha + c_b) + log B(alpha)  (class)
 
-and a merge is taken when it exceeds `closure_log_odds` and the two never share a frame.
+and a merge is taken when it exceeds `closure_log_odds` and the two never share a frame. Pairs are gated at
+`merge_gate` on upper bounds of their relative covariance before any is asked of the graph: twice the sum of
+their absolute marginals, and a path through the graph (`_path_bound`): one measurement of each object, from the
+two frames nearest in time, and the odometry between those frames.
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ from scipy.spatial import cKDTree
 from npslam_cli.config import OptimizeConfig
 from npslam_cli.core.class_model import class_posterior
 from npslam_cli.core.optimize.problem import Problem, Solution
-from npslam_cli.core.optimize.scores import chi2, merge_log_odds
+from npslam_cli.core.optimize.scores import Drift, chi2, merge_log_odds
 from npslam_cli.timing import timed
 
 
@@ -36,6 +39,23 @@ def keep_flags(assign: np.ndarray, ev: np.ndarray, alpha: np.ndarray, cfg: Optim
     sizes = np.bincount(assign, minlength=K)
     post = class_posterior(alpha, counts)
     return {k: bool(sizes[k] > 0 and post[k, 0] <= cfg.tau and sizes[k] >= cfg.min_measurements) for k in range(K)}
+
+
+PATH_SAFETY = 2.0  # `_path_bound`'s allowance for linearization (the bearing-range factors, the drift's levers)
+
+
+def _path_bound(drift: Drift, fa: np.ndarray, fb: np.ndarray, va: float, vb: float, ob: float) -> float:
+    """An upper bound on the largest eigenvalue of Cov(l_a - l_b): l_a - l_b = (l_a - w_a) + (w_a - w_b) + (w_b - l_b)
+    with w_a, w_b the points one measurement of each puts them at, from frames f (of a) and g (of b) nearest in
+    time. Each measurement's factor alone bounds its term (va, vb: the largest variance of any of the object's
+    factors), the odometry between f and g alone the middle one (`Drift.point_variance`, ob the largest squared
+    range of b's measurements): a graph with less information than the solved one."""
+    i = np.searchsorted(fb, fa)
+    lo, hi = fb[np.maximum(i - 1, 0)], fb[np.minimum(i, len(fb) - 1)]
+    g = np.where(np.abs(lo - fa) <= np.abs(hi - fa), lo, hi)  # each frame of a's nearest of b's
+    n = int(np.argmin(np.abs(g - fa)))
+    chain = float(drift.point_variance(fa[n:n + 1], int(g[n]), ob)[0])
+    return PATH_SAFETY * (np.sqrt(va) + np.sqrt(chain) + np.sqrt(vb)) ** 2
 
 
 @timed("moves")
@@ -55,6 +75,10 @@ def merge_duplicates(p: Problem, sol: Solution, assign: np.ndarray, keep: dict[i
     frames = {k: set(p.frame_index[members[k]].tolist()) for k in kept}
     n_pass = {k: len(np.unique(passes[members[k]])) for k in kept}
     pos = np.stack([sol.locations[k][:d] for k in kept])
+    drift = Drift(sol.poses[:, :d], p.sigma_xy, p.sigma_theta)
+    fr = {k: np.unique(p.frame_index[members[k]]) for k in kept}
+    var = {k: float(np.linalg.eigvalsh(p.factor_covs[members[k]][:, :d, :d])[:, -1].max()) for k in kept}
+    rng2 = {k: float((p.offset[members[k]] ** 2).sum(axis=1).max()) for k in kept}
     _, pm = sol.graph.marginal_covariances([], kept)
     big = np.array([float(np.linalg.eigvalsh(pm[k][:d, :d])[-1]) for k in kept])
     thresh = chi2.ppf(cfg.merge_gate, d)
@@ -65,6 +89,8 @@ def merge_duplicates(p: Problem, sol: Solution, assign: np.ndarray, keep: dict[i
         a, b = kept[n], kept[m]
         r = pos[n] - pos[m]
         if label[a] != label[b] or float(r @ r) > thresh * 2.0 * (big[n] + big[m]) or frames[a] & frames[b]:
+            continue
+        if float(r @ r) > thresh * _path_bound(drift, fr[a], fr[b], var[a], var[b], rng2[b]):
             continue
         S = sol.graph.relative_object_covariance(a, b)[:d, :d] + cfg.local_sigma**2 * np.eye(d)
         bf = merge_log_odds(r, S, n_pass[a], n_pass[b], counts[a], counts[b], alpha, cfg.dp_concentration, log_p0)

@@ -97,7 +97,8 @@ def test_the_held_bound_changes_no_decision(monkeypatch, scene):
 def test_the_path_bound_is_above_the_relative_marginal(monkeypatch):
     """refine's gate on a pair of objects (`refine._path_bound`: one measurement of each, from the frames nearest
     in time, and the odometry between them) is above the solved graph's relative covariance of every pair of
-    objects that never share a frame, on the paper's scene (planar) and the hand-held office (SE(3))."""
+    objects that never share a frame, on the paper's scene (planar) and the hand-held office (SE(3)); and the
+    relative covariances of many pairs from one joint marginal are each pair's own."""
     from npslam_cli.core.optimize import np_graph, refine
 
     ratios: list[float] = []
@@ -108,6 +109,9 @@ def test_the_path_bound_is_above_the_relative_marginal(monkeypatch):
         kept = sorted(k for k, v in keep.items() if v and k in sol.locations)
         drift = Drift(sol.poses[:, :d], p.sigma_xy, p.sigma_theta)
         rows = {k: np.flatnonzero(assign == k) for k in kept}
+        some = [(a, b) for a in kept[:6] for b in kept[:6] if a < b]  # one joint marginal for many pairs: the same
+        for (a, b), C in zip(some, sol.graph.relative_object_covariances(some), strict=True):
+            np.testing.assert_allclose(C, sol.graph.relative_object_covariance(a, b), rtol=1e-6, atol=1e-12)
         for a in kept:
             for b in kept:
                 ma, mb = rows[a], rows[b]

@@ -198,6 +198,17 @@ class PoseGraph:
             m = self._marginals_now()
             return ({i: m.marginalCovariance(X(i)) for i in poses}, {k: m.marginalCovariance(L(k)) for k in objects})
 
+    def relative_object_covariances(self, pairs: list[tuple[int, int]]) -> list[np.ndarray]:
+        """`relative_object_covariance` of every pair, from one joint marginal over all their objects (gtsam
+        eliminates the graph once with them last, where each pair on its own walks the Bayes tree from its root)."""
+        keys = sorted({k for ab in pairs for k in ab})
+        if len(keys) < 3:
+            return [self.relative_object_covariance(a, b) for a, b in pairs]
+        with part("marginals"):
+            jm = self._marginals_now().jointMarginalCovariance(gtsam.KeyVector([L(k) for k in keys]))
+            return [np.asarray(jm.at(L(a), L(a)) + jm.at(L(b), L(b)) - jm.at(L(a), L(b)) - jm.at(L(b), L(a)))
+                    for a, b in pairs]
+
     def relative_object_covariance(self, a: int, b: int) -> np.ndarray:
         """Covariance of the difference of objects a and b (from their joint marginal)."""
         with part("marginals"):

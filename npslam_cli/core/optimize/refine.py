@@ -83,6 +83,7 @@ def merge_duplicates(p: Problem, sol: Solution, assign: np.ndarray, keep: dict[i
     big = np.array([float(np.linalg.eigvalsh(pm[k][:d, :d])[-1]) for k in kept])
     thresh = chi2.ppf(cfg.merge_gate, d)
     pairs = []
+    asked: list[tuple[int, int, np.ndarray]] = []
     # the gate r^2 <= thresh * 2 (big_a + big_b) for every pair at once: a k-d tree at the largest reach, then exact
     reach = float(np.sqrt(thresh * 4.0 * big.max()))
     for n, m in sorted(cKDTree(pos).query_pairs(reach)):
@@ -92,7 +93,10 @@ def merge_duplicates(p: Problem, sol: Solution, assign: np.ndarray, keep: dict[i
             continue
         if float(r @ r) > thresh * _path_bound(drift, fr[a], fr[b], var[a], var[b], rng2[b]):
             continue
-        S = sol.graph.relative_object_covariance(a, b)[:d, :d] + cfg.local_sigma**2 * np.eye(d)
+        asked.append((a, b, r))
+    covs = sol.graph.relative_object_covariances([(a, b) for a, b, _ in asked])
+    for (a, b, r), C in zip(asked, covs, strict=True):
+        S = C[:d, :d] + cfg.local_sigma**2 * np.eye(d)
         bf = merge_log_odds(r, S, n_pass[a], n_pass[b], counts[a], counts[b], alpha, cfg.dp_concentration, log_p0)
         if bf > cfg.closure_log_odds:
             pairs.append((-bf, a, b))

@@ -19,6 +19,7 @@ from npslam_cli.core.optimize.negative import MAX_UNSEEN, Evidence, View
 from npslam_cli.core.optimize.problem import base_log_density, solve, solve_incremental
 from npslam_cli.core.optimize.scores import Drift, merge_log_odds
 from npslam_cli.core.optimize.tracklets import build_tracklets
+from npslam_cli.core.optimize.view import PoseSketch
 from npslam_cli.io.artifacts import MapResult, MeasurementLog
 from npslam_cli.reporting.metrics import evaluate
 from npslam_cli.sources.simulate import noisy_odometry, simulate
@@ -105,15 +106,17 @@ def _stub_replay(T: np.ndarray, dets: list[tuple[int, np.ndarray]], sensor_range
     world = np.array([np.append(w, 0.0) for _, w in dets]).reshape(-1, 3)
     offset = np.einsum("nji,nj->ni", T[frame_index, :3, :3], world - T[frame_index, :3, 3])
     p = SimpleNamespace(sensor_range=sensor_range, sensor_fov=np.radians(70.0), p_detect=p_detect,
-                        frame_index=frame_index, offset=offset, planar=True)
+                        frame_index=frame_index, offset=offset, planar=True, odometry=np.zeros((len(T), 7)))
     objects = objects or {}
     counts = np.zeros((max(objects, default=0) + 1, 2))
     counts[:, 1] = 200.0
     rp = SimpleNamespace(p=p, now=len(T), g=SimpleNamespace(solved_pose_matrices=lambda n: T[:n]),
+                         pose_matrices=lambda frames: T[frames],
                          cfg=SimpleNamespace(pass_gap=10), alpha=np.array([0.5, 1.0]),
                          ev=np.tile([0.0, 1.0], (len(dets), 1)), position=lambda k: objects[k],
                          ix=SimpleNamespace(counts=counts))
-    rp.view = lambda: View(rp)
+    sketch = PoseSketch(p)
+    rp.view = lambda: View(rp, sketch)
     return rp
 
 
@@ -122,7 +125,7 @@ def test_negative_view_counts_misses():
     view, beyond the range, or detected in every frame: none; misses are capped at MAX_UNSEEN."""
     T = _planar_poses(np.tile([0.0, 0.0, 0.0], (12, 1)))
     rp = _stub_replay(T, [(f, np.array([3.0, 0.1])) for f in range(7)] + [(f, np.array([2.0, 0.0])) for f in range(12)])
-    view = View(rp)
+    view = rp.view()
     pts = np.array([[3.0, 0.0], [3.0, 3.0], [9.5, 0.0], [2.0, 0.0]])
     assert view.misses(pts, np.arange(10)).tolist() == [3, 0, 0, 0]
     assert view.misses(pts[:1], np.arange(12)).tolist() == [MAX_UNSEEN]

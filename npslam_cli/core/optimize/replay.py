@@ -20,7 +20,7 @@ from npslam_cli.core.optimize.problem import Problem
 from npslam_cli.core.optimize.scores import Drift, chi2
 from npslam_cli.core.optimize.state import MapObject
 from npslam_cli.core.optimize.tracklets import Tracklets
-from npslam_cli.core.optimize.view import View
+from npslam_cli.core.optimize.view import PoseSketch, View
 
 RECENT = 500  # frames: solved objects seen this recently are read again after every update (positions)
 FULL_REFRESH = 25  # updates: every object's position is read again this often
@@ -57,6 +57,7 @@ class _Replay:
         self.closures = self.deferred_new = self.merged = 0
         self._T: dict[int, np.ndarray] = {}
         self._view: View | None = None  # for the negative evidence
+        self._sketch = PoseSketch(p)
         # negative evidence needs a planar sensor model (range, field of view, detection chance)
         self.negative = bool(p.planar and p.p_detect is not None and p.sensor_range and p.sensor_fov)
         self._pos: dict[int, np.ndarray] = {}
@@ -84,6 +85,7 @@ class _Replay:
         self.g.update(extra_steps)
         self._T, self._pos = {}, {}
         self._view = None
+        self._sketch.updates += 1
         for k in self._unsolved_in_graph:
             self.ix.solved[k] = True
         self._unsolved_in_graph = set()
@@ -98,7 +100,7 @@ class _Replay:
     def view(self) -> View:
         """Solved poses and detections for the negative evidence (`negative`), read once per update."""
         if self._view is None:
-            self._view = View(self)
+            self._view = View(self, self._sketch)
         return self._view
 
     def world(self, dets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

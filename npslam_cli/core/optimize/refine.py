@@ -84,14 +84,18 @@ def merge_duplicates(p: Problem, sol: Solution, assign: np.ndarray, keep: dict[i
     thresh = chi2.ppf(cfg.merge_gate, d)
     pairs = []
     asked: list[tuple[int, int, np.ndarray]] = []
-    # the gate r^2 <= thresh * 2 (big_a + big_b) for every pair at once: a k-d tree at the largest reach, then exact
+    # the gate r^2 <= thresh * 2 (big_a + big_b) for every pair at once: a k-d tree at the largest reach, the
+    # labels and that gate in numpy, then the frames and the path bound on the pairs left
     reach = float(np.sqrt(thresh * 4.0 * big.max()))
-    for n, m in sorted(cKDTree(pos).query_pairs(reach)):
+    nm = cKDTree(pos).query_pairs(reach, output_type="ndarray").reshape(-1, 2)
+    nm = nm[np.lexsort((nm[:, 1], nm[:, 0]))]
+    lab = np.array([label[k] for k in kept])
+    r2 = ((pos[nm[:, 0]] - pos[nm[:, 1]]) ** 2).sum(axis=1)
+    nm = nm[(lab[nm[:, 0]] == lab[nm[:, 1]]) & (r2 <= thresh * 2.0 * (big[nm[:, 0]] + big[nm[:, 1]]))]
+    for n, m in nm.tolist():
         a, b = kept[n], kept[m]
         r = pos[n] - pos[m]
-        if label[a] != label[b] or float(r @ r) > thresh * 2.0 * (big[n] + big[m]) or frames[a] & frames[b]:
-            continue
-        if float(r @ r) > thresh * _path_bound(drift, fr[a], fr[b], var[a], var[b], rng2[b]):
+        if frames[a] & frames[b] or float(r @ r) > thresh * _path_bound(drift, fr[a], fr[b], var[a], var[b], rng2[b]):
             continue
         asked.append((a, b, r))
     covs = sol.graph.relative_object_covariances([(a, b) for a, b, _ in asked])

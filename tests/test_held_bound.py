@@ -15,13 +15,17 @@ from npslam_cli.core.optimize.scores import Drift
 from npslam_cli.sources.simulate import simulate
 
 
-@pytest.mark.parametrize(("a", "b"), [(0, 80), (30, 80), (80, 20), (50, 51)])
-def test_point_variance_bounds_a_chain(a, b):
+@pytest.mark.parametrize(("a", "b", "o", "sxy", "sth", "step"), [
+    (0, 80, (1.5, -0.8), 0.03, 0.02, 0.2), (30, 80, (1.5, -0.8), 0.03, 0.02, 0.2), (80, 20, (1.5, -0.8), 0.03, 0.02, 0.2),
+    (50, 51, (1.5, -0.8), 0.03, 0.02, 0.2), (51, 50, (0.0, 0.0), 0.03, 0.02, 0.2), (52, 50, (0.0, 0.0), 1e-3, 0.05, 1.0),
+    (51, 50, (0.0, 0.0), 1e-3, 0.05, 1.0), (50, 52, (0.0, 0.0), 1e-3, 0.05, 1.0)])
+def test_point_variance_bounds_a_chain(a, b, o, sxy, sth, step):
     """For a point rigidly attached to frame b of a curved odometry chain, gtsam's marginal of the point with
-    frame a held fixed stays below `Drift.point_variance(a, b, |o|^2)`, and within 4x of it."""
-    n, sxy, sth = 81, 0.03, 0.02
+    frame a held fixed stays below `Drift.point_variance(a, b, |o|^2)`, and within 12x of it; forward and backward
+    chains, short ones where the heading's pivot matters most."""
+    n = 81
     th = np.cumsum(np.full(n, 0.04))
-    xy = np.cumsum(np.column_stack([0.2 * np.cos(th), 0.2 * np.sin(th)]), axis=0)
+    xy = np.cumsum(np.column_stack([step * np.cos(th), step * np.sin(th)]), axis=0)
     graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
     poses = [gtsam.Pose2(x, y, t) for (x, y), t in zip(xy, th, strict=True)]
     for i, p in enumerate(poses):
@@ -31,12 +35,12 @@ def test_point_variance_bounds_a_chain(a, b):
         graph.add(gtsam.BetweenFactorPose2(i, i + 1, poses[i].between(poses[i + 1]), noise))
     graph.add(gtsam.PriorFactorPose2(a, poses[a], gtsam.noiseModel.Isotropic.Sigma(3, 1e-9)))
     P = gtsam.Marginals(graph, values).marginalCovariance(b)
-    o = np.array([1.5, -0.8])  # the point in frame b
+    o = np.array(o)  # the point in frame b
     R = poses[b].rotation().matrix()
     J = np.column_stack([R, R @ np.array([-o[1], o[0]])])
     exact = float(np.linalg.eigvalsh(J @ P @ J.T)[-1])
     bound = float(Drift(xy, sxy, sth).point_variance(np.array([a]), b, float(o @ o))[0])
-    assert exact <= bound <= 4.0 * exact, (exact, bound)
+    assert exact <= bound <= 12.0 * exact, (exact, bound)
 
 
 def _run(log, monkeypatch, cut: bool):
@@ -53,7 +57,7 @@ def _run(log, monkeypatch, cut: bool):
     hold, held = candidates.hold, candidates.held_bound
 
     def checking(rp, looks, pairs, P, col_x, col_l):
-        d, dp = rp.d, 3
+        d, dp = rp.d, 3 if rp.p.planar else 6
         for n, c in pairs:
             lk, k = looks[n], looks[n].cand[c]
             if k not in col_l or rp.ix.rel_rf[k] < 0:
@@ -62,7 +66,7 @@ def _run(log, monkeypatch, cut: bool):
             idx = np.r_[col_x[lk.rf]:col_x[lk.rf] + dp, col_l[k]:col_l[k] + d]
             exact = np.linalg.eigvalsh(A @ P[np.ix_(idx, idx)] @ A.T)[-1]
             T = rp.pose_matrices(np.array([lk.rf]))[0]
-            o = T[:2, :2].T @ (lk.wm - T[:2, 3])
+            o = T[:d, :d].T @ (lk.wm - T[:d, 3])
             ratios.append(exact / (held(rp, np.array([k]), lk.rf, lk.wm, float(o @ o))[0] / candidates.HELD_SAFETY))
         hold(rp, looks, pairs, P, col_x, col_l)
 
@@ -75,16 +79,19 @@ def _run(log, monkeypatch, cut: bool):
     return res, sum(asked), np.array(ratios)
 
 
-@pytest.mark.parametrize("scene", [{"preset": "aliasing", "seed": 0}, {"preset": "tiles", "tiles": 3, "seed": 0}])
+@pytest.mark.parametrize("scene", [{"preset": "aliasing", "seed": 0}, {"preset": "tiles", "tiles": 3, "seed": 0},
+                                   {"preset": "office3d", "seed": 0}])
 def test_the_held_bound_changes_no_decision(monkeypatch, scene):
-    """On the aliasing office (rows of identical chairs, loops) and three tiles of the tiled scene: the held bound
-    is above the exact relative covariances it was checked against (within relinearization), the map is the
-    same bit for bit with and without cutting by it, and on the tiles the Bayes tree is asked for a third fewer
-    objects (the aliasing office is too small for the absolute bounds to be loose)."""
+    """On the aliasing office (rows of identical chairs, loops), three tiles of the tiled scene and the hand-held
+    office (SE(3)): the held bound is above the exact relative covariance of every pairing with a held marginal
+    (all of them tested, none cut), the map is the same bit for bit with and without cutting by it, and on the
+    tiles the Bayes tree is asked for a third fewer objects (the offices are too small for the absolute bounds to
+    be loose)."""
     log = simulate(SimulateConfig.model_validate(scene))
-    cut, asked_cut, ratios = _run(log, monkeypatch, cut=True)
-    full, asked_full, _ = _run(log, monkeypatch, cut=False)
-    # the linearized model's bound, up to relinearization since it was held (HELD_SAFETY allows for 2x)
+    cut, asked_cut, _ = _run(log, monkeypatch, cut=True)
+    full, asked_full, ratios = _run(log, monkeypatch, cut=False)
+    # the linearized model's bound without HELD_SAFETY: above the exact one up to the relinearization since it was
+    # held (the largest ratios, 1.003-1.006, are of marginals held at the same reference pose; the factor is 1.5)
     assert len(ratios) > 50 and ratios.max() <= 1.05 and np.quantile(ratios, 0.99) < 1.0, (len(ratios), ratios.max())
     np.testing.assert_array_equal(cut.associations.to_numpy(), full.associations.to_numpy())
     np.testing.assert_array_equal(cut.poses.to_numpy(), full.poses.to_numpy())

@@ -38,9 +38,9 @@ if TYPE_CHECKING:
 # Objects are prefiltered on where they were when last read (`_Replay.positions`): this much (m) is
 # allowed for the map's corrections since then; the test itself uses their position now.
 MARGIN = 1.0
-# `held_bound`'s allowance for what its model leaves out (relinearization since the marginal was taken, odometry
-# steps whose noise the drift model states as the log's one noise); the pairings it cuts are far outside the gate
-HELD_SAFETY = 2.0
+# `held_bound`'s allowance for what its linearized model leaves out (relinearization since the marginal was taken,
+# the drift's lever arms taken on the dead-reckoned poses); the pairings it cuts are far outside the gate
+HELD_SAFETY = 1.5
 
 
 def jacobian(planar: bool, R: np.ndarray, o: np.ndarray) -> np.ndarray:
@@ -64,13 +64,14 @@ def jacobians(planar: bool, R: np.ndarray, o: np.ndarray) -> np.ndarray:
 def held_bound(rp: ReplayState, ids: np.ndarray, rf: int, wm: np.ndarray, o2: float) -> np.ndarray:
     """Upper bounds on the largest eigenvalue of Cov(l_k - w) for the objects `ids` and a point w (world mean
     wm, at distance sqrt(o2) from pose rf), from the joint marginal of l_k and the reference pose c of the last
-    group l_k was a candidate in (inf where it was in none):
+    group l_k was a candidate in (inf where it was in none). With w_c the point w rigidly attached to pose c,
+    l_k - w = (l_k - w_c) + (w_c - w), and standard deviations add (Minkowski):
 
-        Cov(l_k - w) <= A P(c, l_k) A^T + V(c -> rf),   A = [-J_c(w), I],
+        lambda_max Cov(l_k - w) <= (sqrt(lambda_max A P(c, l_k) A^T) + sqrt(V(c, rf)))^2,   A = [-J_c(w), I],
 
-    with J_c(w) the Jacobian of the point w rigidly attached to pose c, and V the variance the odometry alone
-    adds from c to rf (`Drift.point_variance`). It is the exact marginal of a graph with less information than
-    today's: the one of that group plus the odometry since, so it is an upper bound in the linearized model."""
+    J_c(w) the Jacobian of w_c in pose c. The first term is the marginal of that group's graph, which today's
+    graph only adds information to; V bounds the relative pose of c and rf by the odometry between them alone
+    (`Drift.point_variance`). Both are bounds in the linearized model; HELD_SAFETY allows for the rest."""
     ix, d = rp.ix, rp.d
     out = np.full(len(ids), np.inf)
     rc = ix.rel_rf[ids]
@@ -83,7 +84,8 @@ def held_bound(rp: ReplayState, ids: np.ndarray, rf: int, wm: np.ndarray, o2: fl
     o = np.einsum("nji,nj->ni", R, wm[None, :] - tc)  # w in each pose c's frame
     A = np.concatenate([-jacobians(rp.p.planar, R, o), np.broadcast_to(np.eye(d), (len(rc), d, d))], axis=2)
     C = A @ ix.rel_P[ids[has]] @ np.transpose(A, (0, 2, 1))
-    out[has] = HELD_SAFETY * (np.linalg.eigvalsh(C)[:, -1] + rp.drift.point_variance(rc, rf, o2))
+    lam = np.maximum(np.linalg.eigvalsh(C)[:, -1], 0.0)
+    out[has] = HELD_SAFETY * (np.sqrt(lam) + np.sqrt(rp.drift.point_variance(rc, rf, o2))) ** 2
     return out
 
 
@@ -133,15 +135,14 @@ def look(rp: ReplayState, t: int, upto: int) -> Look:
         r2 = ((rp.positions()[ids] - wm) ** 2).sum(axis=1)
         reach = np.sqrt(rp.thresh * bound) + MARGIN
         near = r2 <= reach**2
-        held_near = r2 <= (np.sqrt(rp.thresh * held) + MARGIN) ** 2
-        for k, cjk, bk, hk, hn in zip(ids[near].tolist(), cj_all[near].tolist(), bound[near].tolist(),
-                                      held[near].tolist(), held_near[near].tolist(), strict=True):
+        for k, cjk, bk, hk in zip(ids[near].tolist(), cj_all[near].tolist(), bound[near].tolist(), held[near].tolist(),
+                                  strict=True):
             ob = rp.objects[k]
-            if ob.frames & frames or (not hn and pruned):
+            if ob.frames & frames:
                 continue
             r = rp.position(k) - wm
             q = float(r @ r)
-            if hn and q <= rp.thresh * hk:
+            if q <= rp.thresh * hk:
                 cand.append(k)
                 prior.append(float(crp_join(np.array([ob.n_tracklets]))[0] + cjk))
             elif q <= rp.thresh * bk:

@@ -11,9 +11,11 @@ Bayes factor of one object over two is
     + log B(alpha + c_a + c_b) - log B(alpha + c_a) - log B(alpha + c_b) + log B(alpha)  (class)
 
 and a merge is taken when it exceeds `closure_log_odds` and the two never share a frame. Pairs are gated at
-`merge_gate` on upper bounds of their relative covariance before any is asked of the graph: twice the sum of
-their absolute marginals, and a path through the graph (`_path_bound`): one measurement of each object, from the
-two frames nearest in time, and the odometry between those frames.
+`merge_gate` on twice the sum of their absolute marginals (an upper bound of their relative covariance), and then
+left out without asking the graph when even the best their relative covariance allows cannot take the log ratio
+above `closure_log_odds`: S = P_a-b + local_sigma^2 I lies between local_sigma^2 I and B + local_sigma^2 I, with B
+the path bound (`_path_bound`: one measurement of each object, from the frames nearest in time, and the odometry
+between those frames), so log N(r; 0, S) <= -|r|^2 / (2 (B + local_sigma^2)) - d/2 log(2 pi local_sigma^2).
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ from scipy.spatial import cKDTree
 from npslam_cli.config import OptimizeConfig
 from npslam_cli.core.class_model import class_posterior
 from npslam_cli.core.optimize.problem import Problem, Solution
-from npslam_cli.core.optimize.scores import Drift, chi2, merge_log_odds
+from npslam_cli.core.optimize.scores import Drift, chi2, merge_log_odds, merge_prior_odds
 from npslam_cli.timing import timed
 
 
@@ -92,11 +94,17 @@ def merge_duplicates(p: Problem, sol: Solution, assign: np.ndarray, keep: dict[i
     lab = np.array([label[k] for k in kept])
     r2 = ((pos[nm[:, 0]] - pos[nm[:, 1]]) ** 2).sum(axis=1)
     nm = nm[(lab[nm[:, 0]] == lab[nm[:, 1]]) & (r2 <= thresh * 2.0 * (big[nm[:, 0]] + big[nm[:, 1]]))]
+    loc2 = cfg.local_sigma**2
+    peak = -0.5 * d * np.log(2.0 * np.pi * loc2) if loc2 > 0 else np.inf  # log N's largest value with S >= loc2 I
     for n, m in nm.tolist():
         a, b = kept[n], kept[m]
         r = pos[n] - pos[m]
-        if frames[a] & frames[b] or float(r @ r) > thresh * _path_bound(drift, fr[a], fr[b], var[a], var[b], rng2[b]):
+        if frames[a] & frames[b]:
             continue
+        crp, cls = merge_prior_odds(n_pass[a], n_pass[b], counts[a], counts[b], alpha, cfg.dp_concentration)
+        B = _path_bound(drift, fr[a], fr[b], var[a], var[b], rng2[b])
+        if peak - 0.5 * float(r @ r) / (B + loc2) - log_p0 + crp + cls <= cfg.closure_log_odds:
+            continue  # no relative covariance within the bound takes it above the odds asked
         asked.append((a, b, r))
     covs = sol.graph.relative_object_covariances([(a, b) for a, b, _ in asked])
     for (a, b, r), C in zip(asked, covs, strict=True):

@@ -184,6 +184,7 @@ class _Replay:
         self.tr_obj[self.tr_obj == b] = a
         ob.members, ob.frames, ob.merged_into = [], set(), a
         self.g.add_tie(a, b)
+        self._sketch.moved()
         self.merged += 1
         self._index(a)
         self._index(b)
@@ -283,4 +284,6 @@ class _Replay:
                     k = NEW
                 touched.add(self.commit(lk.t, k, lk.upto))
         self.closures += closures
+        if closures:
+            self._sketch.moved()
         return touched, closures

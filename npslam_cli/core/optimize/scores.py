@@ -95,19 +95,30 @@ class Drift:
 
     def point_variance(self, a: np.ndarray, b: int, o2: float) -> np.ndarray:
         """Isotropic variance of a point at distance sqrt(o2) from frame b, rigidly attached to it, relative to
-        frames a (an array), from the odometry between them alone: a heading error at step k moves the point by
-        e_k x (w - p_k), and |w - p_k|^2 <= 2 |p_b - p_k|^2 + 2 o2."""
+        frames a (an array), from the odometry between them alone: n = |b - a| steps of translation noise, and the
+        heading error of each step moves the point by e x (w - p_j), p_j the pose it pivots on, one of frames
+        min(a, b)..max(a, b) (both ends counted: forward and backward chains), with |w - p_j|^2 <= 2 |p_b - p_j|^2
+        + 2 o2."""
         lo, hi = np.minimum(a, b), np.maximum(a, b)
         n = (hi - lo).astype(float)
         pb = self.p[b]
-        lever = n * float(pb @ pb) - 2.0 * ((self.s1[hi] - self.s1[lo]) @ pb) + self.s2[hi] - self.s2[lo]
-        return np.asarray(n * self.vxy + 2.0 * self.vth * (np.maximum(lever, 0.0) + n * o2))
+        s1, s2 = self.s1[hi + 1] - self.s1[lo], self.s2[hi + 1] - self.s2[lo]
+        lever = (n + 1.0) * float(pb @ pb) - 2.0 * (s1 @ pb) + s2
+        return np.asarray(n * self.vxy + 2.0 * self.vth * (np.maximum(lever, 0.0) + (n + 1.0) * o2) * (n > 0))
+
+
+def merge_prior_odds(passes_a: int, passes_b: int, counts_a: np.ndarray, counts_b: np.ndarray, alpha: np.ndarray,
+                     beta: float) -> tuple[float, float]:
+    """The terms of `merge_log_odds` that do not depend on where the objects are: the CRP over passes and the
+    Dirichlet-multinomial label evidence."""
+    cls = (log_mvbeta(alpha + counts_a + counts_b) - log_mvbeta(alpha + counts_a) - log_mvbeta(alpha + counts_b)
+           + log_mvbeta(alpha))[0]
+    return crp_merge(passes_a, passes_b, beta), float(cls)
 
 
 def merge_log_odds(r: np.ndarray, S: np.ndarray, passes_a: int, passes_b: int, counts_a: np.ndarray,
                    counts_b: np.ndarray, alpha: np.ndarray, beta: float, log_p0: float) -> float:
     """Log posterior ratio of one object over two (Laplace on their relative position r, covariance S):
     log N(r; 0, S) - log p0 + CRP over passes + Dirichlet-multinomial label evidence."""
-    cls = (log_mvbeta(alpha + counts_a + counts_b) - log_mvbeta(alpha + counts_a) - log_mvbeta(alpha + counts_b)
-           + log_mvbeta(alpha))[0]
-    return float(log_gauss(r, S)) - log_p0 + crp_merge(passes_a, passes_b, beta) + float(cls)
+    crp, cls = merge_prior_odds(passes_a, passes_b, counts_a, counts_b, alpha, beta)
+    return float(log_gauss(r, S)) - log_p0 + crp + cls

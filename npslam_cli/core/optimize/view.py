@@ -5,9 +5,9 @@ them); a detection within NEAR of the place means the frame may have seen it; at
 count per place (misses in neighbouring frames are not independent).
 
 Reading every solved pose after every update would cost O(frames) per update, O(frames^2) over a log. The
-frames that may see a place are found on where each pose was when last read in full (`PoseSketch`: every
-VIEW_REFRESH updates, the newly solved poses in between), within VIEW_MARGIN of the sensor's range; only
-those are read now and tested on their current pose."""
+frames that may see a place are found on where each pose was when last read in full (`PoseSketch`: after a
+loop closure or a merge, else every VIEW_REFRESH updates; the newly solved poses in between), within VIEW_MARGIN
+of the sensor's range; only those are read now and tested on their current pose."""
 
 from __future__ import annotations
 
@@ -46,6 +46,10 @@ class PoseSketch:
         f = p.frame_index[self.dets]
         frames = np.arange(len(p.odometry) + 1)
         self.lo, self.hi = np.searchsorted(f, frames, side="left"), np.searchsorted(f, frames, side="right")
+
+    def moved(self) -> None:
+        """A loop closure or a merge was committed: the next view reads every pose again (it may move them far)."""
+        self.updates = VIEW_REFRESH
 
     def positions(self, rp: SolvedPoses, n: int) -> np.ndarray:
         """(n, 2) the solved poses 0..n-1 as last read: all of them every VIEW_REFRESH updates, else the new ones."""

@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 SHARED ?= ../shared/data
 
-.PHONY: install run test lint bench reproduce-sim reproduce-paper reproduce-office reproduce-cabinet reproduce-kitchen reproduce-mismatch reproduce-mismatch-quick clean
+.PHONY: install run test lint bench reproduce-sim reproduce-paper reproduce-office reproduce-cabinet reproduce-kitchen reproduce-tum-boxes reproduce-mismatch reproduce-mismatch-quick clean
 
 $(STAMP): pyproject.toml
 	@if ! ldconfig -p 2>/dev/null | grep -q libusb-1.0.so.0; then \
@@ -106,6 +106,27 @@ reproduce-kitchen: $(STAMP)
 	  --odometry $(KIT_OUT)/drift.tum --force
 	$(call kitchen_methods,drift)
 	$(PY) -m npslam_cli.sources.ingest.kitchen $(KIT_OUT) | tee $(KIT_OUT)/table.md
+
+# boxes without depth (bearings, docs/method.md "Bearings"): two real TUM detection logs, each with the ground truth
+# as odometry (np-graph's map there is the reference map) and with drift drawn on it (seeds 0-2, 0.4 m at the end:
+# there are no images to run an odometry on); every method, a report per run, the table in runs/reproduce-tum-boxes
+TUMB_OUT := runs/reproduce-tum-boxes
+TUMB_SEEDS ?= 0 1 2
+TUMB_METHODS := ol r-slam nn mu2016 np-graph
+define tumb_log
+	for o in gt $(foreach s,$(TUMB_SEEDS),d$(s)); do \
+	  odo=$$( [ $$o = gt ] && echo groundtruth || echo drifted:$${o#d} ); run=$(TUMB_OUT)/$(1)/$$o; \
+	  $(VENV)/bin/npslam detect-ingest $(2) $$run/log --intrinsics $(3) --odometry $$odo --force || exit 1; \
+	  $(VENV)/bin/npslam fbf-init $$run/log $$run/fbf --force || exit 1; \
+	  for m in $(TUMB_METHODS); do \
+	    $(VENV)/bin/npslam optimize $$run/fbf $$run/optimize-$$m --method $$m --force || exit 1; done; \
+	  $(VENV)/bin/npslam report $(foreach m,$(TUMB_METHODS),$$run/optimize-$(m)) --out $$run/report --force || exit 1; \
+	done
+endef
+reproduce-tum-boxes: $(STAMP)
+	$(call tumb_log,fr3_long_office,$(SHARED)/tum_fr3_long_office_household,tum-fr3)
+	$(call tumb_log,fr2_desk,$(SHARED)/tum_fr2_desk_oaslam,tum-fr2)
+	$(PY) -m npslam_cli.sources.ingest.tum_boxes $(TUMB_OUT) | tee $(TUMB_OUT)/table.md
 
 clean:
 	rm -rf runs .pytest_cache .mypy_cache .ruff_cache

@@ -104,12 +104,12 @@ def fbf_init(log: MeasurementLog, config: NpslamConfig | None = None, **settings
 
     Example: `init = npslam.fbf_init(log)`; `init` shows its method, objects and classes.
     """
-    from npslam_cli.core.optimize import prepare, run_ol
+    from npslam_cli.core.optimize import prepare, run_ol, with_placement
 
     cfg = _cfg(config, "optimize", settings, "fbf_init")
     log = _checked_log(log, "fbf_init")
     p = prepare(log, cfg.optimize)
-    result = run_ol(p, p.odometry, cfg.optimize)
+    result = with_placement(p, run_ol(p, p.odometry, cfg.optimize))
     result.log_digest = log_digest(log)
     result.config = cfg.optimize.model_dump(mode="json")
     return result

@@ -23,6 +23,7 @@ from npslam_cli.settings import (  # noqa: F401 (the sections' public path is np
     ODOMETRY_SOURCES,
     SIGMA_MAX,
     SIGMA_MIN,
+    BearingConfig,
     ImportConfig,
     IngestConfig,
     Method,
@@ -127,7 +128,8 @@ def load_config(path: Path | None, overrides: dict[str, dict[str, Any]] | None =
 
 def names_file(value: str, keywords: tuple[str, ...]) -> bool:
     """Whether a setting of IngestConfig.FILE_SETTINGS names a file (not one of its keywords, nor numbers)."""
-    return value not in keywords and _NUMBERS.fullmatch(value) is None
+    keyword = value.split(":", 1)[0] if value.split(":", 1)[-1].isdigit() else value  # drifted:SEED
+    return keyword not in keywords and _NUMBERS.fullmatch(value) is None
 
 
 def _files_from(data: dict[str, Any], folder: Path) -> None:

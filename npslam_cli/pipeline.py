@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from npslam_cli.config import IngestConfig, NpslamConfig, OptimizeConfig
-from npslam_cli.core.optimize import optimize, prepare, run_ol
+from npslam_cli.core.optimize import optimize, prepare, run_ol, with_placement
 from npslam_cli.errors import ConfigError, InputError, MethodError
 from npslam_cli.io.artifacts import (
     LOG_FILES,
@@ -175,7 +175,7 @@ def fbf_init(cfg: NpslamConfig, log_dir: Path, out: Path, force: bool = False, v
     with output_folder(out, force, [Path(log_dir)]) as tmp:
         log = load_log(log_dir)
         p = prepare(log, cfg.optimize)
-        result = run_ol(p, p.odometry, cfg.optimize)
+        result = with_placement(p, run_ol(p, p.odometry, cfg.optimize))
         write_map(result, tmp)
         if viewer:
             write_map_mcap(result, log, tmp / "map.mcap", gt_alignment(result.poses, log))

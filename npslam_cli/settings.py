@@ -69,6 +69,10 @@ class SimulateConfig(_Section):
     odom_noise_scale: float = Field(1.0, gt=0, le=100, description="true / stated odometry noise (both sigmas)")
     detection_offset: int = Field(0, ge=-50, le=50, description="frames between a detection's pose and the frame it "
                                   "is logged at (a clock offset between detector and odometry; 0 = none)")
+    measurement: Literal["position", "bearing"] = Field(
+        "position", description="what a detection measures: its position (a depth sensor), or its bearing alone (a "
+        "camera without depth: the ray's direction, drawn with bearing_sigma_deg about the true one; every preset)")
+    bearing_sigma_deg: float = Field(1.0, gt=0, le=45, description="bearing noise (deg), measurement=bearing")
     source: str | None = Field(None, description="mu2016 preset: the folder holding simulation.mat, or the file "
                                "(default: ../shared/data/mu2016_simulation beside the current folder or the repo)")
 
@@ -104,6 +108,23 @@ class NoiseConfig(_Section):
                                   "many frames between a detection's frame and the pose it was seen from (a clock "
                                   "error between detector and odometry) and attach each detection to its pose, with "
                                   "optimize.noise.estimate; 0: never (docs/method.md, \"A clock error between detections and poses\")")
+
+
+class BearingConfig(_Section):
+    """Bearing logs (boxes without depth): the rays placed by triangulation before any method runs
+    (npslam_cli.core.bearings, docs/method.md "Bearings")."""
+
+    gap: int = Field(5, ge=1, description="frames without a ray that end a track")
+    gate_sigma: float = Field(4.0, gt=0, description="a ray joins a track within this many of its angular sigmas of "
+                              "the track's prediction (plus the prediction's allowance)")
+    near: float = Field(0.3, gt=0, description="the nearest an object is (m): the parallax allowance of a track "
+                        "with one ray, and the least depth of a placed ray (half of it)")
+    min_rays: int = Field(3, ge=2, description="rays a track needs to be placed")
+    min_parallax_deg: float = Field(2.0, ge=0, description="angle a track's rays must span to be placed (deg)")
+    max_depth_ratio: float = Field(0.25, gt=0, description="a track is placed when its depth's sigma is at most this "
+                                   "fraction of its depth")
+    consistency: float = Field(0.999, gt=0, lt=1, description="chi-square probability that a placed track's rays "
+                                "fit one point")
 
 
 class OptimizeConfig(_Section):
@@ -152,6 +173,7 @@ class OptimizeConfig(_Section):
                                    "exp(-4 d^2) * count(label) exceeds this (DP_alpha), else starts a new one")
     mu2016_fp_thre: int = Field(0, ge=0, description="mu2016: only objects with more detections than this enter the solve")
     noise: NoiseConfig = Field(default_factory=NoiseConfig)
+    bearing: BearingConfig = Field(default_factory=BearingConfig)
 
 
 class ReportConfig(_Section):
@@ -175,7 +197,7 @@ class ReportConfig(_Section):
 
 
 # the keywords of ingest settings that otherwise name a file (see IngestConfig.FILE_SETTINGS)
-ODOMETRY_SOURCES = ("rgbd", "groundtruth", "recording")
+ODOMETRY_SOURCES = ("rgbd", "groundtruth", "recording", "drifted")
 
 
 INTRINSICS_PRESETS = ("tum-fr1", "tum-fr2", "tum-fr3")
@@ -197,7 +219,8 @@ class IngestConfig(_Section):
         "odometry": ODOMETRY_SOURCES, "classes": CLASS_MAPS, "detector": ()}
 
     format: str | None = Field(None, description="recording format (default: detected): tum | 7scenes | ros2-mcap | rosbag (a ROS 1 "
-                                                   ".bag or a rosbag2 folder)")
+                                                   ".bag or a rosbag2 folder) | yolo-boxes | oaslam-json (boxes without "
+                                                   "depth: a bearing log, sources.ingest.boxes)")
     detections: str | None = Field(None, description="detection log: a folder of per-frame .txt, COCO .json or "
                                    ".csv/.parquet (default: found in the recording's folder)")
     intrinsics: str | None = Field(None, description="fx,fy,cx,cy | tum-fr1/2/3 | a YAML/JSON file (default: the "
@@ -242,8 +265,13 @@ class IngestConfig(_Section):
     centroid_sigma_size: float = Field(0.08, ge=0, description="centroid noise per meter of the object's size (the "
                                        "box's diagonal at its depth), added in quadrature: partial views move the "
                                        "centroid of a large object more; 0 = centroid_sigma alone")
-    odometry: str | None = Field(None, description="TUM file | rgbd | groundtruth | recording (default: the "
-                                                   "recording's own, else rgbd)")
+    odometry: str | None = Field(None, description="TUM file | rgbd | groundtruth | recording | drifted:SEED (the "
+                                 "ground truth with drift drawn on it, ingest.drift_end m at the end: "
+                                 "sources.ingest.drift) (default: the recording's own, else rgbd)")
+    drift_end: float = Field(0.4, gt=0, description="--odometry drifted:SEED: the drift at the end (m)")
+    pixel_sigma: float = Field(2.0, ge=0, description="a box-only recording's bearings: the noise of a box centre "
+                               "(pixels), added in quadrature to box_sigma_fraction of the box's diagonal")
+    box_sigma_fraction: float = Field(0.05, ge=0, description="a box centre's noise per pixel of the box's diagonal")
     odom_sigma_xy: float = Field(0.02, ge=SIGMA_MIN, le=SIGMA_MAX, description="odometry noise per frame written to dataset.json (m)")
     odom_sigma_theta: float = Field(0.02, ge=SIGMA_MIN, le=SIGMA_MAX, description="(rad)")
     rgbd_max_depth_diff: float = Field(0.07, gt=0, description="open3d RGB-D odometry: max depth difference (m)")

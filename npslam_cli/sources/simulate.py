@@ -1,8 +1,7 @@
-"""The paper's simulation: objects on a plane, a robot that passes through them several times,
-noisy odometry, range- and field-of-view-limited noisy position measurements, and (preset
-`hard`) confused labels and low-score false positives. Also the presets `aliasing` (an office
-of look-alike objects), `tiles` (the paper's world repeated) and `mu2016` (the authors' own
-simulated scene, `npslam_cli.sources.datasets.mu2016_sim`)."""
+"""The paper's simulation: objects on a plane, a robot that passes through them several times, noisy odometry,
+range- and field-of-view-limited noisy position measurements (or bearings alone: `measurement`), and (preset `hard`)
+confused labels and low-score false positives. Also the presets `aliasing` (an office of look-alike objects), `tiles`
+(the paper's world repeated) and `mu2016` (the authors' own simulated scene, `sources.datasets.mu2016_sim`)."""
 
 from __future__ import annotations
 
@@ -16,6 +15,7 @@ from npslam_cli.core.geometry import from_matrices, planar, to_matrices
 from npslam_cli.errors import InputError
 from npslam_cli.io.artifacts import MeasurementLog
 from npslam_cli.sources import scenes
+from npslam_cli.sources.bearing_views import as_bearings
 from npslam_cli.sources.scenes import (  # noqa: F401 (simulate.CLASS_NAMES, ...: the paper's world is scenes')
     CLASS_NAMES,
     MAX_DRAWS_PER_OBJECT,
@@ -225,6 +225,8 @@ def simulate(cfg: SimulateConfig) -> MeasurementLog:
         log.dataset["noise"] = {"odom_sigma_xy": cfg.odom_sigma_xy, "odom_sigma_theta": cfg.odom_sigma_theta,
                                 "meas_sigma": cfg.meas_sigma}
     _describe_lies(log, cfg)
+    if cfg.measurement == "bearing":  # a camera without depth (sources.bearing_views)
+        log = as_bearings(log, np.radians(cfg.bearing_sigma_deg), np.random.default_rng([cfg.seed, 25]))
     return offset_detections(log, cfg.detection_offset) if cfg.detection_offset else log
 
 

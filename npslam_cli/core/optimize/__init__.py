@@ -21,6 +21,7 @@ import numpy as np
 import pandas as pd
 
 from npslam_cli.config import Method, OptimizeConfig
+from npslam_cli.core.bearings import with_unplaced
 from npslam_cli.core.geometry import POSE_COLUMNS
 from npslam_cli.core.graph import HOLD_SIGMA, Held, collect_held
 from npslam_cli.core.optimize.baselines import run_nn, run_ol, run_oracle, run_r_slam
@@ -32,7 +33,7 @@ from npslam_cli.io.artifacts import MapResult, MeasurementLog
 from npslam_cli.progress import Progress
 from npslam_cli.timing import collect, part
 
-__all__ = ["METHODS", "Problem", "Solution", "optimize", "prepare", "run_ol", "solve"]
+__all__ = ["METHODS", "Problem", "Solution", "optimize", "prepare", "run_ol", "solve", "with_placement"]
 
 # each method's function, by its name (the names and their order: config.Method, config.METHOD_NAMES)
 METHODS: dict[Method, Callable[[Problem, np.ndarray, OptimizeConfig, Progress | None], MapResult]] = {
@@ -64,6 +65,18 @@ def optimize(log: MeasurementLog, init_poses: pd.DataFrame, cfg: OptimizeConfig,
         result.notes = held_notes(p, result, held)
         for n in result.notes["held"]:
             warnings.warn(SolverWarning(n["message"]), stacklevel=2)
+    return with_placement(p, result)
+
+
+def with_placement(p: Problem, result: MapResult) -> MapResult:
+    """A bearing log's map (core.bearings): its unplaced rays outliers of every association table, and what the
+    placement did in the notes (solver_notes.json). A position log's map as it is."""
+    if p.placement is None:
+        return result
+    result.associations = with_unplaced(result.associations, p.unplaced)
+    if result.iteration_associations is not None:
+        result.iteration_associations = with_unplaced(result.iteration_associations, p.unplaced)
+    result.notes = {**(result.notes or {}), "bearing": p.placement}
     return result
 
 

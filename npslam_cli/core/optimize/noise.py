@@ -32,7 +32,7 @@ from npslam_cli.config import OptimizeConfig
 from npslam_cli.core.optimize.clock import estimate_frame_offset, shift_frames
 from npslam_cli.core.optimize.looks import look_component, look_factor_covariances, look_shared_covariances
 from npslam_cli.core.optimize.pairs import closure_pairs, drift_components, in_time_order, tracklet_pairs
-from npslam_cli.core.optimize.problem import Problem
+from npslam_cli.core.optimize.problem import Problem, track_factor_covariances
 from npslam_cli.core.optimize.scores import chi2
 from npslam_cli.core.optimize.tracklets import Tracklets, build_tracklets
 
@@ -131,9 +131,11 @@ def with_noise(p: Problem, est: NoiseEstimate, looks: np.ndarray | None = None) 
     if p.planar:
         cov[:, 2, 2] = 1.0
     graph = look_factor_covariances(cov, scale, est.look_scale, looks, p.planar)
+    shared = None if graph is None else look_shared_covariances(p.cov, est.look_scale, p.planar)
+    if p.track_shared is not None:  # a bearing log: its looks are its tracks, their shared error known (problem.py)
+        graph, shared = track_factor_covariances(cov, p.track_shared, p.track_size), p.track_shared
     return replace(shift_frames(p, est.frame_offset), cov=cov, sigma_xy=est.odom_sigma_xy,
-                   sigma_theta=est.odom_sigma_theta, _factors={}, last_solution=None, graph_cov=graph,
-                   shared_cov=None if graph is None else look_shared_covariances(p.cov, est.look_scale, p.planar))
+                   sigma_theta=est.odom_sigma_theta, _factors={}, last_solution=None, graph_cov=graph, shared_cov=shared)
 
 
 def fit_noise(p: Problem, poses: np.ndarray, ii: np.ndarray, jj: np.ndarray, bound: float,

@@ -103,10 +103,11 @@ def run_np_graph(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: P
     # 1. tracklets (and the noise they show, iterated with them: noise.estimate_noise)
     t0 = time.perf_counter()
     stated = p
-    if cfg.noise.estimate:
+    if cfg.noise.estimate and p.track_shared is None:
         p, noise, tr = estimate_noise(p, poses, ev, alpha, cfg, log_p0)
-    else:
-        noise = stated_noise(p, "optimize.noise.estimate is off")
+    else:  # a bearing log's placed rays scatter as their tracks were triangulated, not as their noise is
+        noise = stated_noise(p, "optimize.noise.estimate is off" if p.track_shared is None else
+                             "not estimated on a bearing log: the noise is its rays' (core.bearings)")
         tr = build_tracklets(p, poses, ev, alpha, cfg.dp_concentration, log_p0, cfg.gate_chi2, cfg.pass_gap, cfg.soft_counts)
     assign = tr.of.copy()
     keep = keep_flags(assign, ev, alpha, cfg)

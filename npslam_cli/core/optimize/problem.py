@@ -11,6 +11,7 @@ import numpy as np
 import pandas as pd
 
 from npslam_cli.config import OptimizeConfig
+from npslam_cli.core.bearings import is_bearing_log, place_bearings
 from npslam_cli.core.geometry import POSE_COLUMNS, rotate_covariances, sensor_to_world, to_matrices
 from npslam_cli.core.graph import PoseGraph
 from npslam_cli.io.artifacts import MeasurementLog, cov_matrices
@@ -53,6 +54,15 @@ class Problem:
     # error). A detection against an object other looks made is off by its own noise plus this
     shared_cov: np.ndarray | None = field(default=None, repr=False)
     _factors: dict[str, list[Any]] = field(default_factory=dict, repr=False)
+    # a bearing log's rays that were not placed (core.bearings): their detections, and why (each is an outlier of
+    # every map); None for a position log
+    unplaced: pd.DataFrame | None = field(default=None, repr=False)
+    placement: dict[str, Any] | None = field(default=None, repr=False)
+    # a bearing log's placed rays: the error each ray's track shares (its triangulated depth, (N, 3, 3) sensor frame)
+    # and the track's size n. Their looks are the tracks: `shared_cov` is that error and each factor carries n times
+    # it (`graph_cov`), so a track's n factors hold its depth once (looks.py's model, the error known, not fitted)
+    track_shared: np.ndarray | None = field(default=None, repr=False)
+    track_size: np.ndarray | None = field(default=None, repr=False)
     # the last `solve`'s result: its graph gives the final map's object marginals (tables.finish) without a
     # second factorisation when the map is that solve's
     last_solution: Solution | None = field(default=None, repr=False, compare=False)
@@ -108,7 +118,12 @@ class Problem:
 
 
 def prepare(log: MeasurementLog, cfg: OptimizeConfig) -> Problem:
-    """Arrays for the solver from a measurement log (sigmas: config, then dataset.json, then defaults)."""
+    """Arrays for the solver from a measurement log (sigmas: config, then dataset.json, then defaults). A bearing
+    log's rays are placed first (core.bearings); the rays left unplaced are `Problem.unplaced`."""
+    placed = None
+    if is_bearing_log(log):
+        placed = place_bearings(log, cfg.bearing)
+        log = placed.log
     noise = log.dataset.get("noise", {})
     sensor = log.dataset.get("sensor", {})
     p_detect = cfg.p_detect or sensor.get("p_detect")
@@ -121,6 +136,9 @@ def prepare(log: MeasurementLog, cfg: OptimizeConfig) -> Problem:
     classes = list(log.dataset["classes"])
     lab = {c: n + 1 for n, c in enumerate(classes)}
     cov = cov_matrices(m, float(meas_sigma), log.planar)
+    shared = None if placed is None else placed.shared
+    if shared is not None:
+        cov = cov - shared  # the lifted log's cov is own + shared
     if log.planar:
         cov[:, 2, 2] = 1.0  # unused third axis; keeps the matrices invertible
     gt = m["gt_object"].to_numpy() if "gt_object" in m.columns else None
@@ -134,7 +152,18 @@ def prepare(log: MeasurementLog, cfg: OptimizeConfig) -> Problem:
         sensor_range=float(sensor["max_range"]) if "max_range" in sensor else None,
         sensor_fov=float(np.radians(sensor["fov_deg"])) if "fov_deg" in sensor else None,
         p_detect=float(p_detect) if p_detect else None,
+        unplaced=None if placed is None else placed.unplaced, placement=None if placed is None else placed.summary,
+        track_shared=shared, track_size=None if placed is None else placed.track_size,
+        shared_cov=shared, graph_cov=track_factor_covariances(cov, shared, None if placed is None else placed.track_size),
     )
+
+
+def track_factor_covariances(cov: np.ndarray, shared: np.ndarray | None, size: np.ndarray | None) -> np.ndarray | None:
+    """A bearing log's factor covariances: each ray's own noise and n times the error its track of n shares (None
+    for a position log)."""
+    if shared is None or size is None:
+        return None
+    return np.asarray(cov + shared * size[:, None, None])
 
 
 @dataclass(frozen=True)

@@ -213,11 +213,19 @@ def ingest(dataset: Path, cfg: IngestConfig, detections: Path | None = None, int
     """detect-ingest without the writing: the measurement log of a recording. The files (`detections`,
     `intrinsics`, `groundtruth`, `groundtruth_objects`) default to the config's settings of those names."""
     from npslam_cli.extras import require
+    from npslam_cli.sources.ingest.boxes import BOX_FORMATS, box_format, ingest_boxes
 
-    require("open3d", "detect-ingest (the RGB-D front end: back-projection with open3d)")
     dataset = Path(dataset)
     detections = _given(detections, cfg.detections)
     groundtruth = _given(groundtruth, cfg.groundtruth)
+    boxes_only = cfg.format if cfg.format in BOX_FORMATS else box_format(dataset) if cfg.format is None else None
+    if boxes_only is not None:  # boxes without depth: a bearing log (core.bearings)
+        if not dataset.exists():
+            raise InputError(dataset, "not found")
+        log, summary = ingest_boxes(dataset, boxes_only, cfg, intrinsics if intrinsics is not None else cfg.intrinsics,
+                                    groundtruth)
+        return IngestResult(log, summary)
+    require("open3d", "detect-ingest (the RGB-D front end: back-projection with open3d)")
     groundtruth_objects = _given(groundtruth_objects, cfg.groundtruth_objects)
     intrinsics = intrinsics if intrinsics is not None else cfg.intrinsics
     if groundtruth_objects is not None and groundtruth is None:

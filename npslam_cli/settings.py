@@ -115,16 +115,17 @@ class BearingConfig(_Section):
     (npslam_cli.core.bearings, docs/method.md "Bearings")."""
 
     gap: int = Field(5, ge=1, description="frames without a ray that end a track")
-    gate_sigma: float = Field(4.0, gt=0, description="a ray joins a track within this many of its angular sigmas of "
-                              "the track's prediction (plus the prediction's allowance)")
+    gate_sigma: float = Field(4.0, gt=0, description="a ray joins a track within this many angular sigmas of the track's "
+                              "prediction (plus its allowance)")
     near: float = Field(0.3, gt=0, description="the nearest an object is (m): the parallax allowance of a track "
                         "with one ray, and the least depth of a placed ray (half of it)")
     min_rays: int = Field(3, ge=2, description="rays a track needs to be placed")
     min_parallax_deg: float = Field(2.0, ge=0, description="angle a track's rays must span to be placed (deg)")
-    max_depth_ratio: float = Field(0.25, gt=0, description="a track is placed when its depth's sigma is at most this "
-                                   "fraction of its depth")
+    max_depth_ratio: float = Field(0.25, gt=0, description="placed when its depth's sigma is at most this x its depth")
     consistency: float = Field(0.999, gt=0, lt=1, description="chi-square probability that a placed track's rays "
                                 "fit one point")
+    view_sigma: float = Field(0.15, ge=0, description="the error a track shares besides its depth: the box centre "
+                              "is not the object's centre, by this fraction of the object's size (its box at its depth)")
 
 
 class OptimizeConfig(_Section):

@@ -69,7 +69,7 @@ class _Track:
     b: np.ndarray
 
 
-def _rays(log: MeasurementLog) -> tuple[pd.DataFrame, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def _rays(log: MeasurementLog) -> tuple[pd.DataFrame, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The measurements sorted by det, their frames' rows, the rays' origins and unit directions in the world
     (under the odometry), and their angular sigmas."""
     m = log.measurements.sort_values("det").reset_index(drop=True)
@@ -94,7 +94,7 @@ def _rays(log: MeasurementLog) -> tuple[pd.DataFrame, np.ndarray, np.ndarray, np
     if log.planar:
         d[:, 2] = 0.0
         d /= np.maximum(np.linalg.norm(d, axis=1), 1e-12)[:, None]
-    return m, rows, T[:, :3, 3].copy(), d, sig
+    return m, rows, T[:, :3, 3].copy(), d, sig, T[:, :3, :3].copy()
 
 
 def _angle(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -215,7 +215,7 @@ def _drift_covariance(W: np.ndarray, o: np.ndarray, X: np.ndarray, steps: np.nda
 
 def place_bearings(log: MeasurementLog, cfg: BearingConfig) -> Placement:
     """Steps 1-3 (module docstring): the position log of a bearing log's placed rays."""
-    m, rows, o, d, sig = _rays(log)
+    m, rows, o, d, sig, R = _rays(log)
     planar = log.planar
     labels = m["label"].to_numpy()
     of = track_rays(labels, rows, o, d, sig, cfg)
@@ -231,12 +231,13 @@ def place_bearings(log: MeasurementLog, cfg: BearingConfig) -> Placement:
     if planar:
         u_sensor[:, 2] = 0.0
         u_sensor /= np.linalg.norm(u_sensor, axis=1)[:, None]
+    extent = _extent(m, log.dataset.get("camera"))
     placed_tracks = 0
     order = np.argsort(of, kind="stable")
     todo = list(np.split(order, np.flatnonzero(np.diff(of[order])) + 1)) if len(m) else []
     while todo:
         idx = todo.pop()
-        why = _place_track(idx, o, d, sig, rows, planar, cfg, (s_xy, s_th), u_sensor, (offset, cov, shared, size))
+        why = _place_track(idx, o, d, sig, rows, planar, cfg, (s_xy, s_th), (u_sensor, extent, R), (offset, cov, shared, size))
         if why == "rays inconsistent" and len(idx) >= 2 * cfg.min_rays:  # two objects, or a view that wandered:
             half = len(idx) // 2  # each half placed on its own (idx is in time order)
             todo += [idx[:half], idx[half:]]
@@ -261,7 +262,7 @@ def place_bearings(log: MeasurementLog, cfg: BearingConfig) -> Placement:
 
 
 def _place_track(idx: np.ndarray, o: np.ndarray, d: np.ndarray, sig: np.ndarray, rows: np.ndarray, planar: bool,
-                 cfg: BearingConfig, odom: tuple[float, float], u_sensor: np.ndarray,
+                 cfg: BearingConfig, odom: tuple[float, float], rays: tuple[np.ndarray, np.ndarray, np.ndarray],
                  out: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]) -> str:
     """Steps 2 and 3 for one track: "" when placed (its rows of `out`, the offsets, own and shared covariances and
     track sizes, filled), else the reason."""
@@ -287,18 +288,32 @@ def _place_track(idx: np.ndarray, o: np.ndarray, d: np.ndarray, sig: np.ndarray,
     along = np.einsum("ni,ij,nj->n", dd, P, dd)
     if float(np.sqrt(along.max())) > cfg.max_depth_ratio * float(np.median(depth)):
         return "depth too uncertain"
+    u_sensor, extent, R = rays
     u = u_sensor[idx]
     perp = (sig[idx] * depth) ** 2
-    uu = u[:, :, None] * u[:, None, :]
     eye = np.eye(3)
     if planar:
         eye = np.diag([1.0, 1.0, 0.0])
     offset, cov, shared, size = out
     offset[idx] = u * depth[:, None]
     cov[idx] = perp[:, None, None] * eye[None]
-    shared[idx] = along[:, None, None] * uu
+    view = cfg.view_sigma * float(np.median(extent[idx] * depth))  # the box centre is not the object's centre
+    # the track's point error in each ray's sensor frame (its depth, and the drift over the track across it)
+    P3 = np.zeros((3, 3))
+    P3[:dim, :dim] = P
+    Ri = R[idx]
+    shared[idx] = np.transpose(Ri, (0, 2, 1)) @ P3 @ Ri + view**2 * eye[None]
     size[idx] = n
     return ""
+
+
+def _extent(m: pd.DataFrame, camera: dict[str, float] | None) -> np.ndarray:
+    """Each ray's box diagonal as an angle (rad; 0 without boxes or a camera)."""
+    if camera is None or not {"x1", "y1", "x2", "y2"} <= set(m.columns):
+        return np.zeros(len(m))
+    diag = np.hypot(m["x2"].to_numpy(dtype=float) - m["x1"].to_numpy(dtype=float),
+                    m["y2"].to_numpy(dtype=float) - m["y1"].to_numpy(dtype=float))
+    return np.asarray(np.nan_to_num(diag) / np.sqrt(float(camera["fx"]) * float(camera["fy"])))
 
 
 def _chi2_ppf(p: float, dof: int) -> float:

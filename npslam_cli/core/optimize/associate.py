@@ -5,7 +5,9 @@ C_i (the measurement noise in the world frame, with the error its look shares: l
 cluster of its measurements: location = their mean, covariance P_k = the mean's covariance (sum of F) / n^2,
 F_i the covariance of i's factor in the graph (C_i without a shared error).
 Candidates come from a k-d tree over the measurements' world points and a chi-square gate,
-so a sweep costs O(N log N), never O(N K).
+so a sweep costs O(N log N), never O(N K). Where the gate's reach holds most of the log (a bearing log's rays, whose
+depth is uncertain: core.bearings), the candidates of every measurement are all live clusters instead (the same
+gated set, O(N K) a sweep, without the O(N^2) neighbour lists).
 """
 
 from __future__ import annotations
@@ -18,6 +20,9 @@ from scipy.spatial import cKDTree
 from npslam_cli.core.class_model import log_predictive
 from npslam_cli.core.optimize.scores import chi2
 from npslam_cli.timing import timed
+
+DENSE_NEIGHBOURS = 1000  # more measurements than this within the gate's reach, on average: candidates are all clusters
+_CHUNK = 2000  # measurements scored at once against every cluster (dense): bounds the memory
 
 
 @dataclass
@@ -80,22 +85,36 @@ def same_partition(a: np.ndarray, b: np.ndarray) -> bool:
     return bool(np.array_equal(compact(a), compact(b)))
 
 
-def _unsettled(inp: AssociationInput, assign: np.ndarray, neighbours: list[np.ndarray], new_score: np.ndarray,
+def _unsettled(inp: AssociationInput, assign: np.ndarray, neighbours: list[np.ndarray] | None, new_score: np.ndarray,
                size: np.ndarray, sum_w: np.ndarray, sum_c: np.ndarray, counts: np.ndarray,
                seen: dict[tuple[int, int], int], thresh: float) -> np.ndarray:
     """The detections whose best choice, scored as the first sweep would (without themselves), is not
     their cluster: all at once, so the first sweep visits only those (and the next ones the detections
     next to what changed). The fixed point is the same kind of MAP, not always the same one a full
-    first sweep in detection order would reach."""
+    first sweep in detection order would reach. `neighbours` None: every live cluster is a candidate (dense)."""
     n, d = inp.world.shape
     if not n:
         return np.zeros(0, dtype=np.int64)
-    pi, pk = [], []
-    for i in range(n):
-        ks = np.unique(assign[neighbours[i]])
-        pi.append(np.full(len(ks), i))
-        pk.append(ks)
-    i_, k_ = np.concatenate(pi), np.concatenate(pk)
+    best = np.full(n, -np.inf)
+    stay = np.full(n, -np.inf)
+    live = np.flatnonzero(size > 0.5)
+    for lo in range(0, n, _CHUNK if neighbours is None else n):
+        rows = range(lo, min(lo + _CHUNK, n) if neighbours is None else n)
+        ks = [live if neighbours is None else np.unique(assign[neighbours[i]]) for i in rows]
+        i_ = np.concatenate([np.full(len(k), i) for i, k in zip(rows, ks, strict=True)])
+        k_ = np.concatenate(ks)
+        _best_scores(inp, assign, i_, k_, size, sum_w, sum_c, counts, seen, thresh, best, stay)
+    # settled: its own cluster is the best choice, or it is alone and a new object is its best choice
+    alone = size[assign] < 1.5
+    settled = np.where(alone, new_score >= best, (stay >= best) & (stay >= new_score))
+    return np.flatnonzero(~settled).astype(np.int64)
+
+
+def _best_scores(inp: AssociationInput, assign: np.ndarray, i_: np.ndarray, k_: np.ndarray, size: np.ndarray,
+                 sum_w: np.ndarray, sum_c: np.ndarray, counts: np.ndarray, seen: dict[tuple[int, int], int],
+                 thresh: float, best: np.ndarray, stay: np.ndarray) -> None:
+    """`_unsettled`'s scores of the pairs (detection i_, cluster k_) into each detection's best and own-cluster score."""
+    d = inp.world.shape[1]
     own = k_ == assign[i_]
     nk = size[k_] - own
     sw = sum_w[k_] - own[:, None] * inp.world[i_]
@@ -117,14 +136,8 @@ def _unsettled(inp: AssociationInput, assign: np.ndarray, neighbours: list[np.nd
         pred = q * pred + (1.0 - q) * (inp.alpha[0] + cnt[:, 0]) / total
     score = np.log(safe) - 0.5 * (m2 + np.linalg.slogdet(S)[1] + d * np.log(2.0 * np.pi)) + np.log(pred)
     score = np.where(valid & (m2 <= thresh), score, -np.inf)
-    best = np.full(n, -np.inf)
     np.maximum.at(best, i_, score)
-    stay = np.full(n, -np.inf)
     np.maximum.at(stay, i_[own], score[own])
-    # settled: its own cluster is the best choice, or it is alone and a new object is its best choice
-    alone = size[assign] < 1.5
-    settled = np.where(alone, new_score >= best, (stay >= best) & (stay >= new_score))
-    return np.flatnonzero(~settled).astype(np.int64)
 
 
 @timed("association")
@@ -156,13 +169,17 @@ def associate(inp: AssociationInput, init: np.ndarray, max_sweeps: int) -> Assoc
         for j in range(n):
             key = (int(assign[j]), int(inp.frames[j]))
             seen[key] = seen.get(key, 0) + 1
-    # the points do not move during the sweeps: neighbours and the "new object" score once
-    neighbours = [np.asarray(nb, dtype=np.int64) for nb in tree.query_ball_point(inp.world, radius)] if tree else []
+    # the points do not move during the sweeps: neighbours and the "new object" score once (none when dense)
+    step = max(1, n // 500)
+    dense = bool(n) and float(np.mean(tree.query_ball_point(inp.world[::step], radius[::step], return_length=True))) \
+        > DENSE_NEIGHBOURS if tree else False
+    neighbours = [] if dense or tree is None else [np.asarray(nb, dtype=np.int64)
+                                                   for nb in tree.query_ball_point(inp.world, radius)]
     zero = np.zeros((1, counts.shape[1]))
     new_score = np.array([log_beta + inp.log_p0 + float(log_predictive(inp.alpha, zero, int(inp.labels[i]),
                                                                          float(inp.scores[i]), inp.soft)[0]) for i in range(n)])
     total_changed, sweeps = 0, 0
-    todo = _unsettled(inp, assign, neighbours, new_score, size, sum_w, sum_c, counts, seen, thresh)
+    todo = _unsettled(inp, assign, None if dense else neighbours, new_score, size, sum_w, sum_c, counts, seen, thresh)
     for sweeps in range(1, max_sweeps + 1):  # noqa: B007
         changed = 0
         touched = np.zeros(cap, dtype=bool)  # clusters that gained or lost a member in this sweep
@@ -179,10 +196,13 @@ def associate(inp: AssociationInput, init: np.ndarray, max_sweeps: int) -> Assoc
                 sum_w[k_old] = 0.0
                 sum_c[k_old] = 0.0
                 counts[k_old] = 0.0
-            neigh = neighbours[i]
-            cands = np.unique(assign[neigh[neigh != i]]) if len(neigh) > 1 else np.zeros(0, np.int64)
-            cands = cands[size[cands] > 0.5]
-            if inp.frames is not None and len(cands):
+            if dense:  # every live cluster; one detection per frame after the gate (the same set)
+                cands = np.flatnonzero(size > 0.5)
+            else:
+                neigh = neighbours[i]
+                cands = np.unique(assign[neigh[neigh != i]]) if len(neigh) > 1 else np.zeros(0, np.int64)
+                cands = cands[size[cands] > 0.5]
+            if inp.frames is not None and len(cands) and not dense:
                 f = int(inp.frames[i])
                 cands = cands[[seen.get((int(k), f), 0) == 0 for k in cands]]
             best_k, best = -1, float(new_score[i])
@@ -195,6 +215,9 @@ def associate(inp: AssociationInput, init: np.ndarray, max_sweeps: int) -> Assoc
                 Sinv = np.linalg.inv(S)
                 m2 = np.einsum("ki,kij,kj->k", r, Sinv, r)
                 ok = m2 <= thresh
+                if dense and inp.frames is not None and ok.any():
+                    f = int(inp.frames[i])
+                    ok[ok] = [seen.get((int(k), f), 0) == 0 for k in cands[ok]]
                 if ok.any():
                     _, logdet = np.linalg.slogdet(S)
                     ll = -0.5 * (m2 + logdet + d * np.log(2.0 * np.pi))
@@ -220,7 +243,8 @@ def associate(inp: AssociationInput, init: np.ndarray, max_sweeps: int) -> Assoc
             counts[best_k] += inp.evidence[i]
         total_changed += changed
         # only a detection next to a cluster that changed can change its mind in the next sweep
-        todo = np.array([i for i in range(n) if touched[assign[i]] or touched[assign[neighbours[i]]].any()], dtype=np.int64)
+        todo = np.arange(n) if dense else np.array([i for i in range(n) if touched[assign[i]]
+                                                    or touched[assign[neighbours[i]]].any()], dtype=np.int64)
         if changed == 0 or not len(todo):
             break
     final = compact(assign)

@@ -35,6 +35,9 @@ TUM_DISTORTION = {"tum-fr1": (0.2624, -0.9531, -0.0054, 0.0026, 1.1633),
                   "tum-fr2": (0.2312, -0.7849, -0.0033, -0.0001, 0.9172)}
 FRAME_LISTS = ("rgb.txt", "rgb_full_demo.txt")
 BOX_FORMATS = ("yolo-boxes", "oaslam-json")
+# the ground truth as odometry does not drift (motion capture, about 1 mm a pose): stated as a random walk of 1e-4 m
+# and rad a step, at most about 5 mm over a long log
+GT_STEP_SIGMA = 1e-4
 
 
 def box_format(path: Path) -> str | None:
@@ -215,7 +218,7 @@ def ingest_boxes(path: Path, fmt: str, cfg: IngestConfig, intrinsics: str | None
                          "kind": "bearing", "bearing_sigma": sig,
                          **{c: boxes[c].to_numpy(float) for c in ("x1", "y1", "x2", "y2")}})
     s_xy, s_th = step_sigmas(gt[POSE_COLUMNS].to_numpy(float), odom[POSE_COLUMNS].to_numpy(float)) \
-        if choice != "groundtruth" else (1e-3, 1e-3)
+        if choice != "groundtruth" else (GT_STEP_SIGMA, GT_STEP_SIGMA)
     dataset = {"planar": False, "classes": sorted(set(meas["label"])), "measurement": "bearing",
                "frame_id": "camera_color_optical_frame", "source": str(path),
                "camera": {"fx": intr.fx, "fy": intr.fy, "cx": intr.cx, "cy": intr.cy, "width": intr.width,

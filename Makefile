@@ -124,7 +124,7 @@ define tumb_log
 	done
 endef
 reproduce-tum-boxes: $(STAMP)
-	$(call tumb_log,fr3_long_office,$(SHARED)/tum_fr3_long_office_household,tum-fr3)
+	$(call tumb_log,fr3_long_office,$(SHARED)/tum_fr3_long_office_household,tum-fr3 --set ingest.format=yolo-boxes)
 	$(call tumb_log,fr2_desk,$(SHARED)/tum_fr2_desk_oaslam,tum-fr2)
 	$(PY) -m npslam_cli.sources.ingest.tum_boxes $(TUMB_OUT) | tee $(TUMB_OUT)/table.md
 

@@ -169,3 +169,28 @@ def test_bad_box_input(fr3_cut, tmp_path, cli_fails, breakage, needles):
         first.unlink()
     args = ["detect-ingest", folder, tmp_path / "log"] + ([] if breakage == "intrinsics" else ["--intrinsics", "tum-fr3"])
     cli_fails(args, *needles, outputs=[tmp_path / "log"], inputs=[folder])
+
+
+def test_dense_candidates_give_the_same_association(monkeypatch):
+    """The detection-level sweep with every live cluster as a candidate (dense) reaches the association the k-d
+    tree's neighbour lists reach, on the paper scene from its tracklets."""
+    from npslam_cli.core.class_model import dirichlet_prior, label_evidence
+    from npslam_cli.core.optimize import associate as assoc_mod
+    from npslam_cli.core.optimize.problem import base_log_density
+    from npslam_cli.core.optimize.tracklets import build_tracklets
+
+    log = simulate(SimulateConfig(preset="hard", seed=1))
+    cfg = OptimizeConfig()
+    p = prepare(log, cfg)
+    alpha = dirichlet_prior(len(p.classes), cfg.alpha_false, cfg.alpha_class)
+    ev = label_evidence(p.label, p.score, len(p.classes), cfg.soft_counts)
+    w, c = p.world(p.odometry)
+    log_p0 = base_log_density(w, cfg.base_margin)
+    tr = build_tracklets(p, p.odometry, ev, alpha, cfg.dp_concentration, log_p0, cfg.gate_chi2, cfg.pass_gap, True)
+    inp = assoc_mod.AssociationInput(w, c, p.label, p.score, ev, alpha, cfg.dp_concentration, log_p0, cfg.gate_chi2,
+                                     True, p.frame_index)
+    sparse = assoc_mod.associate(inp, tr.of, cfg.max_sweeps)
+    monkeypatch.setattr(assoc_mod, "DENSE_NEIGHBOURS", -1)
+    dense = assoc_mod.associate(inp, tr.of, cfg.max_sweeps)
+    assert sparse.n_changed > 0
+    assert np.array_equal(sparse.assignment, dense.assignment)

@@ -41,9 +41,10 @@ GT_STEP_SIGMA = 1e-4
 
 
 def box_format(path: Path) -> str | None:
-    """`yolo-boxes`, `oaslam-json` or None (not a recording of boxes alone)."""
+    """`yolo-boxes`, `oaslam-json` or None (not a recording of boxes alone, or one with depth images: a TUM folder)."""
     path = Path(path)
-    if path.is_dir() and (path / "yolo_txts").is_dir() and not (path / "depth.txt").exists():
+    if path.is_dir() and (path / "yolo_txts").is_dir() and not (path / "depth.txt").exists() \
+            and not (path / "depth").is_dir():  # with depth images it is an RGB-D folder (ingest.format=yolo-boxes: not)
         return "yolo-boxes"
     files = [path] if path.is_file() else sorted(path.glob("detections*.json")) if path.is_dir() else []
     for f in files:

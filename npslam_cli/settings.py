@@ -122,8 +122,7 @@ class BearingConfig(_Section):
     min_rays: int = Field(3, ge=2, description="rays a track needs to be placed")
     min_parallax_deg: float = Field(2.0, ge=0, description="angle a track's rays must span to be placed (deg)")
     max_depth_ratio: float = Field(0.25, gt=0, description="placed when its depth's sigma is at most this x its depth")
-    consistency: float = Field(0.999, gt=0, lt=1, description="chi-square probability that a placed track's rays "
-                                "fit one point")
+    consistency: float = Field(0.999, gt=0, lt=1, description="chi-square probability a placed track's rays fit a point")
     view_sigma: float = Field(0.15, ge=0, description="the error a track shares besides its depth: the box centre "
                               "is not the object's centre, by this fraction of the object's size (its box at its depth)")
 

@@ -117,14 +117,14 @@ class BearingConfig(_Section):
     gap: int = Field(5, ge=1, description="frames without a ray that end a track")
     gate_sigma: float = Field(4.0, gt=0, description="a ray joins a track within this many angular sigmas of the track's "
                               "prediction (plus its allowance)")
-    near: float = Field(0.3, gt=0, description="the nearest an object is (m): the parallax allowance of a track "
-                        "with one ray, and the least depth of a placed ray (half of it)")
+    near: float = Field(0.3, gt=0, description="the nearest an object is (m; a one-ray track's parallax allowance)")
     min_rays: int = Field(3, ge=2, description="rays a track needs to be placed")
     min_parallax_deg: float = Field(2.0, ge=0, description="angle a track's rays must span to be placed (deg)")
     max_depth_ratio: float = Field(0.25, gt=0, description="placed when its depth's sigma is at most this x its depth")
     consistency: float = Field(0.999, gt=0, lt=1, description="chi-square probability a placed track's rays fit a point")
-    view_sigma: float = Field(0.15, ge=0, description="the error a track shares besides its depth: the box centre "
-                              "is not the object's centre, by this fraction of the object's size (its box at its depth)")
+    view_sigma: float = Field(0.15, ge=0, description="a box centre is off its object's by this x the object's size")
+    size_prior: bool = Field(False, description="a weak range from each box's size and its class's (core.size_prior)")
+    size_prior_sigma: float = Field(0.5, gt=0, description="the size prior's range sigma, a fraction of the range")
 
 
 class OptimizeConfig(_Section):

@@ -194,3 +194,24 @@ def test_dense_candidates_give_the_same_association(monkeypatch):
     dense = assoc_mod.associate(inp, tr.of, cfg.max_sweeps)
     assert sparse.n_changed > 0
     assert np.array_equal(sparse.assignment, dense.assignment)
+
+
+def test_size_prior_adds_depth_information():
+    """A range prior from the box's size (bearing.size_prior) adds information along the rays: the same rays with
+    it have a smaller depth variance, and a prior at the true range leaves the point where the rays put it."""
+    from npslam_cli.core.size_prior import CLASS_SIZE, range_prior
+
+    X = np.array([0.2, 0.1, 2.0])
+    o = np.column_stack([np.linspace(-0.05, 0.05, 6), np.zeros(6), np.zeros(6)])
+    d = (X - o) / np.linalg.norm(X - o, axis=1)[:, None]
+    sig = np.full(6, 0.005)
+    extent = CLASS_SIZE["cup"] / np.linalg.norm(X - o, axis=1)  # the box each ray would see of a cup at X
+    prior = range_prior(np.array(["cup"] * 6), extent, 6, 0.5)
+    assert prior is not None and np.allclose(prior[0], np.linalg.norm(X - o, axis=1))
+    assert range_prior(np.array(["no such class"] * 6), extent, 6, 0.5) is None
+    args = (o, d, sig, False, 0.3, np.zeros(6), (0.0, 0.0))
+    X0, P0, _, _ = triangulate(*args)
+    X1, P1, _, _ = triangulate(*args, prior)
+    u = X / np.linalg.norm(X)
+    assert u @ P1 @ u < u @ P0 @ u
+    assert np.allclose(X1, X, atol=1e-3) and np.allclose(X0, X, atol=1e-9)

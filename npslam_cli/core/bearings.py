@@ -34,6 +34,7 @@ import pandas as pd
 from scipy.optimize import linear_sum_assignment
 
 from npslam_cli.core.geometry import POSE_COLUMNS, to_matrices
+from npslam_cli.core.size_prior import range_prior
 from npslam_cli.errors import InputError
 from npslam_cli.io.records import MeasurementLog
 from npslam_cli.settings import BearingConfig
@@ -161,7 +162,8 @@ def _predict(tr: _Track, origin: np.ndarray, d: np.ndarray, o: np.ndarray, sig: 
 
 
 def triangulate(o: np.ndarray, d: np.ndarray, sig: np.ndarray, planar: bool, near: float, steps: np.ndarray,
-                odom: tuple[float, float], iterations: int = 3) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+                odom: tuple[float, float], prior: tuple[np.ndarray, np.ndarray] | None = None, iterations: int = 3
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Step 2's point: the weighted least-squares intersection of rays (origins o, unit directions d, angular sigmas
     `sig`, each weighted by its sigma times its depth), its covariance, each ray's depth to it and each ray's sigma
     across it at that depth with the drift (for the rays' consistency test).
@@ -170,18 +172,22 @@ def triangulate(o: np.ndarray, d: np.ndarray, sig: np.ndarray, planar: bool, nea
     rays' own noise (the inverse information A^-1) and the odometry's drift between the rays, a random walk:
     a step error (translation sigma_xy, rotation sigma_theta per axis) moves every ray beyond it on its side, and
     the point by A^-1 S (dt + dphi x (X - o_k)), S the weights of the rays beyond the step. Summed over the steps
-    (`_drift_covariance`), A^-1 (sum S Q S^T) A^-1 joins A^-1."""
+    (`_drift_covariance`), A^-1 (sum S Q S^T) A^-1 joins A^-1. `prior`: each ray's range prior and its sigma
+    (core.size_prior), information along the ray."""
     dim = 2 if planar else 3
     oo, dd = o[:, :dim], d[:, :dim]
     proj = np.eye(dim)[None] - dd[:, :, None] * dd[:, None, :]
     s = sig.copy()
     X = np.zeros(dim)
+    Wr = np.zeros_like(proj) if prior is None else dd[:, :, None] * dd[:, None, :] / (prior[1] ** 2)[:, None, None]
+    at = oo if prior is None else oo + prior[0][:, None] * dd  # where each ray's prior puts the point
     for _ in range(iterations):
         W = proj / (s**2)[:, None, None]
-        X = np.linalg.solve(W.sum(axis=0) + np.eye(dim) * 1e-12, np.einsum("nij,nj->i", W, oo))
+        X = np.linalg.solve((W + Wr).sum(axis=0) + np.eye(dim) * 1e-12,
+                            np.einsum("nij,nj->i", W, oo) + np.einsum("nij,nj->i", Wr, at))
         s = sig * np.maximum(np.einsum("ni,ni->n", dd, X[None] - oo), near)
     W = proj / (s**2)[:, None, None]
-    Ainv = np.linalg.inv(W.sum(axis=0) + np.eye(dim) * 1e-12)
+    Ainv = np.linalg.inv((W + Wr).sum(axis=0) + np.eye(dim) * 1e-12)
     P = Ainv + Ainv @ _drift_covariance(W, oo, X, steps, odom) @ Ainv
     depth = np.einsum("ni,ni->n", dd, X[None] - oo)
     reach = np.linalg.norm(X[None] - oo, axis=1)
@@ -237,7 +243,8 @@ def place_bearings(log: MeasurementLog, cfg: BearingConfig) -> Placement:
     todo = list(np.split(order, np.flatnonzero(np.diff(of[order])) + 1)) if len(m) else []
     while todo:
         idx = todo.pop()
-        why = _place_track(idx, o, d, sig, rows, planar, cfg, (s_xy, s_th), (u_sensor, extent, R), (offset, cov, shared, size))
+        why = _place_track(idx, o, d, sig, rows, planar, cfg, (s_xy, s_th), (u_sensor, extent, R, labels),
+                           (offset, cov, shared, size))
         if why == "rays inconsistent" and len(idx) >= 2 * cfg.min_rays:  # two objects, or a view that wandered:
             half = len(idx) // 2  # each half placed on its own (idx is in time order)
             todo += [idx[:half], idx[half:]]
@@ -262,7 +269,7 @@ def place_bearings(log: MeasurementLog, cfg: BearingConfig) -> Placement:
 
 
 def _place_track(idx: np.ndarray, o: np.ndarray, d: np.ndarray, sig: np.ndarray, rows: np.ndarray, planar: bool,
-                 cfg: BearingConfig, odom: tuple[float, float], rays: tuple[np.ndarray, np.ndarray, np.ndarray],
+                 cfg: BearingConfig, odom: tuple[float, float], rays: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
                  out: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]) -> str:
     """Steps 2 and 3 for one track: "" when placed (its rows of `out`, the offsets, own and shared covariances and
     track sizes, filled), else the reason."""
@@ -277,7 +284,9 @@ def _place_track(idx: np.ndarray, o: np.ndarray, d: np.ndarray, sig: np.ndarray,
     if parallax < np.radians(cfg.min_parallax_deg):
         return "too little parallax"
     steps = (rows[idx] - np.median(rows[idx])).astype(float)
-    X, P, depth, across = triangulate(o[idx], d[idx], sig[idx], planar, cfg.near, steps, odom)
+    u_sensor, extent, R, labels = rays
+    prior = range_prior(labels[idx], extent[idx], n, cfg.size_prior_sigma) if cfg.size_prior else None
+    X, P, depth, across = triangulate(o[idx], d[idx], sig[idx], planar, cfg.near, steps, odom, prior)
     if depth.min() < cfg.near * 0.5:
         return "behind the camera"
     # the rays' residuals against the point, in their sigmas across: (dim - 1) per ray, less the point's dim
@@ -288,7 +297,6 @@ def _place_track(idx: np.ndarray, o: np.ndarray, d: np.ndarray, sig: np.ndarray,
     along = np.einsum("ni,ij,nj->n", dd, P, dd)
     if float(np.sqrt(along.max())) > cfg.max_depth_ratio * float(np.median(depth)):
         return "depth too uncertain"
-    u_sensor, extent, R = rays
     u = u_sensor[idx]
     perp = (sig[idx] * depth) ** 2
     eye = np.eye(3)

@@ -154,6 +154,8 @@ def test_oaslam_json_reads(shared_data, tmp_path):
     ("extra", ("a box file for a frame rgb.txt does not list",)),
     ("missing", ("rgb.txt", "has no box file")),
     ("intrinsics", ("needs the camera", "--intrinsics")),
+    ("row", ("yolo_txts/", "row 1", "expected 'class x y w h score'")),
+    ("nolist", ("rgb.txt", "lists no frames")),
 ])
 def test_bad_box_input(fr3_cut, tmp_path, cli_fails, breakage, needles):
     """Bad box input: one line naming the file (and row), exit 1, nothing written."""
@@ -167,6 +169,10 @@ def test_bad_box_input(fr3_cut, tmp_path, cli_fails, breakage, needles):
         (folder / "yolo_txts" / "1.000000.txt").write_text("56 16 256 20 20 0.9\n")
     elif breakage == "missing":
         first.unlink()
+    elif breakage == "row":
+        first.write_text("56 16 abc 20 20 0.9\n")
+    elif breakage == "nolist":
+        (folder / "rgb.txt").write_text("# timestamp filename\n")
     args = ["detect-ingest", folder, tmp_path / "log"] + ([] if breakage == "intrinsics" else ["--intrinsics", "tum-fr3"])
     cli_fails(args, *needles, outputs=[tmp_path / "log"], inputs=[folder])
 
@@ -215,3 +221,17 @@ def test_size_prior_adds_depth_information():
     u = X / np.linalg.norm(X)
     assert u @ P1 @ u < u @ P0 @ u
     assert np.allclose(X1, X, atol=1e-3) and np.allclose(X0, X, atol=1e-9)
+
+
+@pytest.mark.parametrize("content, needle", [("[]", "no frames"), ('[{"file_name": "1.0.png", "detections": [{"bbox"',
+                                                                   "not JSON"),
+                                            ('[{"file_name": "1.0.png", "detections": [{"bbox": [1, 2, 3, 4]}]}]',
+                                             "entry 0")])
+def test_bad_oaslam_json(tmp_path, cli_fails, content, needle):
+    """An empty, cut or incomplete OA-SLAM detection file: one line naming it, exit 1, nothing written."""
+    folder = tmp_path / "in"
+    folder.mkdir()
+    (folder / "detections.json").write_text(content)
+    (folder / "groundtruth.txt").write_text("1.0 0 0 0 0 0 0 1\n2.0 0 0 0 0 0 0 1\n")
+    cli_fails(["detect-ingest", folder, tmp_path / "log", "--intrinsics", "tum-fr2", "--set", "ingest.format=oaslam-json"],
+              "detections.json", needle, outputs=[tmp_path / "log"], inputs=[folder])

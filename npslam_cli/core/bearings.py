@@ -70,15 +70,19 @@ class _Track:
     b: np.ndarray
 
 
-def _rays(log: MeasurementLog) -> tuple[pd.DataFrame, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def _rays(log: MeasurementLog) -> tuple[pd.DataFrame, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+                                        np.ndarray]:
     """The measurements sorted by det, their frames' rows, the rays' origins and unit directions in the world
-    (under the odometry), and their angular sigmas."""
+    (under the odometry), their angular sigmas, the frames' rotations and the unit rays in the sensor frame (planar:
+    in the plane)."""
     m = log.measurements.sort_values("det").reset_index(drop=True)
     odom = log.odometry
     row_of = pd.Series(np.arange(len(odom)), index=odom["frame"].to_numpy())
     rows = row_of.loc[m["frame"].to_numpy()].to_numpy()
     T = to_matrices(odom[POSE_COLUMNS].to_numpy(dtype=float))[rows]
-    u = m[["x", "y", "z"]].to_numpy(dtype=float)
+    u = m[["x", "y", "z"]].to_numpy(dtype=float).copy()
+    if log.planar:
+        u[:, 2] = 0.0
     norm = np.linalg.norm(u, axis=1)
     bad = np.flatnonzero(~(norm > 1e-9))
     if len(bad):
@@ -91,11 +95,9 @@ def _rays(log: MeasurementLog) -> tuple[pd.DataFrame, np.ndarray, np.ndarray, np
     if len(bad):
         raise InputError(log.source or "measurements", f"row {int(bad[0])} (det {int(m['det'][bad[0]])}): "
                          "bearing_sigma must be a positive number (rad)")
-    d = np.einsum("nij,nj->ni", T[:, :3, :3], u / norm[:, None])
-    if log.planar:
-        d[:, 2] = 0.0
-        d /= np.maximum(np.linalg.norm(d, axis=1), 1e-12)[:, None]
-    return m, rows, T[:, :3, 3].copy(), d, sig, T[:, :3, :3].copy()
+    u /= norm[:, None]
+    d = np.einsum("nij,nj->ni", T[:, :3, :3], u)  # planar: a turn about z keeps z = 0
+    return m, rows, T[:, :3, 3].copy(), d, sig, T[:, :3, :3].copy(), u
 
 
 def _angle(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -221,7 +223,7 @@ def _drift_covariance(W: np.ndarray, o: np.ndarray, X: np.ndarray, steps: np.nda
 
 def place_bearings(log: MeasurementLog, cfg: BearingConfig) -> Placement:
     """Steps 1-3 (module docstring): the position log of a bearing log's placed rays."""
-    m, rows, o, d, sig, R = _rays(log)
+    m, rows, o, d, sig, R, u_sensor = _rays(log)
     planar = log.planar
     labels = m["label"].to_numpy()
     of = track_rays(labels, rows, o, d, sig, cfg)
@@ -232,11 +234,6 @@ def place_bearings(log: MeasurementLog, cfg: BearingConfig) -> Placement:
     shared = np.zeros((len(m), 3, 3))
     size = np.zeros(len(m))
     reason = np.full(len(m), "", dtype=object)
-    u_sensor = m[["x", "y", "z"]].to_numpy(dtype=float).copy()
-    u_sensor /= np.linalg.norm(u_sensor, axis=1)[:, None]
-    if planar:
-        u_sensor[:, 2] = 0.0
-        u_sensor /= np.linalg.norm(u_sensor, axis=1)[:, None]
     extent = _extent(m, log.dataset.get("camera"))
     placed_tracks = 0
     order = np.argsort(of, kind="stable")

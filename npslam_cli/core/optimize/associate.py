@@ -170,9 +170,9 @@ def associate(inp: AssociationInput, init: np.ndarray, max_sweeps: int) -> Assoc
             key = (int(assign[j]), int(inp.frames[j]))
             seen[key] = seen.get(key, 0) + 1
     # the points do not move during the sweeps: neighbours and the "new object" score once (none when dense)
-    step = max(1, n // 500)
-    dense = bool(n) and float(np.mean(tree.query_ball_point(inp.world[::step], radius[::step], return_length=True))) \
-        > DENSE_NEIGHBOURS if tree else False
+    sample = slice(None, None, max(1, n // 500))  # the mean reach from a sample of the points
+    dense = tree is not None and float(np.mean(tree.query_ball_point(inp.world[sample], radius[sample],
+                                                                      return_length=True))) > DENSE_NEIGHBOURS
     neighbours = [] if dense or tree is None else [np.asarray(nb, dtype=np.int64)
                                                    for nb in tree.query_ball_point(inp.world, radius)]
     zero = np.zeros((1, counts.shape[1]))

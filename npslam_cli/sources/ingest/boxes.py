@@ -29,7 +29,7 @@ from npslam_cli.config import IngestConfig
 from npslam_cli.core.geometry import POSE_COLUMNS, relative, to_matrices
 from npslam_cli.errors import InputError
 from npslam_cli.io.artifacts import MeasurementLog, read_tum
-from npslam_cli.sources.ingest import TUM_INTRINSICS, Intrinsics, interpolate_poses, parse_intrinsics
+from npslam_cli.sources.ingest import TUM_INTRINSICS, Intrinsics, interpolate_poses, nearest, parse_intrinsics
 
 TUM_DISTORTION = {"tum-fr1": (0.2624, -0.9531, -0.0054, 0.0026, 1.1633),
                   "tum-fr2": (0.2312, -0.7849, -0.0033, -0.0001, 0.9172)}
@@ -48,7 +48,9 @@ def box_format(path: Path) -> str | None:
         return "yolo-boxes"
     files = [path] if path.is_file() else sorted(path.glob("detections*.json")) if path.is_dir() else []
     for f in files:
-        if f.suffix == ".json" and f.read_bytes()[:200].lstrip()[:1] == b"[" and b'"file_name"' in f.read_bytes()[:400]:
+        with f.open("rb") as fh:
+            head = fh.read(400)  # the start of a list of frames, not the whole file
+        if f.suffix == ".json" and head.lstrip()[:1] == b"[" and b'"file_name"' in head:
             return "oaslam-json"
     return None
 
@@ -65,6 +67,8 @@ def _frame_list(folder: Path) -> tuple[Path, list[str]]:
 def read_yolo_boxes(folder: Path, names: dict[int, str]) -> tuple[list[float], pd.DataFrame]:
     """Frame times and the boxes (frame, label, score, x1, y1, x2, y2) of a `yolo-boxes` folder."""
     lst, stamps = _frame_list(folder)
+    if not stamps:
+        raise InputError(lst, "lists no frames (expected 'timestamp filename' rows)")
     files = {p.stem: p for p in (folder / "yolo_txts").glob("*.txt")}
     extra = sorted(set(files) - set(stamps))
     if extra:
@@ -192,10 +196,8 @@ def ingest_boxes(path: Path, fmt: str, cfg: IngestConfig, intrinsics: str | None
     t = np.asarray(stamps)
     truth = read_tum(Path(gt_file)).sort_values("stamp", kind="stable").drop_duplicates("stamp")  # (fr2/desk repeats one)
     gt_poses, ok = interpolate_poses(truth.reset_index(drop=True), t, cfg.gt_tolerance)
-    ts = truth["stamp"].to_numpy(dtype=float)
-    near = np.abs(ts[np.clip(np.searchsorted(ts, t), 1, len(ts) - 1) - 1] - t)
-    near = np.minimum(near, np.abs(ts[np.clip(np.searchsorted(ts, t), 0, len(ts) - 1)] - t))
-    frames = np.flatnonzero(ok & (near <= cfg.sync_tolerance))  # not across the motion capture's gaps
+    _, gap = nearest(truth["stamp"].to_numpy(dtype=float), t)
+    frames = np.flatnonzero(ok & (gap <= cfg.sync_tolerance))  # not across the motion capture's gaps
     if len(frames) < 2:
         raise InputError(Path(gt_file), f"the ground truth covers {len(frames)} of the {len(t)} frames")
     gt = pd.DataFrame(gt_poses[frames], columns=POSE_COLUMNS)
@@ -212,6 +214,8 @@ def ingest_boxes(path: Path, fmt: str, cfg: IngestConfig, intrinsics: str | None
     dropped = Counter({"no ground truth at the frame": int((~keep).sum())})
     boxes = boxes.loc[keep & (boxes["score"].to_numpy() >= cfg.min_score)].reset_index(drop=True)
     dropped["score below ingest.min_score"] = int(keep.sum()) - len(boxes)
+    if not len(boxes):
+        raise InputError(path, f"no box gave a measurement ({', '.join(f'{k}: {v}' for k, v in dropped.items() if v) or 'no boxes'})")
     ray, sig = box_rays(boxes, intr, TUM_DISTORTION.get(intrinsics), cfg)
     meas = pd.DataFrame({"det": np.arange(len(boxes), dtype=np.int64), "frame": boxes["frame"].to_numpy(np.int64),
                          "stamp": t[boxes["frame"].to_numpy(np.int64)], "label": boxes["label"].astype(str),

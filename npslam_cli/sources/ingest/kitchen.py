@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -27,10 +28,11 @@ ODOMETRY = {"vo": "`rgbd` (the project's RGB-D VO)", "drift": "ground truth + dr
             "gt": "`groundtruth`"}
 
 
-def _metrics(run: Path) -> dict[str, Any]:
+def report_metrics(run: Path, target: str = "reproduce-kitchen") -> dict[str, Any]:
+    """The metrics of `run`'s report, per method."""
     path = run / "report" / "metrics.json"
     if not path.is_file():
-        raise InputError(path, "not found (run make reproduce-kitchen)")
+        raise InputError(path, f"not found (run make {target})")
     data = json.loads(path.read_text())
     return dict(data.get("methods", data))
 
@@ -66,7 +68,7 @@ def table(runs: Path) -> str:
     for key, name in ODOMETRY.items():
         if not (runs / key).is_dir():
             continue
-        m = _metrics(runs / key)
+        m = report_metrics(runs / key)
         cells = []
         for meth in METHODS:
             v = m.get(meth, {})
@@ -84,13 +86,14 @@ def table(runs: Path) -> str:
     return out
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, module: str = "kitchen", make_table: Callable[[Path], str] = table) -> int:
+    """`python -m npslam_cli.sources.ingest.<module> RUNS`: the table printed, or one error line and 1."""
     args = sys.argv[1:] if argv is None else argv
     if len(args) != 1:
-        print("usage: python -m npslam_cli.sources.ingest.kitchen RUNS", file=sys.stderr)
+        print(f"usage: python -m npslam_cli.sources.ingest.{module} RUNS", file=sys.stderr)
         return 1
     try:
-        print(table(Path(args[0])))
+        print(make_table(Path(args[0])))
     except InputError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1

@@ -14,32 +14,26 @@ report/; odometry gt, d0, d1, ...).
 
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 from typing import Any
 
 from npslam_cli.errors import InputError
-from npslam_cli.sources.ingest.kitchen import map_against_reference
+from npslam_cli.sources.ingest.kitchen import main as kitchen_main
+from npslam_cli.sources.ingest.kitchen import map_against_reference, report_metrics
 
 METHODS = ("ol", "r-slam", "nn", "mu2016", "np-graph")
 
 
-def _metrics(run: Path) -> dict[str, Any]:
-    path = run / "report" / "metrics.json"
-    if not path.is_file():
-        raise InputError(path, "not found (run make reproduce-tum-boxes)")
-    data = json.loads(path.read_text())
-    return dict(data.get("methods", data))
-
-
 def rows(runs: Path) -> list[dict[str, Any]]:
     """One row per log and odometry: each method's ATE and object count, np-graph's checks."""
+    if not runs.is_dir():
+        raise InputError(runs, "not a folder (run make reproduce-tum-boxes)")
     out = []
     for log in sorted(p for p in runs.iterdir() if p.is_dir()):
         for odo in sorted((p for p in log.iterdir() if (p / "report" / "metrics.json").is_file()),
                           key=lambda p: (p.name != "gt", p.name)):
-            m = _metrics(odo)
+            m = report_metrics(odo, "reproduce-tum-boxes")
             row: dict[str, Any] = {"log": log.name, "odometry": odo.name,
                                    **{k: m.get(k, {}).get("ate_rmse") for k in METHODS},
                                    **{f"n {k}": m.get(k, {}).get("n_objects") for k in METHODS}}
@@ -55,6 +49,8 @@ def rows(runs: Path) -> list[dict[str, Any]]:
                     row["map"] = a
                     row["checks"].update({"count within 15 %": a["count_ok"], ">= 85 % within 0.3 m": a["matched_ok"]})
             out.append(row)
+    if not out:
+        raise InputError(runs, "no <log>/<odometry>/report/metrics.json under it (run make reproduce-tum-boxes)")
     return out
 
 
@@ -73,16 +69,7 @@ def table(runs: Path) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = sys.argv[1:] if argv is None else argv
-    if len(args) != 1:
-        print("usage: python -m npslam_cli.sources.ingest.tum_boxes RUNS", file=sys.stderr)
-        return 1
-    try:
-        print(table(Path(args[0])))
-    except InputError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
-    return 0
+    return kitchen_main(argv, "tum_boxes", table)
 
 
 if __name__ == "__main__":

@@ -344,6 +344,18 @@ def test_np_graph_takes_the_odometry_noise_from_its_graph():
         assert est[k] / drawn[k] == pytest.approx(1.0, abs=0.25), (k, est[k], drawn[k])
 
 
+def test_odometry_noise_read_with_the_measurements_as_they_scatter():
+    """Measurements drawn at half the stated noise (merely overstated: the model keeps the stated): the odometry's
+    variance components are read on a graph that weighs the measurements as they scatter. Weighed at the stated,
+    the solve put the loops' misclosure on them and this seed's odometry read 0.68x / 0.82x its drawn noise."""
+    log = _log(seed=2, meas_noise_scale=0.5)
+    res = optimize(log, log.odometry, OptimizeConfig(method="np-graph"))
+    est, drawn = res.noise["estimate"], log.dataset["drawn_noise"]
+    assert res.noise["meas_floored"]  # the map keeps the stated measurement noise
+    for k in ("odom_sigma_xy", "odom_sigma_theta"):
+        assert est[k] / drawn[k] == pytest.approx(1.0, abs=0.1), (k, est[k], drawn[k])
+
+
 def test_a_graph_too_large_for_its_components_keeps_the_pairs_estimate(monkeypatch):
     """Above the dense bound (the 100-tile log's 68,834 poses x 1,500 objects) the components are not computed:
     the pairs' odometry estimate stands and the note says why."""

@@ -75,6 +75,16 @@ class NoiseEstimate:
         that a pass shares (the same partial view of an object, frame after frame) is not in it."""
         return {c: max(s, 1.0) for c, s in self.class_scale.items()}
 
+    def merely_overstated(self) -> bool:
+        """Classes clearly below their stated noise in a log whose scatter within passes still holds more than
+        `LOOK_ROOM` of the stated variance: there the noise is merely overstated (no room for an error a pass
+        shares), and the scatter is the measurements' noise. The map keeps the stated (`model_scale`), but the
+        odometry's variance components must be read on a graph that weighs the measurements as they scatter: with
+        them weighed at the stated, the solve puts the loops' misclosure on the measurements and the odometry's
+        residuals read 0.6-0.9x its drawn noise (paper, hard, aliasing, mu2016 and tiles at m = 0.5)."""
+        return (bool(self.clearly_below) and self.look_scale == 0.0
+                and (self.meas_sigma / self.stated_meas_sigma) ** 2 > LOOK_ROOM)
+
     def floored(self) -> list[str]:
         """The classes whose estimate is below the stated noise (the model keeps the stated)."""
         return [c for c, s in self.class_scale.items() if s < 1.0]
@@ -123,10 +133,11 @@ def stated_noise(p: Problem, note: str = "not estimated") -> NoiseEstimate:
     return NoiseEstimate(s, s, {}, p.sigma_xy, p.sigma_theta, p.sigma_xy, p.sigma_theta, False, note=note)
 
 
-def with_noise(p: Problem, est: NoiseEstimate, looks: np.ndarray | None = None) -> Problem:
+def with_noise(p: Problem, est: NoiseEstimate, looks: np.ndarray | None = None, as_scattered: bool = False) -> Problem:
     """The problem with the estimated noise (each measurement's covariance scaled by its class's variance scale;
-    the graph's factors with the error a look shares, when there is one: `looks` gives each detection's look)."""
-    scale = p.per_class(est.model_scale())
+    the graph's factors with the error a look shares, when there is one: `looks` gives each detection's look).
+    `as_scattered`: each class's scale as estimated, also below the stated (`NoiseEstimate.merely_overstated`)."""
+    scale = p.per_class(est.class_scale if as_scattered else est.model_scale())
     cov = p.cov * scale[:, None, None]
     if p.planar:
         cov[:, 2, 2] = 1.0

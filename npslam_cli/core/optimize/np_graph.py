@@ -178,8 +178,12 @@ def run_np_graph(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: P
     inliers = prune_false_positives(assign, keep)
     sol = _relabelled(sol, prev, assign) if sol is not None and reuse else solve(p, poses, inliers, cfg)
     q, sol = _robust_passes(p, sol, inliers, tr.of, cfg)
+    # (read on a graph that weighs the measurements as they scatter, where their noise is merely overstated)
+    scattered = noise.estimated and noise.merely_overstated() and p.graph_cov is None
     for _ in range(GRAPH_ROUNDS if noise.estimated else 0):  # the odometry's noise from the solved graph's residuals
-        final = refine_odometry(noise, sol.graph, p.sigma_xy, p.sigma_theta, cfg.noise.estimate_bound)
+        r = with_noise(stated, noise, tr.of, as_scattered=True) if scattered else p
+        final = refine_odometry(noise, solve(r, sol.poses, inliers, cfg).graph if scattered else sol.graph,
+                                r.sigma_xy, r.sigma_theta, cfg.noise.estimate_bound)
         close = agree(final, noise, RESOLVE)
         noise = final  # (when close, within RESOLVE of the noise the map was solved with)
         if close:

@@ -31,6 +31,7 @@ from npslam_cli.core.optimize.associate import AssociationInput, associate, comp
 from npslam_cli.core.optimize.baselines import fbf_objects
 from npslam_cli.core.optimize.components import refine_odometry
 from npslam_cli.core.optimize.incremental import associate_incremental
+from npslam_cli.core.optimize.joint_merges import merge_jointly
 from npslam_cli.core.optimize.noise import (
     NoiseEstimate,
     agree,
@@ -51,6 +52,7 @@ ASSOCIATION_ROUNDS = 2  # the incremental association is made again at most this
 REASSOCIATE = 0.2  # ... when the noise its loop closures show differs from the one it was made with by more
 GRAPH_ROUNDS = 3  # the final map's odometry noise from its own residuals, solved again at most this often ...
 RESOLVE = 0.05  # ... while it moves by more than this
+JOINT_ROUNDS = 2  # a settled association is tried for merges that hold only together at most this often
 ROBUST_ROUNDS = 10  # the passes' weights (`_robust_passes`) reweighed at most this often
 
 
@@ -134,7 +136,7 @@ def run_np_graph(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: P
     # 3+. batch refinement: solve, merge, re-associate, class posterior, prune
     sol: Solution | None = None
     settled = moved = False
-    refits = 0
+    refits = joint = 0
     seen = {_state(assign, keep)}
     for it in range(3, cfg.max_iters + 1):  # iterations 0-2 were the levels above
         if progress:
@@ -160,6 +162,13 @@ def run_np_graph(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: P
                  time.perf_counter() - t0, n_moved(prev, assign))
         if same_partition(prev, assign):
             settled = _same_inliers(prev, prev_keep, assign, keep)
+            if settled and joint < JOINT_ROUNDS:  # merges that hold only together (joint_merges.py)
+                joint += 1
+                assign, merged = merge_jointly(p, sol, assign, keep, ev, alpha, cfg, log_p0, tr.of)
+                if merged:
+                    keep, settled = keep_flags(assign, ev, alpha, cfg), False
+                    seen.add(_state(assign, keep))
+                    continue
             if settled and noise.estimated and refits < ASSOCIATION_ROUNDS:
                 again = _measurements_again(stated, dead_reckoning, tr, prune_false_positives(assign, keep), cfg, noise)
                 if not agree(again, noise, REASSOCIATE):  # the measurements' noise its passes show is another

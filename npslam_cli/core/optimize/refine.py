@@ -20,6 +20,8 @@ between those frames), so log N(r; 0, S) <= -|r|^2 / (2 (B + local_sigma^2)) - d
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -60,14 +62,30 @@ def _path_bound(drift: Drift, fa: np.ndarray, fb: np.ndarray, va: float, vb: flo
     return PATH_SAFETY * (np.sqrt(va) + np.sqrt(chain) + np.sqrt(vb)) ** 2
 
 
-@timed("moves")
-def merge_duplicates(p: Problem, sol: Solution, assign: np.ndarray, keep: dict[int, bool], ev: np.ndarray,
-                     alpha: np.ndarray, cfg: OptimizeConfig, log_p0: float, passes: np.ndarray) -> tuple[np.ndarray, int]:
-    """Join pairs of kept objects of one class whose Bayes factor says they are one (see the module docstring)."""
+@dataclass(frozen=True)
+class DuplicatePair:
+    """Two kept objects of one class the refinement asked the graph about: their difference r in the solved map,
+    the log odds of one object over two (`merge_log_odds`, their relative marginal S), the largest log odds any
+    relative covariance within the path bound allows (`reach`), and the frames both have a detection in."""
+
+    a: int
+    b: int
+    r: np.ndarray
+    S: np.ndarray
+    log_odds: float
+    reach: float
+    shared: int
+
+
+def duplicate_pairs(p: Problem, sol: Solution, assign: np.ndarray, keep: dict[int, bool], ev: np.ndarray,
+                    alpha: np.ndarray, cfg: OptimizeConfig, log_p0: float, passes: np.ndarray,
+                    max_shared: int = 0) -> list[DuplicatePair]:
+    """The pairs of kept objects of one class within the merge gate whose log odds the path bound leaves above
+    `closure_log_odds` (the module docstring), sharing at most `max_shared` frames, each scored on the graph."""
     d = p.dim
     kept = sorted(k for k, v in keep.items() if v and k in sol.locations)
     if len(kept) < 2:
-        return assign, 0
+        return []
     order = np.argsort(assign, kind="stable")
     kept_ids = np.asarray(kept, dtype=np.int64)
     bounds = np.searchsorted(assign[order], np.stack([kept_ids, kept_ids + 1]))
@@ -84,8 +102,7 @@ def merge_duplicates(p: Problem, sol: Solution, assign: np.ndarray, keep: dict[i
     _, pm = sol.graph.marginal_covariances([], kept)
     big = np.array([float(np.linalg.eigvalsh(pm[k][:d, :d])[-1]) for k in kept])
     thresh = chi2.ppf(cfg.merge_gate, d)
-    pairs = []
-    asked: list[tuple[int, int, np.ndarray]] = []
+    asked: list[tuple[int, int, np.ndarray, float, int]] = []
     # the gate r^2 <= thresh * 2 (big_a + big_b) for every pair at once: a k-d tree at the largest reach, the
     # labels and that gate in numpy, then the frames and the path bound on the pairs left
     reach = float(np.sqrt(thresh * 4.0 * big.max()))
@@ -99,23 +116,34 @@ def merge_duplicates(p: Problem, sol: Solution, assign: np.ndarray, keep: dict[i
     for n, m in nm.tolist():
         a, b = kept[n], kept[m]
         r = pos[n] - pos[m]
-        if frames[a] & frames[b]:
+        shared = len(frames[a] & frames[b])
+        if shared > max_shared:
             continue
         crp, cls = merge_prior_odds(n_pass[a], n_pass[b], counts[a], counts[b], alpha, cfg.dp_concentration)
         B = _path_bound(drift, fr[a], fr[b], var[a], var[b], rng2[b])
-        if peak - 0.5 * float(r @ r) / (B + loc2) - log_p0 + crp + cls <= cfg.closure_log_odds:
+        top = peak - 0.5 * float(r @ r) / (B + loc2) - log_p0 + crp + cls
+        if top <= cfg.closure_log_odds:
             continue  # no relative covariance within the bound takes it above the odds asked
-        asked.append((a, b, r))
-    covs = sol.graph.relative_object_covariances([(a, b) for a, b, _ in asked])
-    for (a, b, r), C in zip(asked, covs, strict=True):
-        S = C[:d, :d] + cfg.local_sigma**2 * np.eye(d)
+        asked.append((a, b, r, top, shared))
+    covs = sol.graph.relative_object_covariances([(a, b) for a, b, *_ in asked])
+    out = []
+    for (a, b, r, top, shared), C in zip(asked, covs, strict=True):
+        S = C[:d, :d] + loc2 * np.eye(d)
         bf = merge_log_odds(r, S, n_pass[a], n_pass[b], counts[a], counts[b], alpha, cfg.dp_concentration, log_p0)
-        if bf > cfg.closure_log_odds:
-            pairs.append((-bf, a, b))
+        out.append(DuplicatePair(a, b, r, S, bf, top, shared))
+    return out
+
+
+@timed("moves")
+def merge_duplicates(p: Problem, sol: Solution, assign: np.ndarray, keep: dict[int, bool], ev: np.ndarray,
+                     alpha: np.ndarray, cfg: OptimizeConfig, log_p0: float, passes: np.ndarray) -> tuple[np.ndarray, int]:
+    """Join pairs of kept objects of one class whose Bayes factor says they are one (see the module docstring)."""
+    pairs = sorted((-q.log_odds, q.a, q.b) for q in duplicate_pairs(p, sol, assign, keep, ev, alpha, cfg, log_p0, passes)
+                   if q.log_odds > cfg.closure_log_odds)
     used: set[int] = set()
     merged = 0
     assign = assign.copy()
-    for _, a, b in sorted(pairs):
+    for _, a, b in pairs:
         if a in used or b in used:
             continue
         assign[assign == b] = a

@@ -1,0 +1,114 @@
+"""Merges that hold only together: the refinement's last move, once its association has settled.
+
+`merge_duplicates` scores each pair of objects on the solved map, linearised: log N(r; 0, S) with S their
+relative marginal. When the odometry is noisier than the map first assumed, a stretch of the trajectory can settle
+in a wrong basin: its re-observations of two mapped objects became two new objects, the stretch bends to fit them,
+and on the bent map each pair is 1 m apart with a relative sigma of 0.1 m (hard preset, odometry at twice the
+stated noise, seed 0: two cups). Either merge alone raises the graph error by 37; both together lower it, and the
+stretch comes back to within 0.35 m of the truth from 1.1 m. A linearised test cannot see that; a solve can.
+
+So a few pairs the path bound allows but the linearised test refused (`DuplicatePair.reach` above
+`closure_log_odds`, log odds below it; up to `MAX_SHARED` frames in common, whose detections are released) are
+tried: each is merged and the map solved again, then the merges that solved map shows (the linearised test
+again) are added and solved, up to `GROUP_ROUNDS` times. The group's log odds against the settled map is
+
+    -(E_group - E_settled) + sum over its merges [-1/2 log |2 pi S| - log p0 + CRP + class]
+                           + sum over released detections [log p0 + 1/2 log |2 pi R_i|]
+
+(E the graph's error, 1/2 the whitened squared residuals: the merges' quadratic terms are the error itself, not
+their linearisation; a released detection is a new object's, p0, instead of its Gaussian). The best group whose
+log odds exceed `closure_log_odds` is taken; the refinement goes on from it, so `undo_inconsistent` and the next
+sweeps check it like any other decision.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from npslam_cli.config import OptimizeConfig
+from npslam_cli.core.optimize.problem import Problem, Solution, solve
+from npslam_cli.core.optimize.refine import DuplicatePair, duplicate_pairs, keep_flags
+from npslam_cli.timing import timed
+
+TRIALS = 3  # seed pairs tried per settled association, the most plausible first (their `reach`)
+GROUP_ROUNDS = 3  # merges the re-solved map shows, added and solved again at most this often
+MAX_SHARED = 2  # a seed pair may share this many frames (a false positive or a neighbour's detection in one)
+
+
+@dataclass(frozen=True)
+class Group:
+    """A tried group of merges: the association with them, its log odds against the settled map, its merges."""
+
+    assign: np.ndarray
+    log_odds: float
+    merges: int
+
+
+def _merge(assign: np.ndarray, p: Problem, a: int, b: int) -> tuple[np.ndarray, np.ndarray]:
+    """`assign` with b's detections given to a; in a frame both have a detection in, those detections are released
+    (each its own new object: the sweeps that follow give it back where it fits). Returns it and the released."""
+    out = assign.copy()
+    rows_a, rows_b = np.flatnonzero(assign == a), np.flatnonzero(assign == b)
+    shared = np.intersect1d(p.frame_index[rows_a], p.frame_index[rows_b])
+    released = np.concatenate([rows_a, rows_b])[np.isin(p.frame_index[np.concatenate([rows_a, rows_b])], shared)]
+    out[rows_b] = a
+    out[released] = int(assign.max()) + 1 + np.arange(len(released))
+    return out, released
+
+
+def _prior_terms(q: DuplicatePair) -> float:
+    """A merge's log odds without its quadratic term: -1/2 log |2 pi S| - log p0 + CRP + class."""
+    return q.log_odds + 0.5 * float(q.r @ np.linalg.solve(q.S, q.r))
+
+
+def _released_terms(p: Problem, released: np.ndarray, log_p0: float) -> float:
+    d = p.dim
+    covs = p.factor_covs[released][:, :d, :d]
+    return float(np.sum(log_p0 + 0.5 * np.linalg.slogdet(2.0 * np.pi * covs)[1]))
+
+
+def _inliers(assign: np.ndarray, keep: dict[int, bool]) -> np.ndarray:
+    return np.array([k if keep.get(int(k), False) else -1 for k in assign], dtype=np.int64)
+
+
+def _try(p: Problem, sol: Solution, assign: np.ndarray, seed: DuplicatePair, ev: np.ndarray, alpha: np.ndarray,
+         cfg: OptimizeConfig, log_p0: float, passes: np.ndarray) -> Group:
+    """The group a seed pair leads to (module docstring)."""
+    trial, released = _merge(assign, p, seed.a, seed.b)
+    score = _prior_terms(seed) + _released_terms(p, released, log_p0)
+    merges = 1
+    for round_ in range(GROUP_ROUNDS + 1):
+        keep = keep_flags(trial, ev, alpha, cfg)
+        s = solve(p, sol.poses, _inliers(trial, keep), cfg)
+        if round_ == GROUP_ROUNDS:
+            break
+        more = sorted((q for q in duplicate_pairs(p, s, trial, keep, ev, alpha, cfg, log_p0, passes)
+                       if q.log_odds > cfg.closure_log_odds), key=lambda q: (-q.log_odds, q.a, q.b))
+        used: set[int] = set()
+        for q in more:
+            if q.a in used or q.b in used:
+                continue
+            trial[trial == q.b] = q.a
+            used.update((q.a, q.b))
+            score += _prior_terms(q)
+            merges += 1
+        if not used:
+            break
+    return Group(trial, score - (s.error - sol.error), merges)
+
+
+@timed("moves")
+def merge_jointly(p: Problem, sol: Solution, assign: np.ndarray, keep: dict[int, bool], ev: np.ndarray,
+                  alpha: np.ndarray, cfg: OptimizeConfig, log_p0: float, passes: np.ndarray) -> tuple[np.ndarray, int]:
+    """The settled association with the best group of merges that hold together (module docstring), and how many
+    merges it made (0: the association as it was)."""
+    seeds = sorted((q for q in duplicate_pairs(p, sol, assign, keep, ev, alpha, cfg, log_p0, passes, MAX_SHARED)
+                    if q.log_odds <= cfg.closure_log_odds), key=lambda q: (-q.reach, q.a, q.b))[:TRIALS]
+    best: Group | None = None
+    for q in seeds:
+        g = _try(p, sol, assign, q, ev, alpha, cfg, log_p0, passes)
+        if g.log_odds > cfg.closure_log_odds and (best is None or g.log_odds > best.log_odds):
+            best = g
+    return (assign, 0) if best is None else (best.assign, best.merges)

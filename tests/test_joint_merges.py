@@ -1,0 +1,56 @@
+"""Merges that hold only together (core/optimize/joint_merges.py): a stretch of the trajectory settled in a wrong
+basin, two objects re-observed there mapped twice, each pair refused by the linearised test; one re-solve with
+both merged shows they are one."""
+
+from __future__ import annotations
+
+from functools import cache
+
+import numpy as np
+
+from npslam_cli.config import OptimizeConfig, SimulateConfig
+from npslam_cli.core.class_model import dirichlet_prior, label_evidence
+from npslam_cli.core.optimize import np_graph, optimize, prepare
+from npslam_cli.core.optimize.joint_merges import merge_jointly
+from npslam_cli.core.optimize.problem import base_log_density, solve
+from npslam_cli.core.optimize.refine import keep_flags
+from npslam_cli.reporting.metrics import evaluate
+from npslam_cli.sources.simulate import simulate
+
+
+@cache
+def _log(**kw):
+    return simulate(SimulateConfig(**kw))
+
+
+def test_two_merges_that_hold_only_together_are_taken(monkeypatch):
+    """Hard preset, odometry at twice the stated noise, seed 0: without the joint move np-graph leaves two cups
+    mapped twice (17 objects for 15, the stretch between them 1.1 m off); with it, 15 objects, every one matched,
+    and an ATE within 1.2x the oracle's."""
+    log = _log(preset="hard", seed=0, odom_noise_scale=2.0)
+    res = optimize(log, log.odometry, OptimizeConfig(method="np-graph"))
+    m = evaluate(res, log)
+    oracle = evaluate(optimize(log, log.odometry, OptimizeConfig(method="oracle")), log)
+    assert len(res.objects) == 15 and m["matched"] == 15
+    assert m["ate_rmse"] <= 1.2 * oracle["ate_rmse"], (m["ate_rmse"], oracle["ate_rmse"])
+    monkeypatch.setattr(np_graph, "merge_jointly", lambda p, sol, assign, *a: (assign, 0))
+    alone = optimize(log, log.odometry, OptimizeConfig(method="np-graph"))
+    assert len(alone.objects) == 17  # each merge alone is refused
+
+
+def test_the_true_association_has_nothing_to_merge_jointly():
+    """On the paper scene's true association no group of merges beats it: the association comes back as it was."""
+    log = _log(preset="paper", seed=0)
+    cfg = OptimizeConfig()
+    p = prepare(log, cfg)
+    gt = p.gt_object.astype(np.int64)
+    assign = np.where(gt >= 0, gt, gt.max() + 1 + np.arange(len(gt)))
+    alpha = dirichlet_prior(len(p.classes), cfg.alpha_false, cfg.alpha_class)
+    ev = label_evidence(p.label, p.score, len(p.classes), cfg.soft_counts)
+    keep = keep_flags(assign, ev, alpha, cfg)
+    inliers = np.array([k if keep.get(int(k), False) else -1 for k in assign])
+    sol = solve(p, p.odometry, inliers, cfg)
+    w, _ = p.world(p.odometry)
+    out, n = merge_jointly(p, sol, assign, keep, ev, alpha, cfg, base_log_density(w, cfg.base_margin), assign)
+    assert n == 0
+    np.testing.assert_array_equal(out, assign)

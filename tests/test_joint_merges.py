@@ -28,7 +28,18 @@ def test_two_merges_that_hold_only_together_are_taken(monkeypatch):
     mapped twice (17 objects for 15, the stretch between them 1.1 m off); with it, 15 objects, every one matched,
     and an ATE within 1.2x the oracle's."""
     log = _log(preset="hard", seed=0, odom_noise_scale=2.0)
+    calls = []
+
+    def checked(p, sol, assign, keep, *a):  # each try is on the solve of the association it is given (its ids)
+        inliers = np.array([k if keep.get(int(k), False) else -1 for k in assign])
+        assert np.array_equal(sol.assign, inliers)
+        out = merge_jointly(p, sol, assign, keep, *a)
+        calls.append(out[1])
+        return out
+
+    monkeypatch.setattr(np_graph, "merge_jointly", checked)
     res = optimize(log, log.odometry, OptimizeConfig(method="np-graph"))
+    assert calls and calls[0] == 2  # the two cups, as one group
     m = evaluate(res, log)
     oracle = evaluate(optimize(log, log.odometry, OptimizeConfig(method="oracle")), log)
     assert len(res.objects) == 15 and m["matched"] == 15

@@ -8,15 +8,15 @@ stated noise, seed 0: two cups). Either merge alone raises the graph error by 37
 stretch comes back to within 0.35 m of the truth from 1.1 m. A linearised test cannot see that; a solve can.
 
 So a few pairs the path bound allows but the linearised test refused (`DuplicatePair.reach` above
-`closure_log_odds`, log odds below it; up to `MAX_SHARED` frames in common, whose detections are released) are
+`closure_log_odds`, log odds below it or frames in common, up to `MAX_SHARED`, whose detections are released) are
 tried: each is merged and the map solved again, then the merges that solved map shows (the linearised test
 again) are added and solved, up to `GROUP_ROUNDS` times. The group's log odds against the settled map is
 
     -(E_group - E_settled) + sum over its merges [-1/2 log |2 pi S| - log p0 + CRP + class]
-                           + sum over released detections [log p0 + 1/2 log |2 pi R_i|]
+                           + sum over released detections [log beta + log p0 + 1/2 log |2 pi R_i|]
 
 (E the graph's error, 1/2 the whitened squared residuals: the merges' quadratic terms are the error itself, not
-their linearisation; a released detection is a new object's, p0, instead of its Gaussian). The best group whose
+their linearisation; a released detection is a new object's, a new table anywhere, instead of its Gaussian). The best group whose
 log odds exceed `closure_log_odds` is taken; the refinement goes on from it, so `undo_inconsistent` and the next
 sweeps check it like any other decision.
 """
@@ -63,10 +63,12 @@ def _prior_terms(q: DuplicatePair) -> float:
     return q.log_odds + 0.5 * float(q.r @ np.linalg.solve(q.S, q.r))
 
 
-def _released_terms(p: Problem, released: np.ndarray, log_p0: float) -> float:
+def _released_terms(p: Problem, released: np.ndarray, log_p0: float, beta: float) -> float:
+    """Each released detection a new object's (a new table of the CRP, beta; anywhere, p0) instead of its
+    Gaussian's normaliser (its quadratic term leaves the graph error with it)."""
     d = p.dim
     covs = p.factor_covs[released][:, :d, :d]
-    return float(np.sum(log_p0 + 0.5 * np.linalg.slogdet(2.0 * np.pi * covs)[1]))
+    return float(np.sum(np.log(beta) + log_p0 + 0.5 * np.linalg.slogdet(2.0 * np.pi * covs)[1]))
 
 
 def _inliers(assign: np.ndarray, keep: dict[int, bool]) -> np.ndarray:
@@ -77,7 +79,7 @@ def _try(p: Problem, sol: Solution, assign: np.ndarray, seed: DuplicatePair, ev:
          cfg: OptimizeConfig, log_p0: float, passes: np.ndarray) -> Group:
     """The group a seed pair leads to (module docstring)."""
     trial, released = _merge(assign, p, seed.a, seed.b)
-    score = _prior_terms(seed) + _released_terms(p, released, log_p0)
+    score = _prior_terms(seed) + _released_terms(p, released, log_p0, cfg.dp_concentration)
     merges = 1
     for round_ in range(GROUP_ROUNDS + 1):
         keep = keep_flags(trial, ev, alpha, cfg)
@@ -105,7 +107,7 @@ def merge_jointly(p: Problem, sol: Solution, assign: np.ndarray, keep: dict[int,
     """The settled association with the best group of merges that hold together (module docstring), and how many
     merges it made (0: the association as it was)."""
     seeds = sorted((q for q in duplicate_pairs(p, sol, assign, keep, ev, alpha, cfg, log_p0, passes, MAX_SHARED)
-                    if q.log_odds <= cfg.closure_log_odds), key=lambda q: (-q.reach, q.a, q.b))[:TRIALS]
+                    if q.log_odds <= cfg.closure_log_odds or q.shared), key=lambda q: (-q.reach, q.a, q.b))[:TRIALS]
     best: Group | None = None
     for q in seeds:
         g = _try(p, sol, assign, q, ev, alpha, cfg, log_p0, passes)

@@ -136,8 +136,10 @@ def stated_noise(p: Problem, note: str = "not estimated") -> NoiseEstimate:
 def with_noise(p: Problem, est: NoiseEstimate, looks: np.ndarray | None = None, as_scattered: bool = False) -> Problem:
     """The problem with the estimated noise (each measurement's covariance scaled by its class's variance scale;
     the graph's factors with the error a look shares, when there is one: `looks` gives each detection's look).
-    `as_scattered`: each class's scale as estimated, also below the stated (`NoiseEstimate.merely_overstated`)."""
-    scale = p.per_class(est.class_scale if as_scattered else est.model_scale())
+    `as_scattered`: each class's scale as estimated, also below the stated (`NoiseEstimate.merely_overstated`), but
+    for a class whose scatter holds at most `LOOK_ROOM` of its stated variance (read as an error a pass shares)."""
+    scale = p.per_class({c: s if s > LOOK_ROOM else max(s, 1.0) for c, s in est.class_scale.items()} if as_scattered
+                        else est.model_scale())
     cov = p.cov * scale[:, None, None]
     if p.planar:
         cov[:, 2, 2] = 1.0

@@ -137,6 +137,7 @@ def run_np_graph(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: P
     sol: Solution | None = None
     settled = moved = False
     refits = joint = 0
+    rejoined: bytes | None = None  # the settled association a joint merge left
     seen = {_state(assign, keep)}
     for it in range(3, cfg.max_iters + 1):  # iterations 0-2 were the levels above
         if progress:
@@ -162,11 +163,14 @@ def run_np_graph(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: P
                  time.perf_counter() - t0, n_moved(prev, assign))
         if same_partition(prev, assign):
             settled = _same_inliers(prev, prev_keep, assign, keep)
-            if settled and joint < JOINT_ROUNDS:  # merges that hold only together (joint_merges.py)
-                joint += 1
-                assign, merged = merge_jointly(p, sol, assign, keep, ev, alpha, cfg, log_p0, tr.of)
+            if settled and joint < JOINT_ROUNDS:  # merges that hold only together (joint_merges.py), tried on
+                joint += 1  # `prev`: the same partition, under the ids of the solve it was solved with
+                base = solve(p, poses, prune_false_positives(prev, prev_keep), cfg) if moved else sol
+                trial, merged = merge_jointly(p, base, prev, prev_keep, ev, alpha, cfg, log_p0, tr.of)
                 if merged:
-                    keep, settled = keep_flags(assign, ev, alpha, cfg), False
+                    rejoined = _state(assign, keep)
+                    assign, settled = trial, False
+                    keep = keep_flags(assign, ev, alpha, cfg)
                     seen.add(_state(assign, keep))
                     continue
             if settled and noise.estimated and refits < ASSOCIATION_ROUNDS:
@@ -178,6 +182,9 @@ def run_np_graph(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: P
                     continue
             break
         state = _state(assign, keep)
+        if state == rejoined:  # the refinement undid a joint merge: it settles there again, with no more tries
+            rejoined, joint = None, JOINT_ROUNDS
+            continue
         if state in seen:  # back in an association it has been in: a cycle, with no fixed point
             break
         seen.add(state)

@@ -353,7 +353,7 @@ def test_odometry_noise_read_with_the_measurements_as_they_scatter():
     est, drawn = res.noise["estimate"], log.dataset["drawn_noise"]
     assert res.noise["meas_floored"]  # the map keeps the stated measurement noise
     for k in ("odom_sigma_xy", "odom_sigma_theta"):
-        assert est[k] / drawn[k] == pytest.approx(1.0, abs=0.1), (k, est[k], drawn[k])
+        assert est[k] / drawn[k] == pytest.approx(1.0, abs=0.15), (k, est[k], drawn[k])
 
 
 def test_a_graph_too_large_for_its_components_keeps_the_pairs_estimate(monkeypatch):

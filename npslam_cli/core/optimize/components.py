@@ -154,14 +154,35 @@ def _tridiagonal_inverse(Hd: np.ndarray, Ho: np.ndarray, R: np.ndarray) -> tuple
     return G, Goff, U
 
 
-def refine_odometry(est: NoiseEstimate, g: PoseGraph, sigma_xy: float, sigma_theta: float, bound: float) -> NoiseEstimate:
+Steps = dict[str, tuple[float, float]]  # per group: the sigma a graph was solved with, and its one step from there
+
+
+def secant(used: float, step: float, before: tuple[float, float] | None) -> float:
+    """The fixed point of the step s -> s sqrt(e^T e / r), from this round (`used` -> `step`) and the last
+    (`before`): the secant of log(step / used) against log(used), where it is zero. The plain step converges
+    linearly (on the aliasing preset three rounds left sigma_xy at 1.16x its fixed point, 1.28x the drawn); the
+    secant's move is kept within 2x of the plain step's, else the plain step is taken."""
+    if before is None:
+        return step
+    (u0, s0), x1, h1 = before, np.log(used), np.log(step / used)
+    x0, h0 = np.log(u0), np.log(s0 / u0)
+    if abs(x1 - x0) < 1e-9 or abs(h1 - h0) < 1e-9:
+        return step
+    v = float(np.exp(x1 - h1 * (x1 - x0) / (h1 - h0)))
+    return v if 0.5 <= v / step <= 2.0 else step
+
+
+def refine_odometry(est: NoiseEstimate, g: PoseGraph, sigma_xy: float, sigma_theta: float, bound: float,
+                    before: Steps | None = None) -> tuple[NoiseEstimate, Steps]:
     """`est` with its odometry sigmas taken from the variance components of `g`, a graph solved with the odometry
-    noise (`sigma_xy`, `sigma_theta`): one step of the estimate (module docstring) from there. A group with too
-    little redundancy, or a graph that is not a chain, keeps the estimate it had, and the note says so."""
+    noise (`sigma_xy`, `sigma_theta`): one step of the estimate (module docstring) from there, or with the last
+    round's step (`before`), the secant to their fixed point (`secant`). A group with too little redundancy, or a
+    graph that is not a chain, keeps the estimate it had, and the note says so. Returns it and this round's steps."""
     c = variance_components(g)
+    steps: Steps = {}
     if c is None:
         return replace(est, note=est.note + "; odometry from detection pairs (the graph is not a chain of poses or "
-                                            "too large for its variance components)")
+                                            "too large for its variance components)"), steps
     new = {"xy": est.odom_sigma_xy, "theta": est.odom_sigma_theta}
     at = [a for a in est.at_bound if not a.startswith("odom_")]
     kept = []
@@ -171,7 +192,8 @@ def refine_odometry(est: NoiseEstimate, g: PoseGraph, sigma_xy: float, sigma_the
             kept.append(grp)
             at += [a for a in est.at_bound if a == f"odom_sigma_{grp}"]
             continue
-        v = float(np.clip(used * np.sqrt(f), stated / bound, stated * bound))
+        steps[grp] = (used, used * np.sqrt(f))
+        v = float(np.clip(secant(used, used * np.sqrt(f), (before or {}).get(grp)), stated / bound, stated * bound))
         if np.isclose(v, stated / bound) or np.isclose(v, stated * bound):
             at.append(f"odom_sigma_{grp}")
         new[grp] = v
@@ -180,4 +202,4 @@ def refine_odometry(est: NoiseEstimate, g: PoseGraph, sigma_xy: float, sigma_the
             + (f", {c.left_out} odometry factors beyond chi-square {TRIM} left out" if c.left_out else "") + ")")
     if kept:
         note += f"; too little redundancy for odom_sigma_{', odom_sigma_'.join(kept)}: the pairs' estimate is kept"
-    return replace(est, odom_sigma_xy=new["xy"], odom_sigma_theta=new["theta"], at_bound=tuple(at), note=note)
+    return replace(est, odom_sigma_xy=new["xy"], odom_sigma_theta=new["theta"], at_bound=tuple(at), note=note), steps

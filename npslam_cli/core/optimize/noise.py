@@ -44,6 +44,9 @@ CONVERGED = 0.15  # tracklets built with a noise this close (relative, every sig
 MAX_RSE = 0.35  # an odometry component whose relative standard error exceeds this is not supported by the data
 LOOK_ROOM = 0.2  # an error a pass shares is looked for in a log whose scatter within passes (the median over its
 # measurements) holds at most this share of the stated variance: most of the stated noise is not in it
+OVERSTATED = 0.64  # a class whose variance scale is at most this (its sigma 0.8 of the stated) is overstated enough
+# for the odometry's components to weigh it as it scatters (`merely_overstated`); at the stated noise the class scales
+# come out as low as 0.85 (aliasing seed 8: chairs 0.89, screens 0.85), and weighing those moved sigma_xy 1.10 -> 1.24x
 
 
 @dataclass(frozen=True)
@@ -76,13 +79,13 @@ class NoiseEstimate:
         return {c: max(s, 1.0) for c, s in self.class_scale.items()}
 
     def merely_overstated(self) -> bool:
-        """Classes clearly below their stated noise in a log whose scatter within passes still holds more than
-        `LOOK_ROOM` of the stated variance: there the noise is merely overstated (no room for an error a pass
-        shares), and the scatter is the measurements' noise. The map keeps the stated (`model_scale`), but the
+        """A class clearly below its stated noise, by `OVERSTATED` at least, in a log whose scatter within passes
+        still holds more than `LOOK_ROOM` of the stated variance: there the noise is merely overstated (no room for
+        an error a pass shares), and the scatter is the measurements' noise. The map keeps the stated (`model_scale`), but the
         odometry's variance components must be read on a graph that weighs the measurements as they scatter: with
         them weighed at the stated, the solve puts the loops' misclosure on the measurements and the odometry's
         residuals read 0.6-0.9x its drawn noise (paper, hard, aliasing, mu2016 and tiles at m = 0.5)."""
-        return (bool(self.clearly_below) and self.look_scale == 0.0
+        return (any(self.class_scale.get(c, 1.0) <= OVERSTATED for c in self.clearly_below) and self.look_scale == 0.0
                 and (self.meas_sigma / self.stated_meas_sigma) ** 2 > LOOK_ROOM)
 
     def floored(self) -> list[str]:
@@ -136,10 +139,10 @@ def stated_noise(p: Problem, note: str = "not estimated") -> NoiseEstimate:
 def with_noise(p: Problem, est: NoiseEstimate, looks: np.ndarray | None = None, as_scattered: bool = False) -> Problem:
     """The problem with the estimated noise (each measurement's covariance scaled by its class's variance scale;
     the graph's factors with the error a look shares, when there is one: `looks` gives each detection's look).
-    `as_scattered`: each class's scale as estimated, also below the stated (`NoiseEstimate.merely_overstated`), but
-    for a class whose scatter holds at most `LOOK_ROOM` of its stated variance (read as an error a pass shares)."""
-    scale = p.per_class({c: s if s > LOOK_ROOM else max(s, 1.0) for c, s in est.class_scale.items()} if as_scattered
-                        else est.model_scale())
+    `as_scattered`: the scale as estimated for a class whose scatter is between `LOOK_ROOM` (below: read as an error
+    a pass shares) and `OVERSTATED` of its stated variance (`NoiseEstimate.merely_overstated`)."""
+    scale = p.per_class({c: s if LOOK_ROOM < s <= OVERSTATED else max(s, 1.0) for c, s in est.class_scale.items()}
+                        if as_scattered else est.model_scale())
     cov = p.cov * scale[:, None, None]
     if p.planar:
         cov[:, 2, 2] = 1.0

@@ -50,7 +50,7 @@ from npslam_cli.progress import Progress
 
 ASSOCIATION_ROUNDS = 2  # the incremental association is made again at most this often with a corrected noise
 REASSOCIATE = 0.2  # ... when the noise its loop closures show differs from the one it was made with by more
-GRAPH_ROUNDS = 3  # the final map's odometry noise from its own residuals, solved again at most this often ...
+GRAPH_ROUNDS = 4  # the final map's odometry noise from its own residuals, solved again at most this often ...
 RESOLVE = 0.05  # ... while it moves by more than this
 JOINT_ROUNDS = 2  # a settled association is tried for merges that hold only together at most this often
 ROBUST_ROUNDS = 10  # the passes' weights (`_robust_passes`) reweighed at most this often
@@ -196,10 +196,11 @@ def run_np_graph(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: P
     q, sol = _robust_passes(p, sol, inliers, tr.of, cfg)
     # (read on a graph that weighs the measurements as they scatter, where their noise is merely overstated)
     scattered = noise.estimated and noise.merely_overstated() and p.graph_cov is None
+    steps = None
     for _ in range(GRAPH_ROUNDS if noise.estimated else 0):  # the odometry's noise from the solved graph's residuals
         r = with_noise(stated, noise, tr.of, as_scattered=True) if scattered else p
-        final = refine_odometry(noise, solve(r, sol.poses, inliers, cfg).graph if scattered else sol.graph,
-                                r.sigma_xy, r.sigma_theta, cfg.noise.estimate_bound)
+        final, steps = refine_odometry(noise, solve(r, sol.poses, inliers, cfg).graph if scattered else sol.graph,
+                                       r.sigma_xy, r.sigma_theta, cfg.noise.estimate_bound, steps)
         close = agree(final, noise, RESOLVE)
         noise = final  # (when close, within RESOLVE of the noise the map was solved with)
         if close:

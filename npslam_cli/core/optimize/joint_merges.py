@@ -29,7 +29,7 @@ import numpy as np
 
 from npslam_cli.config import OptimizeConfig
 from npslam_cli.core.optimize.problem import Problem, Solution, solve
-from npslam_cli.core.optimize.refine import DuplicatePair, duplicate_pairs, keep_flags
+from npslam_cli.core.optimize.refine import DuplicatePair, duplicate_pairs, keep_flags, prune_false_positives, take_merges
 from npslam_cli.timing import timed
 
 TRIALS = 3  # seed pairs tried per settled association, the most plausible first (their `reach`)
@@ -71,10 +71,6 @@ def _released_terms(p: Problem, released: np.ndarray, log_p0: float, beta: float
     return float(np.sum(np.log(beta) + log_p0 + 0.5 * np.linalg.slogdet(2.0 * np.pi * covs)[1]))
 
 
-def _inliers(assign: np.ndarray, keep: dict[int, bool]) -> np.ndarray:
-    return np.array([k if keep.get(int(k), False) else -1 for k in assign], dtype=np.int64)
-
-
 def _try(p: Problem, sol: Solution, assign: np.ndarray, seed: DuplicatePair, ev: np.ndarray, alpha: np.ndarray,
          cfg: OptimizeConfig, log_p0: float, passes: np.ndarray) -> Group:
     """The group a seed pair leads to (module docstring)."""
@@ -83,20 +79,14 @@ def _try(p: Problem, sol: Solution, assign: np.ndarray, seed: DuplicatePair, ev:
     merges = 1
     for round_ in range(GROUP_ROUNDS + 1):
         keep = keep_flags(trial, ev, alpha, cfg)
-        s = solve(p, sol.poses, _inliers(trial, keep), cfg)
+        s = solve(p, sol.poses, prune_false_positives(trial, keep), cfg)
         if round_ == GROUP_ROUNDS:
             break
-        more = sorted((q for q in duplicate_pairs(p, s, trial, keep, ev, alpha, cfg, log_p0, passes)
-                       if q.log_odds > cfg.closure_log_odds), key=lambda q: (-q.log_odds, q.a, q.b))
-        used: set[int] = set()
-        for q in more:
-            if q.a in used or q.b in used:
-                continue
-            trial[trial == q.b] = q.a
-            used.update((q.a, q.b))
-            score += _prior_terms(q)
-            merges += 1
-        if not used:
+        trial, taken = take_merges(trial, duplicate_pairs(p, s, trial, keep, ev, alpha, cfg, log_p0, passes),
+                                   cfg.closure_log_odds)
+        score += sum(_prior_terms(q) for q in taken)
+        merges += len(taken)
+        if not taken:
             break
     return Group(trial, score - (s.error - sol.error), merges)
 

@@ -41,7 +41,7 @@ from npslam_cli.core.optimize.noise import (
     with_noise,
 )
 from npslam_cli.core.optimize.problem import Problem, Solution, base_log_density, solve
-from npslam_cli.core.optimize.refine import keep_flags, merge_duplicates
+from npslam_cli.core.optimize.refine import keep_flags, merge_duplicates, prune_false_positives
 from npslam_cli.core.optimize.tables import finish, iteration_frames, record, tables
 from npslam_cli.core.optimize.tracklets import Tracklets, build_tracklets
 from npslam_cli.core.optimize.verify import undo_inconsistent, weigh_passes
@@ -81,11 +81,6 @@ def _locations(p: Problem, poses: np.ndarray, assign: np.ndarray, solved: dict[i
             v[: p.dim] = w[assign == k].mean(axis=0)
             locs[k] = v
     return locs
-
-
-def prune_false_positives(assign: np.ndarray, keep: dict[int, bool]) -> np.ndarray:
-    """Step 4: measurements of objects that are not kept leave the graph (-1)."""
-    return np.array([k if keep.get(int(k), False) else -1 for k in assign], dtype=np.int64)
 
 
 def run_np_graph(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: Progress | None = None) -> MapResult:

@@ -134,19 +134,30 @@ def duplicate_pairs(p: Problem, sol: Solution, assign: np.ndarray, keep: dict[in
     return out
 
 
+def take_merges(assign: np.ndarray, pairs: list[DuplicatePair], threshold: float) -> tuple[np.ndarray, list[DuplicatePair]]:
+    """The pairs whose log odds exceed `threshold`, best first, each taken unless one of its objects already was:
+    the association with them, and the pairs taken."""
+    used: set[int] = set()
+    taken = []
+    assign = assign.copy()
+    for q in sorted((q for q in pairs if q.log_odds > threshold), key=lambda q: (-q.log_odds, q.a, q.b)):
+        if q.a in used or q.b in used:
+            continue
+        assign[assign == q.b] = q.a
+        used.update((q.a, q.b))
+        taken.append(q)
+    return assign, taken
+
+
+def prune_false_positives(assign: np.ndarray, keep: dict[int, bool]) -> np.ndarray:
+    """Step 4: measurements of objects that are not kept leave the graph (-1)."""
+    return np.array([k if keep.get(int(k), False) else -1 for k in assign], dtype=np.int64)
+
+
 @timed("moves")
 def merge_duplicates(p: Problem, sol: Solution, assign: np.ndarray, keep: dict[int, bool], ev: np.ndarray,
                      alpha: np.ndarray, cfg: OptimizeConfig, log_p0: float, passes: np.ndarray) -> tuple[np.ndarray, int]:
     """Join pairs of kept objects of one class whose Bayes factor says they are one (see the module docstring)."""
-    pairs = sorted((-q.log_odds, q.a, q.b) for q in duplicate_pairs(p, sol, assign, keep, ev, alpha, cfg, log_p0, passes)
-                   if q.log_odds > cfg.closure_log_odds)
-    used: set[int] = set()
-    merged = 0
-    assign = assign.copy()
-    for _, a, b in pairs:
-        if a in used or b in used:
-            continue
-        assign[assign == b] = a
-        used.update((a, b))
-        merged += 1
-    return assign, merged
+    pairs = duplicate_pairs(p, sol, assign, keep, ev, alpha, cfg, log_p0, passes)
+    assign, taken = take_merges(assign, pairs, cfg.closure_log_odds)
+    return assign, len(taken)

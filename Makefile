@@ -24,8 +24,9 @@ install: $(STAMP)
 run: $(STAMP)
 	$(VENV)/bin/npslam run --out runs/latest --force
 
+# two test processes (pytest-xdist), each test file on one of them (its module fixtures made once)
 test: $(STAMP)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n 2 --dist loadfile
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check npslam_cli tests benchmarks

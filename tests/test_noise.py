@@ -395,3 +395,16 @@ def test_the_association_weighs_a_pass_as_the_graph_does():
     assert n_moved(gt, kept) <= 0.05 * len(gt) and abs(len(np.unique(kept)) - 15) <= 2
     apart = sweeps(q.world(poses)[1], None)
     assert n_moved(gt, apart) > 0.3 * len(gt)
+
+
+def test_an_association_made_with_too_low_a_noise_is_made_again():
+    """hard, both noises drawn at 1.5x the stated, seed 2: the tracklets read the odometry's rotation at 0.84x the
+    drawn, the first loop closures at 1.01x; kept at a 20 % change, the association made with the lower noise merged
+    two objects and bent the trajectory past dead reckoning (20 objects, ATE 1.62 m against ol's 1.30 m). Made again
+    with the corrected noise: the 15 objects and the oracle's ATE."""
+    log = _log(preset="hard", seed=2, meas_noise_scale=1.5, odom_noise_scale=1.5)
+    res = optimize(log, log.odometry, OptimizeConfig(method="np-graph"))
+    ora = optimize(log, log.odometry, OptimizeConfig(method="oracle"))
+    e, eo = evaluate(res, log), evaluate(ora, log)
+    assert e["n_objects"] == 15 and e["matched"] == 15, e
+    assert e["ate_rmse"] <= 1.2 * eo["ate_rmse"], (e["ate_rmse"], eo["ate_rmse"])

@@ -49,7 +49,11 @@ from npslam_cli.io.artifacts import MapResult
 from npslam_cli.progress import Progress
 
 ASSOCIATION_ROUNDS = 2  # the incremental association is made again at most this often with a corrected noise
-REASSOCIATE = 0.2  # ... when the noise its loop closures show differs from the one it was made with by more
+REASSOCIATE = 0.2  # ... when the noise its loop closures show differs from the one it was made with by more,
+OVERCONFIDENT = 0.1  # ... or is above it by more than this: a model too sure of its noise splits objects and commits
+#                      wrong loop closures (hard, 1.5x noise, seed 2: made at 0.84x the rotation noise its closures
+#                      show, it merged two objects and bent the trajectory past dead reckoning); a cautious one is not
+REFIT = 0.2  # the settled refinement goes on when its passes show a measurement noise off by more than this
 GRAPH_ROUNDS = 4  # the final map's odometry noise from its own residuals, solved again at most this often ...
 RESOLVE = 0.05  # ... while it moves by more than this
 JOINT_ROUNDS = 2  # a settled association is tried for merges that hold only together at most this often
@@ -116,7 +120,7 @@ def run_np_graph(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: P
         again = estimate_with_closures(stated, poses, tr, inc.assign, cfg, noise.frame_offset, noise.offset_gain)
         if not again.estimated:
             break
-        settled = agree(again, noise, REASSOCIATE)
+        settled = agree(again, noise, REASSOCIATE, above=OVERCONFIDENT)
         noise = replace(again, rounds=noise.rounds + 1)
         p = with_noise(stated, noise, tr.of)
         if settled:
@@ -170,7 +174,7 @@ def run_np_graph(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: P
                     continue
             if settled and noise.estimated and refits < ASSOCIATION_ROUNDS:
                 again = _measurements_again(stated, dead_reckoning, tr, prune_false_positives(assign, keep), cfg, noise)
-                if not agree(again, noise, REASSOCIATE):  # the measurements' noise its passes show is another
+                if not agree(again, noise, REFIT):  # the measurements' noise its passes show is another
                     noise, refits, settled = again, refits + 1, False
                     p = with_noise(stated, noise, tr.of)
                     seen = {_state(assign, keep)}

@@ -201,5 +201,6 @@ def refine_odometry(est: NoiseEstimate, g: PoseGraph, sigma_xy: float, sigma_the
             f"{c.rows['xy']} translation rows, {c.redundancy['theta']:.0f} of {c.rows['theta']} rotation rows"
             + (f", {c.left_out} odometry factors beyond chi-square {TRIM} left out" if c.left_out else "") + ")")
     if kept:
-        note += f"; too little redundancy for odom_sigma_{', odom_sigma_'.join(kept)}: the pairs' estimate is kept"
+        had = "the detection pairs'" if before is None else "the last graph round's"
+        note += f"; too little redundancy for odom_sigma_{', odom_sigma_'.join(kept)}: {had} estimate is kept"
     return replace(est, odom_sigma_xy=new["xy"], odom_sigma_theta=new["theta"], at_bound=tuple(at), note=note), steps

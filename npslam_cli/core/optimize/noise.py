@@ -298,13 +298,14 @@ def estimate_noise(p: Problem, poses: np.ndarray, ev: np.ndarray, alpha: np.ndar
 
 
 def agree(a: NoiseEstimate, b: NoiseEstimate, tol: float = 0.03, above: float | None = None) -> bool:
-    """Two estimates within `tol` (relative to b's) in every sigma; where `above` is given, a sigma of `a` above
-    b's is allowed only that much (b was then the overconfident one)."""
+    """Every sigma of `a` within `tol` of b's (relative), and at most `above` over it where that is given (b was
+    then the overconfident one)."""
+    up = tol if above is None else above
     pairs = [(a.odom_sigma_xy, b.odom_sigma_xy), (a.odom_sigma_theta, b.odom_sigma_theta)]
     sa, sb = a.model_scale(), b.model_scale()
     pairs += [(np.sqrt(sa.get(k, 1.0)), np.sqrt(sb.get(k, 1.0))) for k in set(sa) | set(sb)]
     pairs += [(np.sqrt(a.look_scale), np.sqrt(b.look_scale))]
-    return all(abs(x - y) <= (above if above is not None and x > y else tol) * max(abs(y), 1e-300) for x, y in pairs)
+    return all(-tol * (s := max(abs(y), 1e-300)) <= x - y <= up * s for x, y in pairs)
 
 
 def estimate_with_closures(p: Problem, poses: np.ndarray, tr: Tracklets, assign: np.ndarray,

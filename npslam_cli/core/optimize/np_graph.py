@@ -49,10 +49,11 @@ from npslam_cli.io.artifacts import MapResult
 from npslam_cli.progress import Progress
 
 ASSOCIATION_ROUNDS = 2  # the incremental association is made again at most this often with a corrected noise
-REASSOCIATE = 0.2  # ... when the noise its loop closures show differs from the one it was made with by more,
-OVERCONFIDENT = 0.1  # ... or is above it by more than this: a model too sure of its noise splits objects and commits
-#                      wrong loop closures (hard, 1.5x noise, seed 2: made at 0.84x the rotation noise its closures
-#                      show, it merged two objects and bent the trajectory past dead reckoning); a cautious one is not
+OVERCONFIDENT = 0.1  # ... when the noise its loop closures show is above the one it was made with by more than this
+#                      (a model too sure of its noise splits objects and commits wrong loop closures: hard, 1.5x noise,
+#                      seed 2, made at 0.84x the rotation noise its closures show, merged two objects and bent the
+#                      trajectory past dead reckoning; a cautious one does not) ...
+REASSOCIATE = 0.2  # ... or below it by more than this
 REFIT = 0.2  # the settled refinement goes on when its passes show a measurement noise off by more than this
 GRAPH_ROUNDS = 4  # the final map's odometry noise from its own residuals, solved again at most this often ...
 RESOLVE = 0.05  # ... while it moves by more than this

@@ -99,6 +99,9 @@ class NoiseConfig(_Section):
     estimate: bool = Field(True, description="np-graph: estimate the measurement noise (per class) and the odometry "
                            "noise from the data, the stated values (above, else dataset.json) as the starting point; "
                            "false: trust the stated noise")
+    orders: Literal["auto", "both", "forward"] = Field("auto", description="np-graph: search the log in time order and "
+                                                       "played backwards, keep the answer of higher evidence (auto: when "
+                                                       "the noise estimated is off the stated; docs/method.md \"Two orders\")")
     estimate_bound: float = Field(10.0, gt=1, description="an estimate is kept within this factor of the stated sigma "
                                   "(one that reaches it is reported)")
     look_error: bool = Field(True, description="np-graph: estimate an error that the detections of one pass over an "
@@ -198,11 +201,7 @@ class ReportConfig(_Section):
 
 # the keywords of ingest settings that otherwise name a file (see IngestConfig.FILE_SETTINGS)
 ODOMETRY_SOURCES = ("rgbd", "groundtruth", "recording", "drifted")
-
-
 INTRINSICS_PRESETS = ("tum-fr1", "tum-fr2", "tum-fr3")
-
-
 CLASS_MAPS = ("coco80", "coco91")
 
 

@@ -21,7 +21,7 @@ The final map is the Gaussian MAP given the final association.
 from __future__ import annotations
 
 import time
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -30,8 +30,10 @@ from npslam_cli.core.class_model import dirichlet_prior, label_evidence
 from npslam_cli.core.optimize.associate import AssociationInput, associate, compact, n_moved, same_partition
 from npslam_cli.core.optimize.baselines import fbf_objects
 from npslam_cli.core.optimize.components import refine_odometry
+from npslam_cli.core.optimize.evidence import Answer, compare
 from npslam_cli.core.optimize.incremental import associate_incremental
 from npslam_cli.core.optimize.joint_merges import merge_jointly
+from npslam_cli.core.optimize.orders import noise_forward, played_backwards, poses_forward, to_forward
 from npslam_cli.core.optimize.noise import (
     NoiseEstimate,
     agree,
@@ -55,6 +57,8 @@ OVERCONFIDENT = 0.1  # ... when the noise its loop closures show is above the on
 #                      trajectory past dead reckoning; a cautious one does not) ...
 REASSOCIATE = 0.2  # ... or below it by more than this
 REFIT = 0.2  # the settled refinement goes on when its passes show a measurement noise off by more than this
+STATED_OFF = 0.25  # orders "auto": the log is searched in both orders when its noise proves off the stated by more
+#                    than this (what an estimate is held to: issue 19), a sign its first decisions were made blind
 GRAPH_ROUNDS = 4  # the final map's odometry noise from its own residuals, solved again at most this often ...
 RESOLVE = 0.05  # ... while it moves by more than this
 JOINT_ROUNDS = 2  # a settled association is tried for merges that hold only together at most this often
@@ -88,6 +92,21 @@ def _locations(p: Problem, poses: np.ndarray, assign: np.ndarray, solved: dict[i
     return locs
 
 
+@dataclass
+class _Found:
+    """What a search (steps 1-3+) ends with: the association, its inliers' flags, the noise it settled on, the
+    passes, the problem with that noise and the last solve (`reuse`: it is the final association's own)."""
+
+    p: Problem
+    noise: NoiseEstimate
+    passes: np.ndarray
+    assign: np.ndarray
+    keep: dict[int, bool]
+    poses: np.ndarray
+    sol: Solution | None = None
+    reuse: bool = False
+
+
 def run_np_graph(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: Progress | None = None) -> MapResult:
     """The nonparametric pose graph (see the module docstring)."""
     alpha = dirichlet_prior(len(p.classes), cfg.alpha_false, cfg.alpha_class)
@@ -101,6 +120,46 @@ def run_np_graph(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: P
         return finish(p, poses, assign, {}, {}, alpha, ev, "np-graph", hist.rows, hist.tabs)
     w0, _ = p.world(poses)
     log_p0 = base_log_density(w0, cfg.base_margin)
+    stated = p
+    found = _search(p, poses, cfg, ev, alpha, log_p0, hist, progress)
+    t0 = time.perf_counter()
+    q, sol, noise = _final_map(stated, found, cfg)
+    search: dict[str, object] = {"order": "forward"}
+    if cfg.noise.estimate and p.track_shared is None and noise.estimated and (
+            cfg.noise.orders == "both" or (cfg.noise.orders == "auto" and noise.off_stated(STATED_OFF))):
+        other = _played_backwards(stated, poses, cfg, ev, alpha, log_p0, progress)
+        q_b, sol_b, noise_b = _final_map(stated, other, cfg)
+        e_f, e_b = compare(stated, [Answer(f.assign, prune_false_positives(f.assign, f.keep), f.passes, s.poses, nn)
+                                    for f, s, nn in ((found, sol, noise), (other, sol_b, noise_b))], cfg, ev, alpha, log_p0)
+        search = {"order": "forward", "log_evidence": {"forward": round(e_f, 3), "backward": round(e_b, 3)}}
+        if e_b > e_f:
+            found, q, sol, noise = other, q_b, sol_b, noise_b
+            search["order"] = "backward"
+    locs = _locations(q, sol.poses, found.assign, sol.locations)
+    last = hist.rows.pop()  # the last iteration's row now holds the final map (and keeps its count of changes)
+    hist.tabs.pop()
+    hist.add(sol.poses, found.assign, locs, found.keep, sol.error, last["seconds"] + time.perf_counter() - t0,
+             int(last["n_changed"]))
+    result = finish(q, sol.poses, found.assign, locs, found.keep, alpha, ev, "np-graph", hist.rows, hist.tabs)
+    result.noise = {**noise.as_dict(), "search": search}
+    return result
+
+
+def _played_backwards(stated: Problem, poses: np.ndarray, cfg: OptimizeConfig, ev: np.ndarray, alpha: np.ndarray,
+                      log_p0: float, progress: Progress | None) -> _Found:
+    """The search on the log played backwards (orders.py), its answer in the forward problem's rows and frames."""
+    back, back_poses, perm = played_backwards(stated, poses)
+    b = _search(back, back_poses, cfg, ev[perm], alpha, log_p0, None, progress)
+    noise = noise_forward(b.noise)
+    passes = to_forward(b.passes, perm)
+    return _Found(with_noise(stated, noise, passes), noise, passes, to_forward(b.assign, perm), b.keep,
+                  poses_forward(b.poses, poses[0]))
+
+
+def _search(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, ev: np.ndarray, alpha: np.ndarray, log_p0: float,
+            hist: _History | None, progress: Progress | None) -> _Found:
+    """Steps 1-3+ (the module docstring) from dead-reckoned `poses`; each level recorded in `hist` when given."""
+    n = len(p.det)
     dead_reckoning = poses
     # 1. tracklets (and the noise they show, iterated with them: noise.estimate_noise)
     t0 = time.perf_counter()
@@ -113,7 +172,9 @@ def run_np_graph(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: P
         tr = build_tracklets(p, poses, ev, alpha, cfg.dp_concentration, log_p0, cfg.gate_chi2, cfg.pass_gap, cfg.soft_counts)
     assign = tr.of.copy()
     keep = keep_flags(assign, ev, alpha, cfg)
-    hist.add(poses, assign, _locations(p, poses, assign, {}), keep, 0.0, time.perf_counter() - t0, n_moved(np.arange(n), assign))
+    if hist is not None:
+        hist.add(poses, assign, _locations(p, poses, assign, {}), keep, 0.0, time.perf_counter() - t0,
+                 n_moved(np.arange(n), assign))
     # 2. tracklets to objects, incrementally (with the noise its loop closures show, when it differs: again)
     t0 = time.perf_counter()
     inc = associate_incremental(p, poses, tr, ev, alpha, cfg, log_p0, progress)
@@ -131,14 +192,16 @@ def run_np_graph(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: P
         inc = associate_incremental(p, poses, tr, ev, alpha, cfg, log_p0, progress)
     assign, poses = inc.assign, inc.poses
     keep = keep_flags(assign, ev, alpha, cfg)
-    hist.add(poses, assign, _locations(p, poses, assign, inc.locations), keep, 0.0, time.perf_counter() - t0,
-             n_moved(tr.of, assign))
+    if hist is not None:
+        hist.add(poses, assign, _locations(p, poses, assign, inc.locations), keep, 0.0, time.perf_counter() - t0,
+                 n_moved(tr.of, assign))
     # 3+. batch refinement: solve, merge, re-associate, class posterior, prune
     sol: Solution | None = None
     settled = moved = False
     refits = joint = 0
     rejoined: bytes | None = None  # the settled association a joint merge left
     seen = {_state(assign, keep)}
+    prev = assign
     for it in range(3, cfg.max_iters + 1):  # iterations 0-2 were the levels above
         if progress:
             progress("refine", it, cfg.max_iters)
@@ -159,8 +222,9 @@ def run_np_graph(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: P
                                None if p.graph_cov is None else p.world(poses, factors=True)[1])
         assign = associate(inp, assign, cfg.max_sweeps).assignment
         keep = keep_flags(assign, ev, alpha, cfg)
-        hist.add(poses, assign, _locations(p, poses, assign, sol.locations), keep, sol.error,
-                 time.perf_counter() - t0, n_moved(prev, assign))
+        if hist is not None:
+            hist.add(poses, assign, _locations(p, poses, assign, sol.locations), keep, sol.error,
+                     time.perf_counter() - t0, n_moved(prev, assign))
         if same_partition(prev, assign):
             settled = _same_inliers(prev, prev_keep, assign, keep)
             if settled and joint < JOINT_ROUNDS:  # merges that hold only together (joint_merges.py), tried on
@@ -188,33 +252,32 @@ def run_np_graph(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: P
         if state in seen:  # back in an association it has been in: a cycle, with no fixed point
             break
         seen.add(state)
-    # the map: the Gaussian MAP given the final association (the last solve's, when nothing changed after it)
-    t0 = time.perf_counter()
     reuse = sol is not None and settled and not moved
-    inliers = prune_false_positives(assign, keep)
-    sol = _relabelled(sol, prev, assign) if sol is not None and reuse else solve(p, poses, inliers, cfg)
-    q, sol = _robust_passes(p, sol, inliers, tr.of, cfg)
+    return _Found(p, noise, tr.of, assign, keep, poses, _relabelled(sol, prev, assign) if sol is not None and reuse
+                  else None, reuse)
+
+
+def _final_map(stated: Problem, f: _Found, cfg: OptimizeConfig) -> tuple[Problem, Solution, NoiseEstimate]:
+    """The map: the Gaussian MAP given the search's association (its last solve's, when nothing changed after it),
+    with the odometry's noise from the solved graph's residuals. The problem it was solved on, the map, the noise."""
+    p, noise = f.p, f.noise
+    inliers = prune_false_positives(f.assign, f.keep)
+    sol = f.sol if f.sol is not None and f.reuse else solve(p, f.poses, inliers, cfg)
+    q, sol = _robust_passes(p, sol, inliers, f.passes, cfg)
     # (read on a graph that weighs the measurements as they scatter, where their noise is merely overstated)
     scattered = noise.estimated and noise.merely_overstated() and p.graph_cov is None
     steps = None
     for _ in range(GRAPH_ROUNDS if noise.estimated else 0):  # the odometry's noise from the solved graph's residuals
-        r = with_noise(stated, noise, tr.of, as_scattered=True) if scattered else p
+        r = with_noise(stated, noise, f.passes, as_scattered=True) if scattered else p
         final, steps = refine_odometry(noise, solve(r, sol.poses, inliers, cfg).graph if scattered else sol.graph,
                                        r.sigma_xy, r.sigma_theta, cfg.noise.estimate_bound, steps)
         close = agree(final, noise, RESOLVE)
         noise = final  # (when close, within RESOLVE of the noise the map was solved with)
         if close:
             break
-        p = with_noise(stated, noise, tr.of)
-        q, sol = _robust_passes(p, solve(p, sol.poses, inliers, cfg), inliers, tr.of, cfg)  # again, with that noise
-    p = q
-    locs = _locations(p, sol.poses, assign, sol.locations)
-    last = hist.rows.pop()  # the last iteration's row now holds the final map (and keeps its count of changes)
-    hist.tabs.pop()
-    hist.add(sol.poses, assign, locs, keep, sol.error, last["seconds"] + time.perf_counter() - t0, int(last["n_changed"]))
-    result = finish(p, sol.poses, assign, locs, keep, alpha, ev, "np-graph", hist.rows, hist.tabs)
-    result.noise = noise.as_dict()
-    return result
+        p = with_noise(stated, noise, f.passes)
+        q, sol = _robust_passes(p, solve(p, sol.poses, inliers, cfg), inliers, f.passes, cfg)  # again, with that noise
+    return q, sol, noise
 
 
 def _robust_passes(p: Problem, sol: Solution, inliers: np.ndarray, passes: np.ndarray,

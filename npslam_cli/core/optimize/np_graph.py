@@ -15,7 +15,8 @@ each one a named step below and recorded as one iteration:
                             associate (single-detection CRP sweeps), class_posterior,
                             prune_false_positives; until no assignment changes and the noise its passes
                             show (estimate_with_closures on the settled association) is the one it used
-The final map is the Gaussian MAP given the final association.
+The final map is the Gaussian MAP given the final association. When the noise proved off the stated, steps 1-3+
+run again on the log played backwards (orders.py) and the answer of higher evidence is kept (evidence.py).
 """
 
 from __future__ import annotations
@@ -33,7 +34,6 @@ from npslam_cli.core.optimize.components import refine_odometry
 from npslam_cli.core.optimize.evidence import Answer, compare
 from npslam_cli.core.optimize.incremental import associate_incremental
 from npslam_cli.core.optimize.joint_merges import merge_jointly
-from npslam_cli.core.optimize.orders import noise_forward, played_backwards, poses_forward, to_forward
 from npslam_cli.core.optimize.noise import (
     NoiseEstimate,
     agree,
@@ -42,6 +42,7 @@ from npslam_cli.core.optimize.noise import (
     stated_noise,
     with_noise,
 )
+from npslam_cli.core.optimize.orders import noise_forward, played_backwards, poses_forward, to_forward
 from npslam_cli.core.optimize.problem import Problem, Solution, base_log_density, solve
 from npslam_cli.core.optimize.refine import keep_flags, merge_duplicates, prune_false_positives
 from npslam_cli.core.optimize.tables import finish, iteration_frames, record, tables

@@ -10,6 +10,7 @@ cells, the log played backwards ends right on 9 of 10 (docs/reproductions.md).
 from __future__ import annotations
 
 from dataclasses import replace
+from typing import Any
 
 import numpy as np
 
@@ -26,7 +27,7 @@ def played_backwards(p: Problem, poses: np.ndarray) -> tuple[Problem, np.ndarray
     T = len(p.odometry)
     frame = T - 1 - p.frame_index
     perm = np.lexsort((np.arange(len(frame)), frame))
-    rows = {f: None if getattr(p, f) is None else getattr(p, f)[perm] for f in _PER_ROW}
+    rows: dict[str, Any] = {f: None if getattr(p, f) is None else getattr(p, f)[perm] for f in _PER_ROW}
     frames = p.frames.iloc[::-1].reset_index(drop=True).copy()
     stamps = p.frames["stamp"].to_numpy(dtype=float)
     frames["stamp"] = stamps.max() + stamps.min() - frames["stamp"].to_numpy(dtype=float)

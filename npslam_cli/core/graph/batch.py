@@ -61,9 +61,16 @@ class PoseGraph:
 
     def odometry_step(self, pose_i: np.ndarray, pose_j: np.ndarray, sigma_xy: float, sigma_theta: float) -> tuple[Any, Any]:
         """The relative motion from pose i to pose j and its noise model (what a between-factor holds)."""
-        rel = self._pose(pose_i).between(self._pose(pose_j))
+        return self.motion(pose_i, pose_j), self.motion_noise(sigma_xy, sigma_theta)
+
+    def motion(self, pose_i: np.ndarray, pose_j: np.ndarray) -> Any:
+        """The relative motion from pose i to pose j."""
+        return self._pose(pose_i).between(self._pose(pose_j))
+
+    def motion_noise(self, sigma_xy: float, sigma_theta: float) -> Any:
+        """An odometry step's noise model."""
         sig = [sigma_xy, sigma_xy, sigma_theta] if self.planar else [sigma_theta] * 3 + [sigma_xy] * 3
-        return rel, gtsam.noiseModel.Diagonal.Sigmas(np.array(sig))
+        return gtsam.noiseModel.Diagonal.Sigmas(np.array(sig))
 
     def add_odometry(self, i: int, j: int, pose_i: np.ndarray, pose_j: np.ndarray,
                      sigma_xy: float, sigma_theta: float, step: tuple[Any, Any] | None = None) -> None:
@@ -74,19 +81,25 @@ class PoseGraph:
     def bearing_range(self, offset: np.ndarray, cov: np.ndarray) -> tuple[Any, float, Any]:
         """A position measurement as gtsam's bearing, range and Gaussian noise (the Cartesian covariance
         carried into bearing/range to first order)."""
+        bearing, r, J = self.ray(offset)
+        return bearing, r, self.ray_noise(J, cov)
+
+    def ray(self, offset: np.ndarray) -> tuple[Any, float, np.ndarray]:
+        """A position measurement's bearing and range, and the Jacobian of (bearing, range) by the position."""
         o = np.asarray(offset, dtype=float)
         if self.planar:
             x, y = o[0], o[1]
             r = max(float(np.hypot(x, y)), 1e-6)
-            J = np.array([[-y / r**2, x / r**2], [x / r, y / r]])
-            S = J @ cov[:2, :2] @ J.T
-            return gtsam.Rot2.fromAngle(np.arctan2(y, x)), r, gtsam.noiseModel.Gaussian.Covariance(S + np.eye(2) * 1e-12)
+            return gtsam.Rot2.fromAngle(np.arctan2(y, x)), r, np.array([[-y / r**2, x / r**2], [x / r, y / r]])
         r = max(float(np.linalg.norm(o[:3])), 1e-6)
         u = gtsam.Unit3(gtsam.Point3(*o[:3]))
-        B = u.basis()
-        J = np.vstack([B.T / r, (o[:3] / r)[None, :]])
-        S = J @ cov @ J.T
-        return u, r, gtsam.noiseModel.Gaussian.Covariance(S + np.eye(3) * 1e-12)
+        return u, r, np.vstack([u.basis().T / r, (o[:3] / r)[None, :]])
+
+    def ray_noise(self, J: np.ndarray, cov: np.ndarray) -> Any:
+        """The Cartesian covariance carried into bearing/range (`ray`'s J), as gtsam's Gaussian noise."""
+        d = J.shape[1]
+        S = J @ cov[:d, :d] @ J.T
+        return gtsam.noiseModel.Gaussian.Covariance(S + np.eye(len(S)) * 1e-12)
 
     def add_measurement(self, i: int, k: int, offset: np.ndarray, cov: np.ndarray,
                         robust: str | None = None, robust_k: float = 1.0,

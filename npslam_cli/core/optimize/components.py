@@ -32,6 +32,7 @@ from npslam_cli.core.optimize.scores import chi2
 
 TRIM = 0.999  # factors beyond this chi-square bound (per their rows) are left out of the sums
 MAX_DENSE = 3e7  # poses x pose dim x objects x object dim above this: too large for the dense object columns
+GRAPH_NOTE = "; odometry from the solved graph's residuals"
 MIN_REDUNDANCY = 10.0  # a group with less redundancy than this says nothing (its sigma's rse would be > 0.22)
 
 
@@ -197,7 +198,8 @@ def refine_odometry(est: NoiseEstimate, g: PoseGraph, sigma_xy: float, sigma_the
         if np.isclose(v, stated / bound) or np.isclose(v, stated * bound):
             at.append(f"odom_sigma_{grp}")
         new[grp] = v
-    note = (f"{est.note}; odometry from the solved graph's residuals (redundancy {c.redundancy['xy']:.0f} of "
+    base = est.note.split(GRAPH_NOTE)[0]  # (the last round's words replaced, not repeated)
+    note = (f"{base}{GRAPH_NOTE} (redundancy {c.redundancy['xy']:.0f} of "
             f"{c.rows['xy']} translation rows, {c.redundancy['theta']:.0f} of {c.rows['theta']} rotation rows"
             + (f", {c.left_out} odometry factors beyond chi-square {TRIM} left out" if c.left_out else "") + ")")
     if kept:

@@ -32,7 +32,7 @@ def played_backwards(p: Problem, poses: np.ndarray) -> tuple[Problem, np.ndarray
     stamps = p.frames["stamp"].to_numpy(dtype=float)
     frames["stamp"] = stamps.max() + stamps.min() - frames["stamp"].to_numpy(dtype=float)
     back = replace(p, det=np.arange(len(perm)), frame_index=frame[perm], odometry=p.odometry[::-1].copy(), frames=frames,
-                   _factors={}, last_solution=None, **rows)
+                   _factors={}, _geometry={}, last_solution=None, **rows)
     return back, poses[::-1].copy(), perm
 
 

@@ -53,7 +53,10 @@ class Problem:
     # (N, 3, 3) sensor frame: the covariance of the error each detection's look shares (looks.py; None: no such
     # error). A detection against an object other looks made is off by its own noise plus this
     shared_cov: np.ndarray | None = field(default=None, repr=False)
-    _factors: dict[str, list[Any]] = field(default_factory=dict, repr=False)
+    _factors: dict[str, Any] = field(default_factory=dict, repr=False)  # gtsam's factor parts with this noise
+    # the parts no noise changes (bearings and ranges, relative motions): shared by the problems `replace` derives
+    # with another noise, and to be reset with new offsets or odometry
+    _geometry: dict[str, Any] = field(default_factory=dict, repr=False)
     # a bearing log's rays that were not placed (core.bearings): their detections, and why (each is an outlier of
     # every map); None for a position log
     unplaced: pd.DataFrame | None = field(default=None, repr=False)
@@ -75,10 +78,15 @@ class Problem:
         return out
 
     def measurement_model(self, i: int) -> Any:
-        """gtsam's bearing, range and noise of measurement i (built once, shared by every solve)."""
+        """gtsam's bearing, range and noise of measurement i (built once, shared by every solve; the bearing and
+        range once for every noise the problem is given)."""
         cache = self._factors.setdefault("meas", [None] * len(self.det))
         if cache[i] is None:
-            cache[i] = PoseGraph(self.planar).bearing_range(self.offset[i], self.factor_cov(i))
+            rays = self._geometry.setdefault("rays", [None] * len(self.det))
+            if rays[i] is None:
+                rays[i] = self._helper().ray(self.offset[i])
+            bearing, r, J = rays[i]
+            cache[i] = (bearing, r, self._helper().ray_noise(J, self.factor_cov(i)))
         return cache[i]
 
     @property
@@ -91,12 +99,21 @@ class Problem:
         return self.factor_covs[i]
 
     def odometry_step(self, t: int) -> Any:
-        """gtsam's relative motion and noise from frame t-1 to frame t (built once)."""
-        cache = self._factors.setdefault("odom", [None] * len(self.odometry))
-        if cache[t] is None:
-            cache[t] = PoseGraph(self.planar).odometry_step(self.odometry[t - 1], self.odometry[t], self.sigma_xy,
-                                                            self.sigma_theta)
-        return cache[t]
+        """gtsam's relative motion and noise from frame t-1 to frame t (the motion built once for every noise the
+        problem is given, the noise once)."""
+        motions = self._geometry.setdefault("motions", [None] * len(self.odometry))
+        if motions[t] is None:
+            motions[t] = self._helper().motion(self.odometry[t - 1], self.odometry[t])
+        noise = self._factors.get("odom_noise")
+        if noise is None:
+            noise = self._factors["odom_noise"] = self._helper().motion_noise(self.sigma_xy, self.sigma_theta)
+        return motions[t], noise
+
+    def _helper(self) -> PoseGraph:
+        helper = self._geometry.get("helper")
+        if helper is None:
+            helper = self._geometry["helper"] = PoseGraph(self.planar)
+        return helper
 
     @property
     def dim(self) -> int:

@@ -68,6 +68,7 @@ class NoiseEstimate:
     note: str = ""
     class_scale: dict[str, float] = field(default_factory=dict, repr=False)  # variance scales s_c
     look_scale: float = 0.0  # s_b: the variance (a scale of the stated) of the error a look shares (looks.py)
+    odom_together: bool = False  # the pairs do not separate translation from rotation drift: one scale for both
     clearly_below: tuple[str, ...] = ()  # classes whose scale is below 1 by 1 / MAX_RSE standard errors
     frame_offset: int = 0  # each detection is attached to the pose this many frames from the one it is logged at
     offset_gain: float = 0.0  # the likelihood gain (overlap-corrected) that took it
@@ -232,7 +233,8 @@ def fit_noise(p: Problem, poses: np.ndarray, ii: np.ndarray, jj: np.ndarray, bou
         note += f"; the data does not determine {', '.join(unsupported)}: stated value kept"
     return NoiseEstimate(_median_sigma(p), _median_sigma(p, scale=scale), per_class, p.sigma_xy, p.sigma_theta,
                          sxy, sth, True, n_pairs=int(keep.sum()), n_tracklets=n_tracklets, at_bound=tuple(at),
-                         note=note, class_scale=class_scale, look_scale=look_scale, clearly_below=below)
+                         note=note, class_scale=class_scale, look_scale=look_scale, clearly_below=below,
+                         odom_together=together)
 
 
 def _fisher_scoring(r: np.ndarray, B: np.ndarray, theta: np.ndarray, lo: np.ndarray, hi: np.ndarray,

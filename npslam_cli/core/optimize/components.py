@@ -189,28 +189,30 @@ def refine_odometry(est: NoiseEstimate, g: PoseGraph, sigma_xy: float, sigma_the
     kept = []
     groups = (("xy", sigma_xy, est.stated_odom_sigma_xy), ("theta", sigma_theta, est.stated_odom_sigma_theta))
     fit = c
-    if est.odom_together:  # as the pairs found them: one scale for both, their sums and redundancies pooled
+    together = est.odom_together or (c.factor("xy") is None and c.factor("theta") is None)
+    if together:  # as the pairs found them, or neither with enough redundancy alone: one scale for both, pooled
         fit = replace(c, sums={"xy": c.sums["xy"] + c.sums["theta"]},
                       redundancy={"xy": c.redundancy["xy"] + c.redundancy["theta"]})
         groups = groups[:1]
     for grp, used, stated in groups:
         f = fit.factor(grp)
         if f is None:
-            kept += [grp] if not est.odom_together else ["xy", "theta"]
-            at += [a for a in est.at_bound if a == f"odom_sigma_{grp}" or est.odom_together and a.startswith("odom_")]
+            kept += [grp] if not together else ["xy", "theta"]
+            at += [a for a in est.at_bound if a == f"odom_sigma_{grp}" or together and a.startswith("odom_")]
             continue
         steps[grp] = (used, used * np.sqrt(f))
         v = float(np.clip(secant(used, used * np.sqrt(f), (before or {}).get(grp)), stated / bound, stated * bound))
         if np.isclose(v, stated / bound) or np.isclose(v, stated * bound):
             at.append(f"odom_sigma_{grp}")
         new[grp] = v
-        if est.odom_together:  # (the rotation in the ratio the graph was solved with)
+        if together:  # (the rotation in the ratio the graph was solved with)
             new["theta"] = v * sigma_theta / sigma_xy
     base = est.note.split(GRAPH_NOTE)[0]  # (the last round's words replaced, not repeated)
     note = (f"{base}{GRAPH_NOTE} (redundancy {c.redundancy['xy']:.0f} of "
             f"{c.rows['xy']} translation rows, {c.redundancy['theta']:.0f} of {c.rows['theta']} rotation rows"
             + (f", {c.left_out} odometry factors beyond chi-square {TRIM} left out" if c.left_out else "")
-            + ("; one scale for both, as the pairs found them inseparable" if est.odom_together else "") + ")")
+            + ("; one scale for both: " + ("the pairs do not separate them" if est.odom_together else
+                                            "neither has the redundancy alone") if together else "") + ")")
     if kept:
         had = "the detection pairs'" if before is None else "the last graph round's"
         note += f"; too little redundancy for odom_sigma_{', odom_sigma_'.join(kept)}: {had} estimate is kept"

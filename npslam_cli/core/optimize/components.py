@@ -187,7 +187,8 @@ def refine_odometry(est: NoiseEstimate, g: PoseGraph, sigma_xy: float, sigma_the
     new = {"xy": est.odom_sigma_xy, "theta": est.odom_sigma_theta}
     at = [a for a in est.at_bound if not a.startswith("odom_")]
     kept = []
-    groups = (("xy", sigma_xy, est.stated_odom_sigma_xy), ("theta", sigma_theta, est.stated_odom_sigma_theta))
+    groups: list[tuple[str, float, float]] = [("xy", sigma_xy, est.stated_odom_sigma_xy),
+                                              ("theta", sigma_theta, est.stated_odom_sigma_theta)]
     fit = c
     together = est.odom_together or (c.factor("xy") is None and c.factor("theta") is None)
     if together:  # as the pairs found them, or neither with enough redundancy alone: one scale for both, pooled

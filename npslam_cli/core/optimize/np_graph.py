@@ -133,7 +133,7 @@ def run_np_graph(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: P
         e_f, e_b = compare(stated, [Answer(f.assign, prune_false_positives(f.assign, f.keep), f.passes, s.poses, nn)
                                     for f, s, nn in ((found, sol, noise), (other, sol_b, noise_b))], cfg, ev, alpha, log_p0)
         search = {"order": "forward", "log_evidence": {"forward": round(e_f, 3), "backward": round(e_b, 3)}}
-        if e_b > e_f:
+        if e_b > e_f + cfg.closure_log_odds:  # the other order's answer only when clearly better (100:1), as any decision
             found, q, sol, noise = other, q_b, sol_b, noise_b
             search["order"] = "backward"
     locs = _locations(q, sol.poses, found.assign, sol.locations)

@@ -129,6 +129,13 @@ def test_report_shows_associated_boxes(kitchen_run: Path) -> None:
     assert metrics["methods"]["ol"]["ate_rmse"] < 1e-6  # the true poses, unchanged
 
 
+def test_objects_do_not_pull_the_true_trajectory(kitchen_run: Path) -> None:
+    """The acceptance with `--odometry groundtruth`, on the subset: np-graph's map leaves the exact trajectory within
+    0.01 m (ATE)."""
+    metrics = json.loads((kitchen_run / "report" / "metrics.json").read_text())
+    assert metrics["methods"]["np-graph"]["ate_rmse"] <= 0.01, metrics["methods"]["np-graph"]["ate_rmse"]
+
+
 def _fails_with_one_line(args: list[str], out: Path, needle: str) -> None:
     r = runner.invoke(app, args)
     assert r.exit_code == 1, r.output

@@ -233,8 +233,7 @@ def fit_noise(p: Problem, poses: np.ndarray, ii: np.ndarray, jj: np.ndarray, bou
         note += f"; the data does not determine {', '.join(unsupported)}: stated value kept"
     return NoiseEstimate(_median_sigma(p), _median_sigma(p, scale=scale), per_class, p.sigma_xy, p.sigma_theta,
                          sxy, sth, True, n_pairs=int(keep.sum()), n_tracklets=n_tracklets, at_bound=tuple(at),
-                         note=note, class_scale=class_scale, look_scale=look_scale, clearly_below=below,
-                         odom_together=together)
+                         note=note, class_scale=class_scale, look_scale=look_scale, clearly_below=below, odom_together=together)
 
 
 def _fisher_scoring(r: np.ndarray, B: np.ndarray, theta: np.ndarray, lo: np.ndarray, hi: np.ndarray,

@@ -176,9 +176,9 @@ class PoseGraph:
     def half_log_det_information(self) -> float:
         """1/2 log |H| of the information of every variable at the current values (log |R|, R the square-root
         information gtsam's elimination gives): the Laplace term of the graph's evidence (optimize.evidence)."""
-        with part("marginals"):
-            lin = self.graph.linearize(self.values)
-            return float(self._retrying("elimination", lambda: lin.eliminateMultifrontal()).logDeterminant())
+        with part("marginals"):  # (linearized inside the retry: a held variable's prior is in the next try)
+            return float(self._retrying("elimination", lambda: self.graph.linearize(self.values)
+                                        .eliminateMultifrontal()).logDeterminant())
 
     def poses(self) -> np.ndarray:
         """(N, 7) pose rows in the order poses were added."""

@@ -206,8 +206,11 @@ def refine_odometry(est: NoiseEstimate, g: PoseGraph, sigma_xy: float, sigma_the
         if np.isclose(v, stated / bound) or np.isclose(v, stated * bound):
             at.append(f"odom_sigma_{grp}")
         new[grp] = v
-        if together:  # (the rotation in the ratio the graph was solved with)
-            new["theta"] = v * sigma_theta / sigma_xy
+        if together:  # (the rotation in the ratio the graph was solved with, within its own bound)
+            st = est.stated_odom_sigma_theta
+            new["theta"] = float(np.clip(v * sigma_theta / sigma_xy, st / bound, st * bound))
+            if np.isclose(new["theta"], st / bound) or np.isclose(new["theta"], st * bound):
+                at.append("odom_sigma_theta")
     base = est.note.split(GRAPH_NOTE)[0]  # (the last round's words replaced, not repeated)
     note = (f"{base}{GRAPH_NOTE} (redundancy {c.redundancy['xy']:.0f} of "
             f"{c.rows['xy']} translation rows, {c.redundancy['theta']:.0f} of {c.rows['theta']} rotation rows"

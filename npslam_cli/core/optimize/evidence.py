@@ -102,15 +102,17 @@ class Answer:
 
 def compare(stated: Problem, answers: list[Answer], cfg: OptimizeConfig, ev: np.ndarray, alpha: np.ndarray,
             log_p0: float) -> list[float]:
-    """Each answer's log evidence summed over every answer's noise: an association is scored under each noise
+    """Each answer's log evidence averaged over every answer's noise: an association is scored under each noise
     hypothesis the searches settled on, so what a noise costs whatever the association (its normalisers) cancels,
-    and an association is not preferred for the noise it inflated to absorb its own wrong closures."""
+    and an association is not preferred for the noise it inflated to absorb its own wrong closures. The CRP counts
+    the first answer's passes for all (the same customers: a search that cut its passes otherwise scores apart
+    from its association); each answer's own passes shape its graph (the error a look shares)."""
     out = []
     for a in answers:
         total = 0.0
         for n in answers:
             p = with_noise(stated, n.noise, a.passes)
-            total += log_evidence(p, solve(p, a.poses, a.inliers, cfg), a.assign, a.inliers, a.passes, ev, alpha,
-                                  cfg.dp_concentration, log_p0)
-        out.append(total)
+            total += log_evidence(p, solve(p, a.poses, a.inliers, cfg), a.assign, a.inliers, answers[0].passes, ev,
+                                  alpha, cfg.dp_concentration, log_p0)
+        out.append(total / len(answers))
     return out

@@ -28,6 +28,7 @@ import numpy as np
 
 from npslam_cli.config import OptimizeConfig
 from npslam_cli.core.class_model import dirichlet_prior, label_evidence
+from npslam_cli.core.graph.held import _HELD, _REMEDIES, Held, collect_held
 from npslam_cli.core.optimize.associate import AssociationInput, associate, compact, n_moved, same_partition
 from npslam_cli.core.optimize.baselines import fbf_objects
 from npslam_cli.core.optimize.components import refine_odometry
@@ -128,33 +129,45 @@ def run_np_graph(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: P
     search: dict[str, object] = {"order": "forward"}
     if cfg.noise.estimate and p.track_shared is None and noise.estimated and (
             cfg.noise.orders == "both" or (cfg.noise.orders == "auto" and noise.off_stated(STATED_OFF))):
-        other = _played_backwards(stated, poses, cfg, ev, alpha, log_p0, progress)
-        q_b, sol_b, noise_b = _final_map(stated, other, cfg)
-        e_f, e_b = compare(stated, [Answer(f.assign, prune_false_positives(f.assign, f.keep), f.passes, s.poses, nn)
-                                    for f, s, nn in ((found, sol, noise), (other, sol_b, noise_b))], cfg, ev, alpha, log_p0)
-        search = {"order": "forward", "log_evidence": {"forward": round(e_f, 3), "backward": round(e_b, 3)}}
-        if e_b > e_f + cfg.closure_log_odds:  # the other order's answer only when clearly better (100:1), as any decision
-            found, q, sol, noise = other, q_b, sol_b, noise_b
-            search["order"] = "backward"
+        try:  # (an optional second search: gtsam failing in it leaves the first answer standing)
+            other, held = _played_backwards(stated, poses, cfg, ev, alpha, log_p0, progress)
+            q_b, sol_b, noise_b = _final_map(stated, other, cfg)
+            e_f, e_b = compare(stated, [Answer(f.assign, prune_false_positives(f.assign, f.keep), f.passes, s.poses, nn)
+                                        for f, s, nn in ((found, sol, noise), (other, sol_b, noise_b))], cfg, ev, alpha, log_p0)
+        except RuntimeError as exc:
+            search = {"order": "forward", "backward": f"failed: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}"}
+        else:
+            search = {"order": "forward", "log_evidence": {"forward": round(e_f, 3), "backward": round(e_b, 3)}}
+            if e_b > e_f + cfg.closure_log_odds:  # the other order's answer only when clearly better (100:1), as any decision
+                changed = n_moved(found.assign, other.assign)
+                found, q, sol, noise = other, q_b, sol_b, noise_b
+                search["order"] = "backward"
+                if (outer := _HELD.get()) is not None:
+                    outer.extend(held)
     locs = _locations(q, sol.poses, found.assign, sol.locations)
-    last = hist.rows.pop()  # the last iteration's row now holds the final map (and keeps its count of changes)
-    hist.tabs.pop()
+    last = hist.rows.pop()  # the last iteration's row now holds the final map (and keeps its count of changes, or
+    hist.tabs.pop()  # the detections the other order's answer moved)
     hist.add(sol.poses, found.assign, locs, found.keep, sol.error, last["seconds"] + time.perf_counter() - t0,
-             int(last["n_changed"]))
+             changed if search["order"] == "backward" else int(last["n_changed"]))
     result = finish(q, sol.poses, found.assign, locs, found.keep, alpha, ev, "np-graph", hist.rows, hist.tabs)
     result.noise = {**noise.as_dict(), "search": search}
     return result
 
 
 def _played_backwards(stated: Problem, poses: np.ndarray, cfg: OptimizeConfig, ev: np.ndarray, alpha: np.ndarray,
-                      log_p0: float, progress: Progress | None) -> _Found:
-    """The search on the log played backwards (orders.py), its answer in the forward problem's rows and frames."""
+                      log_p0: float, progress: Progress | None) -> tuple[_Found, list[Held]]:
+    """The search on the log played backwards (orders.py), its answer in the forward problem's rows and frames, and
+    the variables its graphs held, named as the forward problem names them."""
     back, back_poses, perm = played_backwards(stated, poses)
-    b = _search(back, back_poses, cfg, ev[perm], alpha, log_p0, None, progress)
+    with collect_held(_REMEDIES.get()) as held:
+        b = _search(back, back_poses, cfg, ev[perm], alpha, log_p0, None, progress)
     noise = noise_forward(b.noise)
     passes = to_forward(b.passes, perm)
+    last = len(stated.odometry) - 1
+    held = [replace(h, index=last - h.index if h.kind == "x" else h.index,
+                    rows=None if h.rows is None else np.sort(perm[h.rows])) for h in held]
     return _Found(with_noise(stated, noise, passes), noise, passes, to_forward(b.assign, perm), b.keep,
-                  poses_forward(b.poses, poses[0]))
+                  poses_forward(b.poses, poses[0])), held
 
 
 def _search(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, ev: np.ndarray, alpha: np.ndarray, log_p0: float,

@@ -11,7 +11,9 @@ import pytest
 
 from npslam_cli.config import OptimizeConfig, SimulateConfig
 from npslam_cli.core.class_model import dirichlet_prior, label_evidence
+from npslam_cli.core.geometry import from_matrices, to_matrices
 from npslam_cli.core.optimize import optimize, prepare
+from npslam_cli.core.optimize.clock import shift_frames
 from npslam_cli.core.optimize.evidence import Answer, compare
 from npslam_cli.core.optimize.noise import stated_noise
 from npslam_cli.core.optimize.orders import noise_forward, played_backwards, poses_forward, to_forward
@@ -37,24 +39,39 @@ def test_the_log_played_backwards_twice_is_the_log():
     back, poses, perm = played_backwards(p, p.odometry)
     assert np.array_equal(back.frame_index, len(p.odometry) - 1 - p.frame_index[perm])
     assert np.all(np.diff(back.frame_index) >= 0)  # its rows in its own time order
+    stamps = back.frames["stamp"].to_numpy()
+    assert np.all(np.diff(stamps) > 0) and np.allclose(stamps[::-1], stamps.max() + stamps.min()
+                                                      - p.frames["stamp"].to_numpy())
     again, poses2, perm2 = played_backwards(back, poses)
     rows = perm[perm2]
-    assert np.array_equal(again.frame_index, p.frame_index[rows]) and np.array_equal(rows, np.arange(len(rows)))
-    assert np.allclose(poses2, p.odometry) and np.allclose(again.offset, p.offset)
-    assert np.array_equal(to_forward(back.label, perm), p.label)
+    assert np.array_equal(rows, np.arange(len(rows))) and np.array_equal(again.frame_index, p.frame_index)
+    assert np.allclose(poses2, p.odometry) and np.allclose(again.odometry, p.odometry)
+    for name in ("offset", "cov", "score", "label", "gt_object"):
+        assert np.array_equal(getattr(again, name), getattr(p, name)), name
+        assert np.array_equal(to_forward(getattr(back, name), perm), getattr(p, name)), name
+    assert np.array_equal(again.frames["frame"].to_numpy(), p.frames["frame"].to_numpy())
 
 
 def test_poses_played_backwards_come_back_in_the_forward_gauge():
+    """The reversed search holds its own first pose (the forward's last) wherever its prior put it: a rigid motion
+    of its whole trajectory (turned about z and moved) comes back onto the forward gauge."""
     _, p, _ = _problem(seed=0)
     _, poses, _ = played_backwards(p, p.odometry)
-    moved = poses.copy()
-    moved[:, 0] += 3.0  # the reversed search held its own first pose (the forward's last) somewhere else
-    assert np.allclose(poses_forward(moved, p.odometry[0]), p.odometry, atol=1e-9)
+    c, s_ = np.cos(0.7), np.sin(0.7)
+    M = np.array([[c, -s_, 0.0, 3.0], [s_, c, 0.0, -1.5], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
+    moved = from_matrices(M[None] @ to_matrices(poses))
+    assert np.allclose(to_matrices(poses_forward(moved, p.odometry[0])), to_matrices(p.odometry), atol=1e-9)
 
 
-def test_a_clock_error_runs_the_other_way_backwards():
+@pytest.mark.parametrize("offset", [1, 2, -3])
+def test_a_clock_error_runs_the_other_way_backwards(offset):
+    """A detection attached `offset` frames later in the reversed log is attached `offset` frames earlier in the
+    forward one: noise_forward negates the estimate, and the frames agree row by row."""
     _, p, _ = _problem(seed=0)
-    assert noise_forward(replace(stated_noise(p), frame_offset=2)).frame_offset == -2
+    back, _, perm = played_backwards(p, p.odometry)
+    T = len(p.odometry)
+    assert np.array_equal(shift_frames(back, offset).frame_index, T - 1 - shift_frames(p, -offset).frame_index[perm])
+    assert noise_forward(replace(stated_noise(back), frame_offset=offset)).frame_offset == -offset
 
 
 def _answer(p, assign, cfg, ev, alpha, log_p0):
@@ -106,3 +123,19 @@ def test_a_log_whose_noise_is_as_stated_is_searched_once():
     log = _log(seed=0)
     res = optimize(log, log.odometry, OptimizeConfig(method="np-graph"))
     assert res.noise["search"] == {"order": "forward"}
+
+
+def test_gtsam_failing_in_the_second_search_leaves_the_first_answer(monkeypatch):
+    import npslam_cli.core.optimize.np_graph as np_graph
+
+    def fails(*args, **kwargs):
+        raise RuntimeError("Indeterminant linear system detected while working near variable 7 (Symbol: x7).")
+
+    log = _log(seed=0)
+    cfg = OptimizeConfig(method="np-graph", noise={"orders": "both"})
+    monkeypatch.setattr(np_graph, "_played_backwards", fails)
+    res = optimize(log, log.odometry, cfg)
+    monkeypatch.undo()
+    first = optimize(log, log.odometry, OptimizeConfig(method="np-graph", noise={"orders": "forward"}))
+    assert res.noise["search"]["order"] == "forward" and res.noise["search"]["backward"].startswith("failed: Indeterminant")
+    assert np.array_equal(res.associations["object"].to_numpy(), first.associations["object"].to_numpy())

@@ -45,8 +45,8 @@ def test_two_merges_that_hold_only_together_are_taken(monkeypatch):
     assert len(res.objects) == 15 and m["matched"] == 15
     assert m["ate_rmse"] <= 1.2 * oracle["ate_rmse"], (m["ate_rmse"], oracle["ate_rmse"])
     monkeypatch.setattr(np_graph, "merge_jointly", lambda p, sol, assign, *a: (assign, 0))
-    alone = optimize(log, log.odometry, OptimizeConfig(method="np-graph"))
-    assert len(alone.objects) == 17  # each merge alone is refused
+    alone = optimize(log, log.odometry, OptimizeConfig(method="np-graph", noise={"orders": "forward"}))
+    assert len(alone.objects) == 17  # each merge alone is refused (in time order: played backwards the log ends right)
 
 
 def test_the_true_association_has_nothing_to_merge_jointly():

@@ -174,10 +174,18 @@ def _search(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, ev: np.ndarray, 
             hist: _History | None, progress: Progress | None) -> _Found:
     """Steps 1-3+ (the module docstring) from dead-reckoned `poses`; each level recorded in `hist` when given."""
     n = len(p.det)
-    dead_reckoning = poses
+    dead_reckoning, stated = poses, p
+    fits: dict[tuple[bytes, bytes, bytes, int, float], NoiseEstimate] = {}
+
+    def closures(assign: np.ndarray, tr: Tracklets, noise: NoiseEstimate) -> NoiseEstimate:
+        """The noise the passes of `assign` show (`estimate_with_closures`), fitted once per association."""
+        key = (compact(assign).tobytes(), (assign >= 0).tobytes(), tr.of.tobytes(), noise.frame_offset, noise.offset_gain)
+        if key not in fits:
+            fits[key] = estimate_with_closures(stated, dead_reckoning, tr, assign, cfg, noise.frame_offset, noise.offset_gain)
+        return fits[key]
+
     # 1. tracklets (and the noise they show, iterated with them: noise.estimate_noise)
     t0 = time.perf_counter()
-    stated = p
     if cfg.noise.estimate and p.track_shared is None:
         p, noise, tr = estimate_noise(p, poses, ev, alpha, cfg, log_p0)
     else:  # a bearing log's placed rays scatter as their tracks were triangulated, not as their noise is
@@ -193,7 +201,7 @@ def _search(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, ev: np.ndarray, 
     t0 = time.perf_counter()
     inc = associate_incremental(p, poses, tr, ev, alpha, cfg, log_p0, progress)
     for _ in range(ASSOCIATION_ROUNDS if noise.estimated else 0):
-        again = estimate_with_closures(stated, poses, tr, inc.assign, cfg, noise.frame_offset, noise.offset_gain)
+        again = closures(inc.assign, tr, noise)
         if not again.estimated:
             break
         settled = agree(again, noise, REASSOCIATE, above=OVERCONFIDENT)
@@ -252,7 +260,7 @@ def _search(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, ev: np.ndarray, 
                     seen.add(_state(assign, keep))
                     continue
             if settled and noise.estimated and refits < ASSOCIATION_ROUNDS:
-                again = _measurements_again(stated, dead_reckoning, tr, prune_false_positives(assign, keep), cfg, noise)
+                again = _measurements_again(closures(prune_false_positives(assign, keep), tr, noise), noise)
                 if not agree(again, noise, REFIT):  # the measurements' noise its passes show is another
                     noise, refits, settled = again, refits + 1, False
                     p = with_noise(stated, noise, tr.of)
@@ -312,14 +320,12 @@ def _robust_passes(p: Problem, sol: Solution, inliers: np.ndarray, passes: np.nd
     return q, sol
 
 
-def _measurements_again(stated: Problem, poses: np.ndarray, tr: Tracklets, assign: np.ndarray, cfg: OptimizeConfig,
-                        noise: NoiseEstimate) -> NoiseEstimate:
+def _measurements_again(again: NoiseEstimate, noise: NoiseEstimate) -> NoiseEstimate:
     """`noise` with the measurements' components (each class's scale, the error a pass shares) fitted again on the
     pairs of a settled association (`estimate_with_closures`): the refinement joins passes the incremental level
     left apart, and their pairs are what shows the error a pass shares (the kitchen with drift: 80 pairs after step
     2, the component not supported at 0.37 standard errors per estimate; after the refinement 0.19). The odometry
-    stays the solved graph's business (`refine_odometry`)."""
-    again = estimate_with_closures(stated, poses, tr, assign, cfg, noise.frame_offset, noise.offset_gain)
+    stays the solved graph's business (`refine_odometry`). `again`: that fit."""
     if not again.estimated:
         return noise
     return replace(noise, meas_sigma=again.meas_sigma, class_meas_sigma=again.class_meas_sigma,

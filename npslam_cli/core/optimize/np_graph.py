@@ -177,8 +177,7 @@ def _search(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, ev: np.ndarray, 
     dead_reckoning, stated = poses, p
     fits: dict[tuple[bytes, bytes, bytes, int, float], NoiseEstimate] = {}
 
-    def closures(assign: np.ndarray, tr: Tracklets, noise: NoiseEstimate) -> NoiseEstimate:
-        """The noise the passes of `assign` show (`estimate_with_closures`), fitted once per association."""
+    def closures(assign: np.ndarray, tr: Tracklets, noise: NoiseEstimate) -> NoiseEstimate:  # (once per association)
         key = (compact(assign).tobytes(), (assign >= 0).tobytes(), tr.of.tobytes(), noise.frame_offset, noise.offset_gain)
         if key not in fits:
             fits[key] = estimate_with_closures(stated, dead_reckoning, tr, assign, cfg, noise.frame_offset, noise.offset_gain)

@@ -29,6 +29,7 @@ from scipy.special import gammaln
 from npslam_cli.config import OptimizeConfig
 from npslam_cli.core.optimize.noise import NoiseEstimate, with_noise
 from npslam_cli.core.optimize.problem import Problem, Solution, solve
+from npslam_cli.core.optimize.scores import log_mvbeta
 from npslam_cli.timing import timed
 
 _LOG_2PI = float(np.log(2.0 * np.pi))
@@ -53,12 +54,7 @@ def _class_terms(assign: np.ndarray, ev: np.ndarray, alpha: np.ndarray) -> float
     ids, inv = np.unique(assign, return_inverse=True)
     counts = np.zeros((len(ids), ev.shape[1]))
     np.add.at(counts, inv, ev)
-    post = alpha[None, :] + counts
-
-    def log_b(a: np.ndarray) -> np.ndarray:
-        return np.asarray(np.sum(gammaln(a), axis=-1) - gammaln(np.sum(a, axis=-1)))
-
-    return float(np.sum(log_b(post)) - len(ids) * float(log_b(alpha)))
+    return float(np.sum(log_mvbeta(alpha[None, :] + counts)) - len(ids) * float(log_mvbeta(alpha)[0]))
 
 
 def _crp_terms(assign: np.ndarray, passes: np.ndarray, beta: float) -> float:

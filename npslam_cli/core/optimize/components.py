@@ -134,24 +134,22 @@ def _tridiagonal_inverse(Hd: np.ndarray, Ho: np.ndarray, R: np.ndarray) -> tuple
     off-diagonal blocks of H^-1, and H^-1 R for the block rows R (n, q, m), by one forward and one backward sweep
     (H = L D L^T with L's blocks Ho^T D^-1)."""
     n, q, _ = Hd.shape
-    Dinv = np.empty_like(Hd)
-    Y = np.empty_like(R)
-    Dinv[0] = np.linalg.inv(Hd[0])
-    Y[0] = R[0]
+    inv, HoT = np.linalg.inv, np.swapaxes(Ho, 1, 2)
+    Dinv, Y, X = np.empty_like(Hd), np.empty_like(R), np.empty_like(Ho)  # X[t - 1] = Ho[t - 1]^T Dinv[t - 1]
+    d = Dinv[0] = inv(Hd[0])
+    y = Y[0] = R[0]
     for t in range(1, n):
-        X = Ho[t - 1].T @ Dinv[t - 1]
-        Dinv[t] = np.linalg.inv(Hd[t] - X @ Ho[t - 1])
-        Y[t] = R[t] - X @ Y[t - 1]
-    G = np.empty_like(Hd)
-    Goff = np.empty((max(n - 1, 0), q, q))
-    U = np.empty_like(R)
-    G[-1] = Dinv[-1]
-    U[-1] = Dinv[-1] @ Y[-1]
+        x = X[t - 1] = HoT[t - 1] @ d
+        d = Dinv[t] = inv(Hd[t] - x @ Ho[t - 1])
+        y = Y[t] = R[t] - x @ y
+    G, Goff, U = np.empty_like(Hd), np.empty((max(n - 1, 0), q, q)), np.empty_like(R)
+    XT = np.swapaxes(X, 1, 2)  # Dinv[t] Ho[t]
+    g = G[-1] = Dinv[-1]
+    u = U[-1] = Dinv[-1] @ Y[-1]
     for t in range(n - 2, -1, -1):
-        X = Dinv[t] @ Ho[t]
-        Goff[t] = -X @ G[t + 1]
-        G[t] = Dinv[t] - Goff[t] @ X.T
-        U[t] = Dinv[t] @ Y[t] - X @ U[t + 1]
+        o = Goff[t] = -XT[t] @ g
+        g = G[t] = Dinv[t] - o @ X[t]
+        u = U[t] = Dinv[t] @ Y[t] - XT[t] @ u
     return G, Goff, U
 
 

@@ -243,17 +243,16 @@ def _fisher_scoring(r: np.ndarray, B: np.ndarray, theta: np.ndarray, lo: np.ndar
     bound = chi2.ppf(TRIM, d)
     keep = np.ones(len(r), bool)
     F = np.eye(len(theta))
+    Bt = np.ascontiguousarray(np.moveaxis(B, 1, -1))  # (M, d, d, P): the sums below as products of (M, P) rows
     for _ in range(iters):
-        C = np.tensordot(theta, B, axes=1)
-        Ci = np.linalg.inv(C)
+        Ci = np.linalg.inv(np.tensordot(theta, B, axes=1))
         y = (Ci @ r[:, :, None])[:, :, 0]
         keep = (r * y).sum(axis=1) <= bound
-        Bk = B[:, keep]
-        A = Ci[keep][None] @ Bk  # (M, P, d, d)
-        M = len(theta)
-        F = 0.5 * A.reshape(M, -1) @ np.swapaxes(A, 2, 3).reshape(M, -1).T  # tr(A_m A_n) summed over pairs
-        yy = y[keep][:, :, None] * y[keep][:, None, :]
-        q = 0.5 * Bk.reshape(M, -1) @ yy.ravel()
+        Bk, Cik, yk = Bt[..., keep], np.moveaxis(Ci[keep], 0, -1), y[keep]
+        A = [[sum((Cik[i, j] * Bk[:, j, k] for j in range(1, d)), Cik[i, 0] * Bk[:, 0, k]) for k in range(d)]
+             for i in range(d)]  # (Ci B_m)_ik, (M, P) each
+        F = 0.5 * sum((A[i][k] @ A[k][i].T for i in range(d) for k in range(d)), np.zeros((len(B), len(B))))  # tr(A_m A_n)
+        q = 0.5 * sum((Bk[:, i, j] @ (yk[:, i] * yk[:, j]) for i in range(d) for j in range(d)), np.zeros(len(B)))
         new = np.clip(np.linalg.lstsq(F, q, rcond=None)[0], lo, hi)
         done = np.all(np.abs(new - theta) <= 1e-4 * np.abs(theta))
         theta = new

@@ -408,3 +408,29 @@ def test_an_association_made_with_too_low_a_noise_is_made_again():
     e, eo = evaluate(res, log), evaluate(ora, log)
     assert e["n_objects"] == 15 and e["matched"] == 15, e
     assert e["ate_rmse"] <= 1.2 * eo["ate_rmse"], (e["ate_rmse"], eo["ate_rmse"])
+
+
+@pytest.mark.parametrize("d", [2, 3])
+def test_fisher_scoring_is_the_ml_of_the_variance_components(d):
+    """On pairs drawn from cov(r_p) = sum_m theta_m B_mp: the scoring stops where the score is zero (0.5 sum y^T B_m y
+    = 0.5 sum tr(C^-1 B_m)), its F is 0.5 sum tr(C^-1 B_m C^-1 B_n) over the pairs kept, and theta is near the drawn."""
+    from npslam_cli.core.optimize.noise import _fisher_scoring
+
+    rng = np.random.default_rng(d)
+    P, truth = 3000, np.array([0.5, 2.0, 1.0])
+    X = rng.normal(size=(3, P, d, d))
+    B = X @ np.swapaxes(X, 2, 3) / d
+    C = np.tensordot(truth, B, axes=1)
+    r = np.einsum("pij,pj->pi", np.linalg.cholesky(C), rng.normal(size=(P, d)))
+    theta, F, keep = _fisher_scoring(r, B, np.ones(3), np.full(3, 1e-3), np.full(3, 1e3), d)
+    Ci = np.linalg.inv(np.tensordot(theta, B, axes=1))[keep]
+    Bk = B[:, keep]
+    A = Ci[None] @ Bk
+    naive = 0.5 * np.einsum("mpij,npji->mn", A, A)
+    np.testing.assert_allclose(F, naive, rtol=1e-3)  # (F is the last iteration's, one step before theta)
+    y = np.einsum("pij,pj->pi", Ci, r[keep])
+    score = 0.5 * np.einsum("pi,mpij,pj->m", y, Bk, y) - 0.5 * np.einsum("pij,mpji->m", Ci, Bk)
+    assert np.all(np.abs(score) <= 1e-3 * np.abs(0.5 * np.einsum("pij,mpji->m", Ci, Bk)))
+    se = np.sqrt(np.diag(np.linalg.inv(naive)))
+    assert np.all(np.abs(theta - truth) <= 4 * se)
+    assert keep.mean() > 0.98

@@ -101,7 +101,7 @@ class NoiseConfig(_Section):
                            "false: trust the stated noise")
     orders: Literal["auto", "both", "forward"] = Field("auto", description="np-graph: search the log in time order and "
                                                        "played backwards, keep the answer of higher evidence (auto: when "
-                                                       "the noise estimated is off the stated; docs/method.md \"Two orders\")")
+                                                       "the noise estimated is above the stated; docs/method.md \"Two orders\")")
     estimate_bound: float = Field(10.0, gt=1, description="an estimate is kept within this factor of the stated sigma "
                                   "(one that reaches it is reported)")
     look_error: bool = Field(True, description="np-graph: estimate an error that the detections of one pass over an "

@@ -119,10 +119,16 @@ def test_a_wrong_first_loop_closure_is_searched_the_other_way():
     assert both["ate_rmse"] <= 1.2 * ora["ate_rmse"], (both["ate_rmse"], ora["ate_rmse"])
 
 
-def test_a_log_whose_noise_is_as_stated_is_searched_once():
-    log = _log(seed=0)
+@pytest.mark.parametrize("kw", [{}, {"odom_noise_scale": 0.5}, {"meas_noise_scale": 0.5}])
+def test_a_log_whose_noise_is_not_understated_is_searched_once(kw):
+    """As stated, or overstated (drawn at half of it: the model's decisions err on the safe side): one search; the
+    estimate still finds the lower noise."""
+    log = _log(seed=0, **kw)
     res = optimize(log, log.odometry, OptimizeConfig(method="np-graph"))
     assert res.noise["search"] == {"order": "forward"}
+    if kw:
+        key = "odom_sigma_xy" if "odom_noise_scale" in kw else "meas_sigma"
+        assert res.noise["estimate"][key] < 0.8 * res.noise["stated"][key]
 
 
 def test_gtsam_failing_in_the_second_search_leaves_the_first_answer(monkeypatch):

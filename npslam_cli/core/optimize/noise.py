@@ -89,12 +89,12 @@ class NoiseEstimate:
         return (any(self.class_scale.get(c, 1.0) <= OVERSTATED for c in self.clearly_below) and self.look_scale == 0.0
                 and (self.meas_sigma / self.stated_meas_sigma) ** 2 > LOOK_ROOM)
 
-    def off_stated(self, tol: float) -> bool:
-        """The data shows the log's noise wrong: a sigma off the stated by more than `tol` (relative), an error that a
-        pass shares, or a clock error."""
+    def above_stated(self, tol: float) -> bool:
+        """The data shows the log's noise understated (its model overconfident, the side on which decisions go
+        wrong): a sigma above the stated by more than `tol` (relative), an error that a pass shares, or a clock error."""
         pairs = ((self.meas_sigma, self.stated_meas_sigma), (self.odom_sigma_xy, self.stated_odom_sigma_xy),
                  (self.odom_sigma_theta, self.stated_odom_sigma_theta))
-        return self.estimated and (any(abs(a / b - 1.0) > tol for a, b in pairs if b > 0)
+        return self.estimated and (any(a > (1.0 + tol) * b for a, b in pairs if b > 0)
                                    or self.look_scale > 0.0 or self.frame_offset != 0)
 
     def floored(self) -> list[str]:

@@ -59,8 +59,8 @@ OVERCONFIDENT = 0.1  # ... when the noise its loop closures show is above the on
 #                      trajectory past dead reckoning; a cautious one does not) ...
 REASSOCIATE = 0.2  # ... or below it by more than this
 REFIT = 0.2  # the settled refinement goes on when its passes show a measurement noise off by more than this
-STATED_OFF = 0.25  # orders "auto": the log is searched in both orders when its noise proves off the stated by more
-#                    than this (what an estimate is held to: issue 19), a sign its first decisions were made blind
+STATED_OFF = 0.25  # orders "auto": the log is searched in both orders when its noise proves above the stated by more
+#                    than this (what an estimate is held to: issue 19), a sign its first decisions were overconfident
 GRAPH_ROUNDS = 4  # the final map's odometry noise from its own residuals, solved again at most this often ...
 RESOLVE = 0.05  # ... while it moves by more than this
 JOINT_ROUNDS = 2  # a settled association is tried for merges that hold only together at most this often
@@ -128,7 +128,7 @@ def run_np_graph(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: P
     q, sol, noise = _final_map(stated, found, cfg)
     search: dict[str, object] = {"order": "forward"}
     if cfg.noise.estimate and p.track_shared is None and noise.estimated and (
-            cfg.noise.orders == "both" or (cfg.noise.orders == "auto" and noise.off_stated(STATED_OFF))):
+            cfg.noise.orders == "both" or (cfg.noise.orders == "auto" and noise.above_stated(STATED_OFF))):
         try:  # (an optional second search: gtsam failing in it leaves the first answer standing)
             other, held = _played_backwards(stated, poses, cfg, ev, alpha, log_p0, progress)
             q_b, sol_b, noise_b = _final_map(stated, other, cfg)

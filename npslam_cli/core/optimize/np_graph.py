@@ -15,7 +15,7 @@ each one a named step below and recorded as one iteration:
                             associate (single-detection CRP sweeps), class_posterior,
                             prune_false_positives; until no assignment changes and the noise its passes
                             show (estimate_with_closures on the settled association) is the one it used
-The final map is the Gaussian MAP given the final association. When the noise proved off the stated, steps 1-3+
+The final map is the Gaussian MAP given the final association. When the noise proved above the stated, steps 1-3+
 run again on the log played backwards (orders.py) and the answer of higher evidence is kept (evidence.py).
 """
 

@@ -40,6 +40,15 @@ BOX_FORMATS = ("yolo-boxes", "oaslam-json")
 GT_STEP_SIGMA = 1e-4
 
 
+def groundtruth_step_sigmas(cfg: IngestConfig) -> tuple[float, float]:
+    """The stated odometry noise of a log whose odometry is the ground truth: exact (`GT_STEP_SIGMA`), unless
+    `ingest.odom_sigma_*` is set."""
+    def stated(name: str) -> float:
+        return float(getattr(cfg, name)) if name in cfg.model_fields_set else GT_STEP_SIGMA
+
+    return stated("odom_sigma_xy"), stated("odom_sigma_theta")
+
+
 def box_format(path: Path) -> str | None:
     """`yolo-boxes`, `oaslam-json` or None (not a recording of boxes alone, or one with depth images: a TUM folder)."""
     path = Path(path)
@@ -223,7 +232,7 @@ def ingest_boxes(path: Path, fmt: str, cfg: IngestConfig, intrinsics: str | None
                          "kind": "bearing", "bearing_sigma": sig,
                          **{c: boxes[c].to_numpy(float) for c in ("x1", "y1", "x2", "y2")}})
     s_xy, s_th = step_sigmas(gt[POSE_COLUMNS].to_numpy(float), odom[POSE_COLUMNS].to_numpy(float)) \
-        if choice != "groundtruth" else (GT_STEP_SIGMA, GT_STEP_SIGMA)
+        if choice != "groundtruth" else groundtruth_step_sigmas(cfg)
     dataset = {"planar": False, "classes": sorted(set(meas["label"])), "measurement": "bearing",
                "frame_id": "camera_color_optical_frame", "source": str(path),
                "camera": {"fx": intr.fx, "fy": intr.fy, "cx": intr.cx, "cy": intr.cy, "width": intr.width,

@@ -35,7 +35,7 @@ from npslam_cli.io.artifacts import MeasurementLog, validate_table
 from npslam_cli.progress import Progress
 from npslam_cli.sources.ingest import Intrinsics, Recording, parse_intrinsics, read_recording
 from npslam_cli.sources.ingest.backproject import Centroid, ColorCamera, axial_sigma, frame_measurements
-from npslam_cli.sources.ingest.boxes import GT_STEP_SIGMA
+from npslam_cli.sources.ingest.boxes import groundtruth_step_sigmas
 from npslam_cli.sources.ingest.recording_poses import _ground_truth, _odometry, color_camera, sequential_opencv
 from npslam_cli.sources.ingest.truth import assign_truth, read_truth_objects
 
@@ -298,10 +298,7 @@ def ingest(dataset: Path, cfg: IngestConfig, detections: Path | None = None, int
     meas = validate_table(meas, "measurements", where)
     classes = sorted(set(meas["label"]))
     axials = [axial_sigma(float(c.xyz[2])) ** 2 for c in centroids]  # meas_sigma: the stated isotropic part's median
-    # the ground truth as the odometry is stated as exact (as a bearing log states it), unless the noise is set
-    exact = cfg.odometry == "groundtruth"
-    s_xy = GT_STEP_SIGMA if exact and "odom_sigma_xy" not in cfg.model_fields_set else cfg.odom_sigma_xy
-    s_th = GT_STEP_SIGMA if exact and "odom_sigma_theta" not in cfg.model_fields_set else cfg.odom_sigma_theta
+    s_xy, s_th = groundtruth_step_sigmas(cfg) if cfg.odometry == "groundtruth" else (cfg.odom_sigma_xy, cfg.odom_sigma_theta)
     dataset_json = {"planar": False, "classes": classes, "frame_id": FRAME_ID, "source": str(dataset),
                     "noise": {"odom_sigma_xy": s_xy, "odom_sigma_theta": s_th,
                               "meas_sigma": float(np.median([math.sqrt(max(float(np.trace(c.cov)) - axial, 0.0) / 3.0)

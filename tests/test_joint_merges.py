@@ -49,6 +49,23 @@ def test_two_merges_that_hold_only_together_are_taken(monkeypatch):
     assert len(alone.objects) == 17  # each merge alone is refused (in time order: played backwards the log ends right)
 
 
+def test_a_log_whose_noise_is_as_stated_is_not_tried_for_joint_merges(monkeypatch):
+    """The trials are whole-map solves; a wrong basin is the work of a first pass whose model was tighter than the data,
+    so where the estimate finds the stated noise right (paper, seed 0) none is tried. Told not to estimate, it tries."""
+    log = _log(preset="paper", seed=0)
+    calls = []
+
+    def counted(p, sol, assign, *a):
+        calls.append(1)
+        return assign, 0
+
+    monkeypatch.setattr(np_graph, "merge_jointly", counted)
+    res = optimize(log, log.odometry, OptimizeConfig(method="np-graph"))
+    assert res.noise["estimated"] and not calls
+    optimize(log, log.odometry, OptimizeConfig(method="np-graph", noise={"estimate": False}))
+    assert calls
+
+
 def test_the_true_association_has_nothing_to_merge_jointly():
     """On the paper scene's true association no group of merges beats it: the association comes back as it was."""
     log = _log(preset="paper", seed=0)

@@ -63,7 +63,7 @@ STATED_OFF = 0.25  # orders "auto": the log is searched in both orders when its 
 #                    than this (what an estimate is held to: issue 19), a sign its first decisions were overconfident
 GRAPH_ROUNDS = 4  # the final map's odometry noise from its own residuals, solved again at most this often ...
 RESOLVE = 0.05  # ... while it moves by more than this
-JOINT_ROUNDS = 2  # a settled association is tried for merges that hold only together at most this often
+JOINT_ROUNDS = 2  # joint merges tried on a settled association at most this often (where the noise proved above the stated)
 ROBUST_ROUNDS = 10  # the passes' weights (`_robust_passes`) reweighed at most this often
 
 
@@ -248,8 +248,8 @@ def _search(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, ev: np.ndarray, 
                      time.perf_counter() - t0, n_moved(prev, assign))
         if same_partition(prev, assign):
             settled = _same_inliers(prev, prev_keep, assign, keep)
-            if settled and joint < JOINT_ROUNDS:  # merges that hold only together (joint_merges.py), tried on
-                joint += 1  # `prev`: the same partition, under the ids of the solve it was solved with
+            if settled and joint < JOINT_ROUNDS and (not noise.estimated or noise.above_stated(STATED_OFF)):
+                joint += 1  # merges that hold only together (joint_merges.py), tried on `prev` (same partition)
                 base = solve(p, poses, prune_false_positives(prev, prev_keep), cfg) if moved else sol
                 trial, merged = merge_jointly(p, base, prev, prev_keep, ev, alpha, cfg, log_p0, tr.of)
                 if merged:

@@ -59,11 +59,11 @@ OVERCONFIDENT = 0.1  # ... when the noise its loop closures show is above the on
 #                      trajectory past dead reckoning; a cautious one does not) ...
 REASSOCIATE = 0.2  # ... or below it by more than this
 REFIT = 0.2  # the settled refinement goes on when its passes show a measurement noise off by more than this
-STATED_OFF = 0.25  # orders "auto": the log is searched in both orders when its noise proves above the stated by more
-#                    than this (what an estimate is held to: issue 19), a sign its first decisions were overconfident
+UNDERSTATED = 0.25  # an estimate above the stated by more than this (issue 19's tolerance): the first decisions were
+#                     overconfident, so the log is searched in both orders (orders "auto") and tried for joint merges
 GRAPH_ROUNDS = 4  # the final map's odometry noise from its own residuals, solved again at most this often ...
 RESOLVE = 0.05  # ... while it moves by more than this
-JOINT_ROUNDS = 2  # joint merges tried on a settled association at most this often (where the noise proved above the stated)
+JOINT_ROUNDS = 2  # joint merges tried on a settled association at most this often (where UNDERSTATED holds)
 ROBUST_ROUNDS = 10  # the passes' weights (`_robust_passes`) reweighed at most this often
 
 
@@ -128,7 +128,7 @@ def run_np_graph(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: P
     q, sol, noise = _final_map(stated, found, cfg)
     search: dict[str, object] = {"order": "forward"}
     if cfg.noise.estimate and p.track_shared is None and noise.estimated and (
-            cfg.noise.orders == "both" or (cfg.noise.orders == "auto" and noise.above_stated(STATED_OFF))):
+            cfg.noise.orders == "both" or (cfg.noise.orders == "auto" and noise.above_stated(UNDERSTATED))):
         try:  # (an optional second search: gtsam failing in it leaves the first answer standing)
             other, held = _played_backwards(stated, poses, cfg, ev, alpha, log_p0, progress)
             q_b, sol_b, noise_b = _final_map(stated, other, cfg)
@@ -248,7 +248,7 @@ def _search(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, ev: np.ndarray, 
                      time.perf_counter() - t0, n_moved(prev, assign))
         if same_partition(prev, assign):
             settled = _same_inliers(prev, prev_keep, assign, keep)
-            if settled and joint < JOINT_ROUNDS and (not noise.estimated or noise.above_stated(STATED_OFF)):
+            if settled and joint < JOINT_ROUNDS and (not noise.estimated or noise.above_stated(UNDERSTATED)):
                 joint += 1  # merges that hold only together (joint_merges.py), tried on `prev` (same partition)
                 base = solve(p, poses, prune_false_positives(prev, prev_keep), cfg) if moved else sol
                 trial, merged = merge_jointly(p, base, prev, prev_keep, ev, alpha, cfg, log_p0, tr.of)

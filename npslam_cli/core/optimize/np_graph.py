@@ -44,7 +44,7 @@ from npslam_cli.core.optimize.noise import (
     with_noise,
 )
 from npslam_cli.core.optimize.orders import noise_forward, played_backwards, poses_forward, to_forward
-from npslam_cli.core.optimize.problem import Problem, Solution, base_log_density, solve
+from npslam_cli.core.optimize.problem import Problem, Solution, extent_prior, solve
 from npslam_cli.core.optimize.refine import keep_flags, merge_duplicates, prune_false_positives
 from npslam_cli.core.optimize.tables import finish, iteration_frames, record, tables
 from npslam_cli.core.optimize.tracklets import Tracklets, build_tracklets
@@ -121,7 +121,7 @@ def run_np_graph(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, progress: P
     if n == 0:
         return finish(p, poses, assign, {}, {}, alpha, ev, "np-graph", hist.rows, hist.tabs)
     w0, _ = p.world(poses)
-    log_p0 = base_log_density(w0, cfg.base_margin)
+    cfg, log_p0 = extent_prior(w0, cfg)
     stated = p
     found = _search(p, poses, cfg, ev, alpha, log_p0, hist, progress)
     t0 = time.perf_counter()

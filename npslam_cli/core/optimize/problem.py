@@ -245,6 +245,19 @@ def base_log_density(w: np.ndarray, margin: float) -> float:
     return float(-np.sum(np.log(np.maximum(ext, 1e-3))))
 
 
+def extent_prior(w: np.ndarray, cfg: OptimizeConfig) -> tuple[OptimizeConfig, float]:
+    """log p0 (uniform over the mapped extent A) and the config whose concentration is beta * A / dp_extent.
+
+    A new object's prior weight is beta p0 (a new table times where it may be), so with a fixed beta it falls as
+    1 / A: on a 100-tile map (A = 21,000 m²) every merge and loop closure would gain log(A / 157) = 4.9 nats over
+    the paper's room for the map's size alone, whatever the objects around it (docs/method.md). A concentration
+    that grows with the extent keeps beta p0 = beta / dp_extent, a prior density of objects per m² (m³), the same
+    on any map: the DP then behaves locally like a Poisson process of objects, as the field's random-finite-set
+    maps state a birth intensity per unit area."""
+    log_p0 = base_log_density(w, cfg.base_margin)
+    return cfg.model_copy(update={"dp_concentration": cfg.dp_concentration * float(np.exp(-log_p0)) / cfg.dp_extent}), log_p0
+
+
 @timed("solve")
 def solve_incremental(p: Problem, poses: np.ndarray, assign: np.ndarray, cfg: OptimizeConfig, chunk: int = 50) -> Solution:
     """The same MAP as `solve`, built a chunk of frames at a time with ISAM2 (each chunk initialised

@@ -136,7 +136,7 @@ class OptimizeConfig(_Section):
 
     method: Method = "np-graph"
     dp_concentration: float = Field(1.0, gt=0, description="beta, the DP/CRP concentration")
-    dp_extent: float = Field(150.0, gt=0, description="np-graph: dp_concentration is for a map of this extent (m², m³ in 3D), scaled by A / dp_extent")
+    dp_extent: float = Field(150.0, gt=0, description="np-graph scales dp_concentration by A / dp_extent, A the map's extent (m², 3D m³)")
     alpha_false: float = Field(0.5, gt=0, description="Dirichlet prior on label 0 (no object)")
     alpha_class: float = Field(0.1, gt=0, description="Dirichlet prior on each real label")
     soft_counts: bool = Field(True, description="score q adds q to its label and 1-q to label 0")

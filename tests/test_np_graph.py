@@ -388,3 +388,26 @@ def test_merge_log_odds_sign():
     # more passes make one object likelier (CRP over passes); a wider relative covariance weakens a perfect fit
     assert merge_log_odds(np.zeros(D), S, 3, 2, chair, chair, alpha, 1.0, log_p0) > same
     assert merge_log_odds(np.zeros(D), 0.5**2 * np.eye(D), 1, 1, chair, chair, alpha, 1.0, log_p0) < same
+
+
+@pytest.mark.parametrize("side", [5.0, 14.0, 150.0])
+def test_a_merge_scores_the_same_on_a_room_and_on_a_large_map(side):
+    """The preset L failure: with beta fixed and p0 = 1 / A, two look-alikes 1.65 m apart (relative sigma 0.7 m)
+    are a merge on a 110 m x 100 m map and not on the paper's room. With the concentration grown with the extent
+    (`extent_prior`) the new-object weight beta p0 is the same on every map, and so is the merge's log odds."""
+    from npslam_cli.core.optimize.problem import extent_prior
+
+    alpha = dirichlet_prior(3, 0.5, 0.1)
+    cup = label_evidence(np.full(6, 1), np.full(6, 0.9), 3, True).sum(axis=0)
+    r, S = np.array([1.65, 0.0]), 0.7**2 * np.eye(D)
+    cfg = OptimizeConfig(method="np-graph")
+    w = np.array([[0.0, 0.0], [side, side]])
+    big, log_p0 = extent_prior(w, cfg)
+    assert big.dp_concentration * np.exp(log_p0) == pytest.approx(cfg.dp_concentration / cfg.dp_extent)
+    assert log_p0 == base_log_density(w, cfg.base_margin)  # p0 itself is still uniform over the extent
+    odds = merge_log_odds(r, S, 1, 1, cup, cup, alpha, big.dp_concentration, log_p0)
+    room = merge_log_odds(r, S, 1, 1, cup, cup, alpha, 1.0, -np.log(cfg.dp_extent))
+    assert odds == pytest.approx(room)
+    assert odds < LOG_ODDS  # not a merge, on any map
+    if side > 100:  # what the fixed concentration did on the big map
+        assert merge_log_odds(r, S, 1, 1, cup, cup, alpha, 1.0, log_p0) > LOG_ODDS

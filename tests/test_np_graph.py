@@ -110,7 +110,7 @@ def _stub_replay(T: np.ndarray, dets: list[tuple[int, np.ndarray]], sensor_range
     objects = objects or {}
     counts = np.zeros((max(objects, default=0) + 1, 2))
     counts[:, 1] = 200.0
-    rp = SimpleNamespace(p=p, now=len(T), g=SimpleNamespace(solved_pose_matrices=lambda n: T[:n]),
+    rp = SimpleNamespace(p=p, now=len(T), g=SimpleNamespace(solved_positions=lambda n: T[:n, :2, 3].copy()),
                          pose_matrices=lambda frames: T[frames],
                          cfg=SimpleNamespace(pass_gap=10), alpha=np.array([0.5, 1.0]),
                          ev=np.tile([0.0, 1.0], (len(dets), 1)), position=lambda k: objects[k],

@@ -94,12 +94,13 @@ class IncrementalGraph(PoseGraph):
             isam.update(factors, theta)
         self.isam = isam
 
-    def solved_pose_matrices(self, n: int) -> np.ndarray:
-        """(n, 4, 4) the poses 0..n-1 of ISAM2's current estimate (one read of the whole estimate)."""
+    def solved_positions(self, n: int) -> np.ndarray:
+        """(n, 2) x, y of the poses 0..n-1 of ISAM2's current estimate (one read of the whole estimate, every pose of
+        it in key order X(0), X(1), ... in one call; no matrices built)."""
         est = self.isam.calculateEstimate()
-        if self.planar:  # every Pose2 of the estimate in key order (X(0), X(1), ...) in one call
-            return pose2_matrices(gtsam.utilities.extractPose2(est)[:n])
-        return np.stack([est.atPose3(X(i)).matrix() for i in range(n)])
+        if self.planar:
+            return np.array(gtsam.utilities.extractPose2(est)[:n, :2])
+        return np.array(gtsam.utilities.extractPose3(est)[:n, 9:11])
 
     def solve_all(self) -> None:
         """Read the whole estimate (for the final poses and objects)."""

@@ -54,7 +54,7 @@ class PoseSketch:
     def positions(self, rp: SolvedPoses, n: int) -> np.ndarray:
         """(n, 2) the solved poses 0..n-1 as last read: all of them every VIEW_REFRESH updates, else the new ones."""
         if self.updates >= VIEW_REFRESH:
-            self.xy = rp.g.solved_pose_matrices(n)[:, :2, 3].copy()
+            self.xy = rp.g.solved_positions(n)
             self.updates = 0
         elif n > len(self.xy):
             self.xy = np.vstack([self.xy, rp.pose_matrices(np.arange(len(self.xy), n))[:, :2, 3]])

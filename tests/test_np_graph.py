@@ -16,7 +16,7 @@ from npslam_cli.core.geometry import POSE_COLUMNS
 from npslam_cli.core.optimize import optimize, prepare
 from npslam_cli.core.optimize.closures import NEW, Pending, decide, score
 from npslam_cli.core.optimize.negative import MAX_UNSEEN, Evidence, View
-from npslam_cli.core.optimize.problem import base_log_density, solve, solve_incremental
+from npslam_cli.core.optimize.problem import base_log_density, extent_prior, solve, solve_incremental
 from npslam_cli.core.optimize.scores import Drift, merge_log_odds
 from npslam_cli.core.optimize.tracklets import build_tracklets
 from npslam_cli.core.optimize.view import PoseSketch
@@ -307,8 +307,9 @@ def test_aliasing_with_more_drift_than_the_chairs_spacing(seed):
     log.dataset["sensor"].pop("p_detect")
     # without a sensor model and with the stated noise trusted seed 7's shifted closures come back; seed 2's is a
     # near tie there (17 of 17 or 9 of 17 as the concentration moves by a third either way), so it is not asserted
-    without = evaluate(optimize(log, log.odometry, OptimizeConfig(method="np-graph", noise={"estimate": False})), log)
-    assert without["matched"] < 17 or seed == 2
+    if seed == 7:
+        without = evaluate(optimize(log, log.odometry, OptimizeConfig(method="np-graph", noise={"estimate": False})), log)
+        assert without["matched"] < 17
 
 
 def test_mu2016_simulation(shared_data):
@@ -395,8 +396,6 @@ def test_a_merge_scores_the_same_on_a_room_and_on_a_large_map(side):
     """The preset L failure: with beta fixed and p0 = 1 / A, two look-alikes 1.65 m apart (relative sigma 0.7 m)
     are a merge on a 110 m x 100 m map and not on the paper's room. With the concentration grown with the extent
     (`extent_prior`) the new-object weight beta p0 is the same on every map, and so is the merge's log odds."""
-    from npslam_cli.core.optimize.problem import extent_prior
-
     alpha = dirichlet_prior(3, 0.5, 0.1)
     cup = label_evidence(np.full(6, 1), np.full(6, 0.9), 3, True).sum(axis=0)
     r, S = np.array([1.65, 0.0]), 0.7**2 * np.eye(D)

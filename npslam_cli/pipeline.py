@@ -26,9 +26,7 @@ from npslam_cli.io.artifacts import (
     write_map,
 )
 from npslam_cli.io.checks import check_log
-from npslam_cli.io.mcap import write_map_mcap, write_measurement_mcap
 from npslam_cli.progress import Progress
-from npslam_cli.reporting.pages import Report
 from npslam_cli.stage import (
     check_provenance,
     check_same_log,
@@ -38,6 +36,7 @@ from npslam_cli.stage import (
 )
 
 if TYPE_CHECKING:
+    from npslam_cli.reporting.pages import Report
     from npslam_cli.sources.ingest.build import IngestResult
     from npslam_cli.sources.table_import import ImportResult
 from npslam_cli.solver_errors import explain_solver_error
@@ -75,6 +74,21 @@ def gt_alignment(poses: Any, log: MeasurementLog) -> Any:
         return None
 
 
+def _measurement_mcap(log: MeasurementLog, path: Path, media: Any = None) -> None:
+    """measurements.mcap of a log, its ground truth tied by `gt_alignment` (MCAP's writers imported here: a
+    stage that writes no viewer file does not load them)."""
+    from npslam_cli.io.mcap import write_measurement_mcap
+
+    write_measurement_mcap(log, path, media, gt_alignment(log.odometry, log))
+
+
+def _map_mcap(result: MapResult, log: MeasurementLog, path: Path) -> None:
+    """map.mcap of a map (its writers imported here, as `_measurement_mcap`'s)."""
+    from npslam_cli.io.mcap import write_map_mcap
+
+    write_map_mcap(result, log, path, gt_alignment(result.poses, log))
+
+
 def simulate(cfg: NpslamConfig, out: Path, force: bool = False, viewer: bool = True) -> MeasurementLog:
     """`npslam simulate`: the paper's simulation as a measurement log with ground truth (`viewer`: with
     measurements.mcap)."""
@@ -88,7 +102,7 @@ def simulate(cfg: NpslamConfig, out: Path, force: bool = False, viewer: bool = T
         log = check_log(log, inputs[0] if inputs else Path(out))
         write_log(log, tmp)
         if viewer:
-            write_measurement_mcap(log, tmp / "measurements.mcap", gt_alignment=gt_alignment(log.odometry, log))
+            _measurement_mcap(log, tmp / "measurements.mcap")
         write_manifest(tmp, "simulate", inputs, cfg, sections=SECTIONS["simulate"])
     return log
 
@@ -113,7 +127,7 @@ def detect_ingest(cfg: NpslamConfig, dataset: Path, out: Path, detections: Path 
         res.log = check_log(res.log, Path(dataset))
         media = frame_media(res)
         write_log(res.log, tmp)
-        write_measurement_mcap(res.log, tmp / "measurements.mcap", media, gt_alignment(res.log.odometry, res.log))
+        _measurement_mcap(res.log, tmp / "measurements.mcap", media)
         write_json(res.summary, tmp / "ingest_summary.json")
         write_json(res.timing, tmp / "timing.json")  # wall times: beside the result, never hashed
         if cfg.ingest.detector is not None and res.detections is not None and res.recording is not None:
@@ -141,7 +155,7 @@ def import_detections(cfg: NpslamConfig, detections: Path, trajectory: Path, out
         res = import_log(detections, trajectory, cfg.imports, groundtruth)
         res.log = check_log(res.log, Path(detections))
         write_log(res.log, tmp)
-        write_measurement_mcap(res.log, tmp / "measurements.mcap", gt_alignment=gt_alignment(res.log.odometry, res.log))
+        _measurement_mcap(res.log, tmp / "measurements.mcap")
         write_json(res.summary, tmp / "import_summary.json")
         write_manifest(tmp, "import", inputs, cfg, sections=SECTIONS["import"])
     return res
@@ -178,7 +192,7 @@ def fbf_init(cfg: NpslamConfig, log_dir: Path, out: Path, force: bool = False, v
         result = with_placement(p, run_ol(p, p.odometry, cfg.optimize))
         write_map(result, tmp)
         if viewer:
-            write_map_mcap(result, log, tmp / "map.mcap", gt_alignment(result.poses, log))
+            _map_mcap(result, log, tmp / "map.mcap")
         write_manifest(tmp, "fbf-init", [Path(log_dir)], cfg, log=Path(log_dir), sections=SECTIONS["fbf-init"])
     return result
 
@@ -210,7 +224,7 @@ def optimize_run(cfg: NpslamConfig, init_dir: Path, out: Path, log_dir: Path | N
         t0 = time.perf_counter()
         write_map(result, tmp)
         if viewer:
-            write_map_mcap(result, log, tmp / "map.mcap", gt_alignment(result.poses, log))
+            _map_mcap(result, log, tmp / "map.mcap")
         timing = dict(result.timing or {})
         timing["parts"] = {"read": round(t_read, 6), **timing.get("parts", {}), "write": round(time.perf_counter() - t0, 6)}
         write_json(timing, tmp / "timing.json")  # wall times: beside the result, never hashed

@@ -128,3 +128,29 @@ def test_progress_lines_without_a_terminal(tmp_path):
     assert out.returncode == 0, out.stderr[-1000:]
     lines = [ln for ln in out.stderr.splitlines() if ln.startswith(("associate:", "refine:"))]
     assert lines and all(ln.split(": ")[1].count("/") == 1 for ln in lines)
+
+
+def test_the_command_process_ends_with_its_code_and_output(stages):
+    """The `npslam` entry point (`python -m npslam_cli.cli`) ends the process without the interpreter's teardown:
+    the command's exit code, its table and error line in full through pipes, its files written; an optimize
+    without viewer files loads neither the MCAP writers nor the report pages."""
+    import subprocess
+    import sys
+
+    def npslam(*args: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run([sys.executable, "-m", "npslam_cli.cli", *args], capture_output=True, text=True, timeout=300)
+
+    out = stages / "opt"
+    r = npslam("optimize", str(stages / "fbf"), str(out), "--method", "ol", "--no-viewer")
+    assert r.returncode == 0, r.stderr[-1000:]
+    assert "result" in r.stdout and r.stdout.rstrip().endswith("┘"), r.stdout  # the summary table, to its last line
+    assert (out / "objects.parquet").is_file() and not (out / "map.mcap").exists()
+    r = npslam("optimize", str(stages / "fbf"), str(out), "--method", "ol")
+    assert r.returncode == 1 and r.stderr.strip().splitlines() == [
+        f"npslam: error: {out}: output already exists (use --force to replace it)"], r.stderr
+    probe = ("import sys; from npslam_cli.cli import app\n"
+             "try: app(sys.argv[1:], standalone_mode=False)\n"
+             "finally: print(sorted(m for m in ('mcap', 'npslam_cli.io.mcap', 'npslam_cli.reporting.pages') if m in sys.modules))")
+    r = subprocess.run([sys.executable, "-c", probe, "optimize", str(stages / "fbf"), str(out), "--method", "ol",
+                        "--no-viewer", "--force"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0 and r.stdout.strip().splitlines()[-1] == "[]", (r.stdout[-500:], r.stderr[-500:])

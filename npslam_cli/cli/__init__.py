@@ -36,6 +36,7 @@ from npslam_cli.cli.typer_app import (  # noqa: F401
     _signals_as_interrupts,
     _version,
     app,
+    entry,
     err_console,
     error_boundary,
     main,

@@ -1,5 +1,5 @@
 """`python -m npslam_cli.cli ...`: the npslam command."""
 
-from npslam_cli.cli import app
+from npslam_cli.cli import entry
 
-app()
+entry()

@@ -236,3 +236,27 @@ def _progress() -> Iterator[Progress]:
                 last_t[0] = now
 
         yield update
+
+
+def entry() -> None:
+    """The `npslam` command (the console script and `python -m npslam_cli.cli`): the app, then the process ends
+    without the interpreter's teardown. Freeing the ~1,300 modules a stage imports (gtsam, pandas, scipy,
+    pyarrow) took 0.2-0.4 s of a 2.5 s `npslam optimize` on the paper scene and does nothing a finished
+    command needs: its files are closed and renamed and its worker threads joined before the app returns, so
+    only the consoles are flushed. A process that imported Dask's `distributed` (a sweep), or runs under a
+    profiler or tracer (pyinstrument, cProfile, coverage: they write at exit), exits the usual way. Tests call
+    `app` itself and never reach this."""
+    try:
+        app()
+        code = 0
+    except SystemExit as exc:
+        usual = "distributed" in sys.modules or sys.gettrace() is not None or sys.getprofile() is not None
+        if usual or not isinstance(exc.code, int | None):
+            raise
+        code = exc.code or 0
+    try:
+        sys.stdout.flush()
+        sys.stderr.flush()
+    except (BrokenPipeError, ValueError):  # a closed pipe (`npslam ... | head`) or console: nothing left to say
+        pass
+    os._exit(code)

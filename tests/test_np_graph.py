@@ -19,7 +19,7 @@ from npslam_cli.core.optimize.negative import MAX_UNSEEN, Evidence, View
 from npslam_cli.core.optimize.problem import base_log_density, extent_prior, solve, solve_incremental
 from npslam_cli.core.optimize.scores import Drift, merge_log_odds
 from npslam_cli.core.optimize.tracklets import build_tracklets
-from npslam_cli.core.optimize.view import PoseSketch
+from npslam_cli.core.optimize.view import VIEW_MARGIN, VIEW_REFRESH, PoseSketch
 from npslam_cli.io.artifacts import MapResult, MeasurementLog
 from npslam_cli.reporting.metrics import evaluate
 from npslam_cli.sources.simulate import noisy_odometry, simulate
@@ -129,6 +129,38 @@ def test_negative_view_counts_misses():
     pts = np.array([[3.0, 0.0], [3.0, 3.0], [9.5, 0.0], [2.0, 0.0]])
     assert view.misses(pts, np.arange(10)).tolist() == [3, 0, 0, 0]
     assert view.misses(pts[:1], np.arange(12)).tolist() == [MAX_UNSEEN]
+
+
+def test_pose_sketch_is_read_again_once_closures_may_have_moved_a_pose():
+    """The sketch of the solved poses (the negative evidence's prefilter) is read in full on the first view, every
+    VIEW_REFRESH updates, and once the gaps of the closures and merges committed since add up to half of VIEW_MARGIN
+    (how far they may have moved a pose); re-joins with gaps of the detections' noise leave it as it was read,
+    and only the newly solved poses are added."""
+    T = _planar_poses(np.column_stack([np.arange(12.0), np.zeros(12), np.zeros(12)]))
+    reads: list[int] = []
+
+    def solved_positions(n: int) -> np.ndarray:
+        reads.append(n)
+        return T[:n, :2, 3].copy()
+
+    rp = SimpleNamespace(g=SimpleNamespace(solved_positions=solved_positions), pose_matrices=lambda frames: T[frames])
+    sketch = PoseSketch(SimpleNamespace(frame_index=np.zeros(0, dtype=np.int64), odometry=np.zeros((12, 7))))
+    assert sketch.positions(rp, 5)[:, 0].tolist() == [0, 1, 2, 3, 4] and reads == [5]
+    T[:, 1, 3] += 0.3  # the solve moved every pose by 0.3 m
+    for _ in range(4):
+        sketch.moved(0.1)  # four re-joins, 0.4 m together
+    xy = sketch.positions(rp, 7)
+    assert reads == [5] and xy[:5, 1].tolist() == [0.0] * 5 and xy[5:, 1].tolist() == [0.3, 0.3]
+    sketch.moved(0.2)  # 0.6 m since the last read: more than half the margin
+    assert sketch.positions(rp, 8)[:, 1].tolist() == [0.3] * 8 and reads == [5, 8]
+    sketch.moved(2 * VIEW_MARGIN)  # one long loop closed
+    sketch.positions(rp, 8)
+    assert reads == [5, 8, 8]
+    sketch.updates = VIEW_REFRESH - 1
+    sketch.positions(rp, 8)
+    sketch.updates += 1
+    sketch.positions(rp, 9)
+    assert reads == [5, 8, 8, 9]
 
 
 def test_negative_evidence_breaks_shifted_row():

@@ -174,6 +174,7 @@ class _Replay:
         """Object b is object a: its detections, labels and passes move to a, and the graph ties them."""
         oa, ob = self.objects[a], self.objects[b]
         assert oa.counts is not None and ob.counts is not None
+        self._sketch.moved(float(np.linalg.norm(self.position(a) - self.position(b))))
         self._pos.pop(a, None)
         self._pos.pop(b, None)
         oa.members += ob.members
@@ -184,7 +185,6 @@ class _Replay:
         self.tr_obj[self.tr_obj == b] = a
         ob.members, ob.frames, ob.merged_into = [], set(), a
         self.g.add_tie(a, b)
-        self._sketch.moved()
         self.merged += 1
         self._index(a)
         self._index(b)
@@ -264,7 +264,9 @@ class _Replay:
             for n, lk in enumerate(joint):
                 k = dec.choice[n]
                 if dec.certain[n] or not pend[n].cand:
-                    closures += k != NEW
+                    if k != NEW:  # a loop closure: its gap (the object now against the look) may move the map
+                        closures += 1
+                        self._sketch.moved(float(np.linalg.norm(self.position(k) - lk.wm)))
                 elif final or now - self.ready_since.setdefault(lk.t, now) > self.cfg.max_defer:
                     self.deferred_new += 1
                     k = NEW
@@ -284,6 +286,4 @@ class _Replay:
                     k = NEW
                 touched.add(self.commit(lk.t, k, lk.upto))
         self.closures += closures
-        if closures:
-            self._sketch.moved()
         return touched, closures

@@ -5,9 +5,16 @@ them); a detection within NEAR of the place means the frame may have seen it; at
 count per place (misses in neighbouring frames are not independent).
 
 Reading every solved pose after every update would cost O(frames) per update, O(frames^2) over a log. The
-frames that may see a place are found on where each pose was when last read in full (`PoseSketch`: after a
-loop closure or a merge, else every VIEW_REFRESH updates; the newly solved poses in between), within VIEW_MARGIN
-of the sensor's range; only those are read now and tested on their current pose."""
+frames that may see a place are found on where each pose was when last read in full (`PoseSketch`: once the loop
+closures and merges committed since may have moved a pose by half of VIEW_MARGIN, else every VIEW_REFRESH updates;
+the newly solved poses in between), within VIEW_MARGIN of the sensor's range; only those are read now and tested on
+their current pose.
+
+How far a closure can move a solved pose: by about its innovation, the distance between the two ends it ties (the
+object where the map had it and where the tracklet saw it). The solve spreads that gap over the loop, each pose taking
+a share of it; poses before the loop move less still. So the innovations committed since the last full read, summed,
+bound how stale the sketch is; most closures re-join an object seen a few seconds before, a gap of the detections'
+noise, and leave the sketch as it was."""
 
 from __future__ import annotations
 
@@ -42,20 +49,24 @@ class PoseSketch:
     def __init__(self, p: Problem) -> None:
         self.xy = np.zeros((0, 2))
         self.updates = VIEW_REFRESH  # the first view reads every pose
+        self.shift = 0.0  # the innovations of the closures and merges committed since the last full read (m)
         self.dets = np.argsort(p.frame_index, kind="stable")
         f = p.frame_index[self.dets]
         frames = np.arange(len(p.odometry) + 1)
         self.lo, self.hi = np.searchsorted(f, frames, side="left"), np.searchsorted(f, frames, side="right")
 
-    def moved(self) -> None:
-        """A loop closure or a merge was committed: the next view reads every pose again (it may move them far)."""
-        self.updates = VIEW_REFRESH
+    def moved(self, by: float) -> None:
+        """A loop closure or a merge was committed whose two ends were `by` m apart (module docstring): once those
+        since the last full read add up to half of VIEW_MARGIN, the next view reads every pose again."""
+        self.shift += by
+        if self.shift > VIEW_MARGIN / 2:
+            self.updates = VIEW_REFRESH
 
     def positions(self, rp: SolvedPoses, n: int) -> np.ndarray:
         """(n, 2) the solved poses 0..n-1 as last read: all of them every VIEW_REFRESH updates, else the new ones."""
         if self.updates >= VIEW_REFRESH:
             self.xy = rp.g.solved_positions(n)
-            self.updates = 0
+            self.updates, self.shift = 0, 0.0
         elif n > len(self.xy):
             self.xy = np.vstack([self.xy, rp.pose_matrices(np.arange(len(self.xy), n))[:, :2, 3]])
         return self.xy[:n]

@@ -63,7 +63,8 @@ class PoseSketch:
             self.updates = VIEW_REFRESH
 
     def positions(self, rp: SolvedPoses, n: int) -> np.ndarray:
-        """(n, 2) the solved poses 0..n-1 as last read: all of them every VIEW_REFRESH updates, else the new ones."""
+        """(n, 2) the solved poses 0..n-1 as last read: all of them when due (every VIEW_REFRESH updates, or once the
+        closures committed since may have moved them: `moved`), else the new ones added."""
         if self.updates >= VIEW_REFRESH:
             self.xy = rp.g.solved_positions(n)
             self.updates, self.shift = 0, 0.0

@@ -36,6 +36,9 @@ from npslam_cli.stage import (
 )
 
 if TYPE_CHECKING:
+    from collections.abc import Mapping
+
+    from npslam_cli.io.mcap import FrameMedia
     from npslam_cli.reporting.pages import Report
     from npslam_cli.sources.ingest.build import IngestResult
     from npslam_cli.sources.table_import import ImportResult
@@ -74,7 +77,7 @@ def gt_alignment(poses: Any, log: MeasurementLog) -> Any:
         return None
 
 
-def _measurement_mcap(log: MeasurementLog, path: Path, media: Any = None) -> None:
+def _measurement_mcap(log: MeasurementLog, path: Path, media: Mapping[int, FrameMedia] | None = None) -> None:
     """measurements.mcap of a log, its ground truth tied by `gt_alignment` (MCAP's writers imported here: a
     stage that writes no viewer file does not load them)."""
     from npslam_cli.io.mcap import write_measurement_mcap

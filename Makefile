@@ -24,8 +24,13 @@ install: $(STAMP)
 run: $(STAMP)
 	$(VENV)/bin/npslam run --out runs/latest --force
 
+# npslam's bytecode, as Python caches it on a first run (pip does it for an installed package); a shell with
+# PYTHONDONTWRITEBYTECODE set would otherwise compile every module in every `npslam` process (0.1 s)
+BYTECODE := $(PY) -m compileall -q npslam_cli >/dev/null
+
 # two test processes (pytest-xdist), each test file on one of them (its module fixtures made once)
 test: $(STAMP)
+	$(BYTECODE)
 	$(PY) -m pytest -q -n 2 --dist loadfile
 
 lint: $(STAMP)
@@ -33,6 +38,7 @@ lint: $(STAMP)
 	$(VENV)/bin/mypy
 
 bench: $(STAMP)
+	$(BYTECODE)
 	$(PY) -m pytest -q benchmarks --benchmark-only
 
 # seed 0 through every stage (report under runs/reproduce-sim/seed0/report), then the sweep of every method over

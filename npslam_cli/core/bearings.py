@@ -31,8 +31,8 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
-from scipy.optimize import linear_sum_assignment
 
+from npslam_cli.core.assignment import min_cost_assignment
 from npslam_cli.core.geometry import POSE_COLUMNS, to_matrices
 from npslam_cli.core.size_prior import range_prior
 from npslam_cli.errors import InputError
@@ -128,7 +128,7 @@ def track_rays(labels: np.ndarray, rows: np.ndarray, o: np.ndarray, d: np.ndarra
             gate = cfg.gate_sigma * sig[idx] + allow
             ok = same & (ang <= gate)
             cost[ok, c] = ang[ok] / gate[ok]
-        rows_, cols = linear_sum_assignment(cost) if len(active) else (np.zeros(0, int), np.zeros(0, int))
+        rows_, cols = min_cost_assignment(cost) if len(active) else (np.zeros(0, int), np.zeros(0, int))
         taken = {int(r): int(c) for r, c in zip(rows_, cols, strict=True) if cost[r, c] < _NO / 2}
         for a, i in enumerate(idx):
             P = (eye - np.outer(d[i], d[i])) / sig[i] ** 2

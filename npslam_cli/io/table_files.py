@@ -39,6 +39,22 @@ def schema(name: str) -> dict[str, Any]:
     return dict(json.loads(path.read_text()))
 
 
+@cache
+def _validator(name: str) -> Any:
+    """The schema's jsonschema validator, its schema checked once (jsonschema.validate checks it on every call)."""
+    sch = schema(name)
+    cls = jsonschema.validators.validator_for(sch)
+    cls.check_schema(sch)
+    return cls(sch)
+
+
+def _validate(data: Any, name: str) -> None:
+    """jsonschema.validate(data, schema(name)) with the validator built once: its best-matching error raised."""
+    error = jsonschema.exceptions.best_match(_validator(name).iter_errors(data))
+    if error is not None:
+        raise error
+
+
 def validate_table(df: pd.DataFrame, name: str, path: Path | str) -> pd.DataFrame:
     """Check a table against its row schema, column by column; raise InputError naming the problem."""
     sch = schema(name)
@@ -161,7 +177,7 @@ def check_document(data: Any, path: Path, name: str) -> None:
     if bad is not None:
         raise InputError(path, f"{'/'.join(bad[0]) or 'top level'}: {bad[1]} is not a finite number")
     try:
-        jsonschema.validate(data, schema(name))
+        _validate(data, name)
     except jsonschema.ValidationError as exc:
         where = "/".join(str(p) for p in exc.absolute_path) or "top level"
         raise InputError(path, f"{where}: {exc.message}") from exc
@@ -170,6 +186,6 @@ def check_document(data: Any, path: Path, name: str) -> None:
 def write_json(data: dict[str, Any], path: Path, name: str | None = None) -> None:
     """Write a JSON artifact (validated when it has a schema)."""
     if name is not None:
-        jsonschema.validate(data, schema(name))
+        _validate(data, name)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")

@@ -15,8 +15,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 
+from npslam_cli.core.assignment import min_cost_assignment
 from npslam_cli.core.class_model import log_predictive
 from npslam_cli.core.optimize.problem import Problem
 from npslam_cli.core.optimize.scores import Drift, chi2, log_gauss, mahalanobis2
@@ -80,7 +80,7 @@ def build_tracklets(p: Problem, poses: np.ndarray, ev: np.ndarray, alpha: np.nda
             cost = np.full((len(idx), len(active) + len(idx)), _NO)
             cost[:, : len(active)] = -sc
             cost[np.arange(len(idx)), len(active) + np.arange(len(idx))] = -new_score[idx]
-            rows, cols = linear_sum_assignment(cost)
+            rows, cols = min_cost_assignment(cost)
         for a, col in zip(rows, cols, strict=True):
             i = int(idx[a])
             if col < len(active) and sc[a, col] > -_NO / 2:

@@ -51,19 +51,46 @@ def test_two_merges_that_hold_only_together_are_taken(monkeypatch):
 
 def test_a_log_whose_noise_is_as_stated_is_not_tried_for_joint_merges(monkeypatch):
     """The trials are whole-map solves; a wrong basin is the work of a first pass whose model was tighter than the data,
-    so where the estimate finds the stated noise right (paper, seed 0) none is tried. Told not to estimate, it tries."""
+    so where the estimate finds the stated noise right (paper, seed 0) only the pairs that merge_duplicates found
+    blocked by a frame they share may be tried, never the joint ones. Told not to estimate, it tries them."""
     log = _log(preset="paper", seed=0)
     calls = []
 
-    def counted(p, sol, assign, *a):
-        calls.append(1)
+    def counted(p, sol, assign, keep, ev, alpha, cfg, log_p0, passes, blocked=None):
+        calls.append(blocked)
         return assign, 0
 
     monkeypatch.setattr(np_graph, "merge_jointly", counted)
     res = optimize(log, log.odometry, OptimizeConfig(method="np-graph"))
-    assert res.noise["estimated"] and not calls
+    assert res.noise["estimated"] and all(b is not None for b in calls)
+    calls.clear()
     optimize(log, log.odometry, OptimizeConfig(method="np-graph", noise={"estimate": False}))
-    assert calls
+    assert calls and calls[0] is None
+
+
+def test_a_merge_blocked_by_a_frame_the_two_share_is_tried_with_a_solve(monkeypatch):
+    """Hard preset at its stated noise, seed 15: a cup's late pass became an object of its own and took a false positive
+    from a frame in which the cup was also detected, so merge_duplicates could not join the two (one detection per
+    frame), though its test favours it (log odds 6.5). The trial releases that frame's two detections, gives the cup's
+    back on the merged solve, and the group is taken: 15 objects, every one matched, the ATE within 1.2x the
+    oracle's; without it, 16 objects."""
+    log = _log(preset="hard", seed=15)
+    tried = []
+
+    def checked(p, sol, assign, keep, *a):
+        out = merge_jointly(p, sol, assign, keep, *a)
+        tried.append((a[-1] is not None, out[1]))
+        return out
+
+    monkeypatch.setattr(np_graph, "merge_jointly", checked)
+    res = optimize(log, log.odometry, OptimizeConfig(method="np-graph"))
+    assert (True, 1) in tried  # a blocked pair, merged
+    m = evaluate(res, log)
+    oracle = evaluate(optimize(log, log.odometry, OptimizeConfig(method="oracle")), log)
+    assert len(res.objects) == 15 and m["matched"] == 15
+    assert m["ate_rmse"] <= 1.2 * oracle["ate_rmse"], (m["ate_rmse"], oracle["ate_rmse"])
+    monkeypatch.setattr(np_graph, "merge_jointly", lambda p, sol, assign, *a: (assign, 0))
+    assert len(optimize(log, log.odometry, OptimizeConfig(method="np-graph")).objects) == 16
 
 
 def test_the_true_association_has_nothing_to_merge_jointly():

@@ -8,9 +8,12 @@ stated noise, seed 0: two cups). Either merge alone raises the graph error by 37
 stretch comes back to within 0.35 m of the truth from 1.1 m. A linearised test cannot see that; a solve can.
 
 So a few pairs the path bound allows but the linearised test refused (`DuplicatePair.reach` above
-`closure_log_odds`, log odds below it or frames in common, up to `MAX_SHARED`, whose detections are released) are
-tried: each is merged and the map solved again, then the merges that solved map shows (the linearised test
-again) are added and solved, up to `GROUP_ROUNDS` times. The group's log odds against the settled map is
+`closure_log_odds`, log odds below it or frames in common, up to `MAX_SHARED`) are tried: each is merged and the map
+solved again, then the merges that solved map shows (the linearised test again) are added and solved, up to
+`GROUP_ROUNDS` times. In a frame both objects have a detection in, the one object can explain one of them: both are
+released, and on the first solve the merged object takes back the one it explains best, when that beats its being
+a new object (`_given_back`; on the merged map, where a corrected stretch shows which one is the object's), then the
+map is solved again. The group's log odds against the settled map is
 
     -(E_group - E_settled) + sum over its merges [-1/2 log |2 pi S| - log p0 + CRP + class]
                            + sum over released detections [log beta + log p0 + 1/2 log |2 pi R_i|]
@@ -25,6 +28,13 @@ made only where the noise estimate proved the log's noise above the stated (`Noi
 of the second search; or where the noise is not estimated): a wrong basin is the work of a first pass whose model
 was tighter than the data. In a sweep of 100 cells (4 presets, seeds 0-4, noise at 1, 1.5 and 2x) every group taken
 was on a log whose odometry was drawn at twice the stated noise.
+
+On any log, the pairs that `merge_duplicates` found blocked on the settled map's solve are tried the same way: its
+linearised test takes them, but the two objects have detections in a frame or two in common (a false positive near
+one of them that joined it, in a frame where the other was seen too), and one object makes one detection per frame.
+They are rare (none on the presets' seeds 0-4 at the stated noise); the hard preset's seed 15 at its stated noise has
+one, a cup's late pass, whose merge takes its map from 16 objects to the true 15 and its ATE from 1.36 to 0.99x the
+oracle's.
 """
 
 from __future__ import annotations
@@ -35,12 +45,12 @@ import numpy as np
 
 from npslam_cli.config import OptimizeConfig
 from npslam_cli.core.optimize.problem import Problem, Solution, solve
-from npslam_cli.core.optimize.refine import DuplicatePair, duplicate_pairs, keep_flags, prune_false_positives, take_merges
+from npslam_cli.core.optimize.refine import MAX_SHARED, DuplicatePair, duplicate_pairs, keep_flags, prune_false_positives, take_merges
+from npslam_cli.core.optimize.scores import log_gauss
 from npslam_cli.timing import timed
 
 TRIALS = 3  # seed pairs tried per settled association, the most plausible first (their `reach`)
 GROUP_ROUNDS = 3  # merges the re-solved map shows, added and solved again at most this often
-MAX_SHARED = 2  # a seed pair may share this many frames (a false positive or a neighbour's detection in one)
 
 
 @dataclass(frozen=True)
@@ -54,7 +64,7 @@ class Group:
 
 def _merge(assign: np.ndarray, p: Problem, a: int, b: int) -> tuple[np.ndarray, np.ndarray]:
     """`assign` with b's detections given to a; in a frame both have a detection in, those detections are released
-    (each its own new object: the sweeps that follow give it back where it fits). Returns it and the released."""
+    (each its own new object, until `_given_back`). Returns it and the released."""
     out = assign.copy()
     rows_a, rows_b = np.flatnonzero(assign == a), np.flatnonzero(assign == b)
     shared = np.intersect1d(p.frame_index[rows_a], p.frame_index[rows_b])
@@ -62,6 +72,20 @@ def _merge(assign: np.ndarray, p: Problem, a: int, b: int) -> tuple[np.ndarray, 
     out[rows_b] = a
     out[released] = int(assign.max()) + 1 + np.arange(len(released))
     return out, released
+
+
+def _given_back(p: Problem, s: Solution, released: np.ndarray, a: int, log_p0: float, beta: float) -> np.ndarray:
+    """The released detections the merged object `a` takes back on the solve `s` of the trial: in each frame, the
+    one it explains best, when that beats its being a new object, log N(w_i - l_a; 0, R_i) > log beta + log p0
+    (its factor's covariance R_i; the merged object's place now, with the stretch the merge corrected)."""
+    d = p.dim
+    w, c = p.world(s.poses, factors=True)
+    gain = log_gauss(w[released, :d] - s.locations[a][:d], c[released][:, :d, :d]) - (np.log(beta) + log_p0)
+    frames = p.frame_index[released]
+    order = np.lexsort((-gain, frames))  # by frame, the best first
+    first = np.r_[True, np.diff(frames[order]) != 0]
+    best = order[first]
+    return np.sort(released[best[gain[best] > 0.0]])
 
 
 def _prior_terms(q: DuplicatePair) -> float:
@@ -79,31 +103,45 @@ def _released_terms(p: Problem, released: np.ndarray, log_p0: float, beta: float
 
 def _try(p: Problem, sol: Solution, assign: np.ndarray, seed: DuplicatePair, ev: np.ndarray, alpha: np.ndarray,
          cfg: OptimizeConfig, log_p0: float, passes: np.ndarray) -> Group:
-    """The group a seed pair leads to (module docstring)."""
+    """The group a seed pair leads to (module docstring): the detections of the frames the two share released, and
+    on the first solve, those the one object explains given back to it (`_given_back`) and solved again."""
     trial, released = _merge(assign, p, seed.a, seed.b)
-    score = _prior_terms(seed) + _released_terms(p, released, log_p0, cfg.dp_concentration)
-    merges = 1
-    for round_ in range(GROUP_ROUNDS + 1):
+    prior = _prior_terms(seed)
+    merges, round_, back = 1, 0, False
+    while True:
         keep = keep_flags(trial, ev, alpha, cfg)
         s = solve(p, sol.poses, prune_false_positives(trial, keep), cfg)
+        if not back and len(released):
+            back = True
+            taken_back = _given_back(p, s, released, seed.a, log_p0, cfg.dp_concentration)
+            if len(taken_back):
+                trial[taken_back] = seed.a
+                released = np.setdiff1d(released, taken_back)
+                continue
         if round_ == GROUP_ROUNDS:
             break
+        round_ += 1
         trial, taken = take_merges(trial, duplicate_pairs(p, s, trial, keep, ev, alpha, cfg, log_p0, passes),
                                    cfg.closure_log_odds)
-        score += sum(_prior_terms(q) for q in taken)
+        prior += sum(_prior_terms(q) for q in taken)
         merges += len(taken)
         if not taken:
             break
+    score = prior + _released_terms(p, released, log_p0, cfg.dp_concentration)
     return Group(trial, score - (s.error - sol.error), merges)
 
 
 @timed("moves")
 def merge_jointly(p: Problem, sol: Solution, assign: np.ndarray, keep: dict[int, bool], ev: np.ndarray,
-                  alpha: np.ndarray, cfg: OptimizeConfig, log_p0: float, passes: np.ndarray) -> tuple[np.ndarray, int]:
+                  alpha: np.ndarray, cfg: OptimizeConfig, log_p0: float, passes: np.ndarray,
+                  blocked: list[DuplicatePair] | None = None) -> tuple[np.ndarray, int]:
     """The settled association with the best group of merges that hold together (module docstring), and how many
-    merges it made (0: the association as it was)."""
-    seeds = sorted((q for q in duplicate_pairs(p, sol, assign, keep, ev, alpha, cfg, log_p0, passes, MAX_SHARED)
-                    if q.log_odds <= cfg.closure_log_odds or q.shared), key=lambda q: (-q.reach, q.a, q.b))[:TRIALS]
+    merges it made (0: the association as it was). Given `blocked` (the pairs `merge_duplicates` found blocked on
+    this solve), only those are tried: the merges the linearised test takes but for the frames the two share."""
+    if blocked is None:
+        pairs = duplicate_pairs(p, sol, assign, keep, ev, alpha, cfg, log_p0, passes, MAX_SHARED)
+        blocked = [q for q in pairs if q.log_odds <= cfg.closure_log_odds or q.shared]
+    seeds = sorted(blocked, key=lambda q: (-q.reach, q.a, q.b))[:TRIALS]
     best: Group | None = None
     for q in seeds:
         g = _try(p, sol, assign, q, ev, alpha, cfg, log_p0, passes)

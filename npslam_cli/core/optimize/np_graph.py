@@ -45,7 +45,7 @@ from npslam_cli.core.optimize.noise import (
 )
 from npslam_cli.core.optimize.orders import noise_forward, played_backwards, poses_forward, to_forward
 from npslam_cli.core.optimize.problem import Problem, Solution, extent_prior, solve
-from npslam_cli.core.optimize.refine import keep_flags, merge_duplicates, prune_false_positives
+from npslam_cli.core.optimize.refine import DuplicatePair, keep_flags, merge_duplicates, prune_false_positives
 from npslam_cli.core.optimize.tables import finish, iteration_frames, record, tables
 from npslam_cli.core.optimize.tracklets import Tracklets, build_tracklets
 from npslam_cli.core.optimize.verify import undo_inconsistent, weigh_passes
@@ -232,7 +232,8 @@ def _search(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, ev: np.ndarray, 
         prev, prev_keep = assign.copy(), keep
         assign, undone = undo_inconsistent(p, sol, assign, tr.of, cfg.local_sigma, cfg.undo_p,
                                            prune_false_positives(assign, keep) >= 0)
-        assign, merged = merge_duplicates(p, sol, assign, keep, ev, alpha, cfg, log_p0, tr.of)
+        blocked: list[DuplicatePair] = []  # merges the frames two objects share kept from it, for a solve
+        assign, merged = merge_duplicates(p, sol, assign, keep, ev, alpha, cfg, log_p0, tr.of, blocked)
         moved = bool(undone or merged)
         if moved:  # the single detections are decided on a solve that has seen what moved
             sol = solve(p, poses, prune_false_positives(assign, keep_flags(assign, ev, alpha, cfg)), cfg)
@@ -248,10 +249,15 @@ def _search(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, ev: np.ndarray, 
                      time.perf_counter() - t0, n_moved(prev, assign))
         if same_partition(prev, assign):
             settled = _same_inliers(prev, prev_keep, assign, keep)
-            if settled and joint < JOINT_ROUNDS and (not noise.estimated or noise.above_stated(UNDERSTATED)):
-                joint += 1  # merges that hold only together (joint_merges.py), tried on `prev` (same partition)
+            # merges that hold only together (joint_merges.py), tried on `prev` (same partition) where the first
+            # decisions had a model tighter than the data (the trials are whole-map solves); on any log, the merges
+            # that only the frames the two objects share kept from merge_duplicates on this solve
+            together = not noise.estimated or noise.above_stated(UNDERSTATED)
+            if settled and joint < JOINT_ROUNDS and (together or (blocked and not moved)):
+                joint += 1
                 base = solve(p, poses, prune_false_positives(prev, prev_keep), cfg) if moved else sol
-                trial, merged = merge_jointly(p, base, prev, prev_keep, ev, alpha, cfg, log_p0, tr.of)
+                trial, merged = merge_jointly(p, base, prev, prev_keep, ev, alpha, cfg, log_p0, tr.of,
+                                              None if together else blocked)
                 if merged:
                     rejoined = _state(assign, keep)
                     assign, settled = trial, False

@@ -45,6 +45,8 @@ def keep_flags(assign: np.ndarray, ev: np.ndarray, alpha: np.ndarray, cfg: Optim
     return {k: bool(sizes[k] > 0 and post[k, 0] <= cfg.tau and sizes[k] >= cfg.min_measurements) for k in range(K)}
 
 
+MAX_SHARED = 2  # frames two objects may have detections in together and still be tried as one (joint_merges.py:
+# a false positive or a neighbour's detection that joined one of them)
 PATH_SAFETY = 2.0  # `_path_bound`'s allowance for linearization (the bearing-range factors, the drift's levers)
 
 
@@ -156,8 +158,13 @@ def prune_false_positives(assign: np.ndarray, keep: dict[int, bool]) -> np.ndarr
 
 @timed("moves")
 def merge_duplicates(p: Problem, sol: Solution, assign: np.ndarray, keep: dict[int, bool], ev: np.ndarray,
-                     alpha: np.ndarray, cfg: OptimizeConfig, log_p0: float, passes: np.ndarray) -> tuple[np.ndarray, int]:
-    """Join pairs of kept objects of one class whose Bayes factor says they are one (see the module docstring)."""
-    pairs = duplicate_pairs(p, sol, assign, keep, ev, alpha, cfg, log_p0, passes)
-    assign, taken = take_merges(assign, pairs, cfg.closure_log_odds)
+                     alpha: np.ndarray, cfg: OptimizeConfig, log_p0: float, passes: np.ndarray,
+                     blocked: list[DuplicatePair] | None = None) -> tuple[np.ndarray, int]:
+    """Join pairs of kept objects of one class whose Bayes factor says they are one (see the module docstring).
+    `blocked`, when given, receives the pairs whose Bayes factor says so but that have detections in up to
+    `MAX_SHARED` frames in common (an object makes one detection per frame: `joint_merges` tries them with a solve)."""
+    pairs = duplicate_pairs(p, sol, assign, keep, ev, alpha, cfg, log_p0, passes, 0 if blocked is None else MAX_SHARED)
+    assign, taken = take_merges(assign, [q for q in pairs if not q.shared], cfg.closure_log_odds)
+    if blocked is not None:
+        blocked.extend(q for q in pairs if q.shared and q.log_odds > cfg.closure_log_odds)
     return assign, len(taken)

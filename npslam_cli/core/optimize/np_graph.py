@@ -35,14 +35,7 @@ from npslam_cli.core.optimize.components import refine_odometry
 from npslam_cli.core.optimize.evidence import Answer, compare
 from npslam_cli.core.optimize.incremental import associate_incremental
 from npslam_cli.core.optimize.joint_merges import merge_jointly
-from npslam_cli.core.optimize.noise import (
-    NoiseEstimate,
-    agree,
-    estimate_noise,
-    estimate_with_closures,
-    stated_noise,
-    with_noise,
-)
+from npslam_cli.core.optimize.noise import NoiseEstimate, agree, estimate_noise, estimate_with_closures, stated_noise, with_noise
 from npslam_cli.core.optimize.orders import noise_forward, played_backwards, poses_forward, to_forward
 from npslam_cli.core.optimize.problem import Problem, Solution, extent_prior, solve
 from npslam_cli.core.optimize.refine import DuplicatePair, keep_flags, merge_duplicates, prune_false_positives
@@ -256,8 +249,7 @@ def _search(p: Problem, poses: np.ndarray, cfg: OptimizeConfig, ev: np.ndarray, 
             if settled and joint < JOINT_ROUNDS and (together or (blocked and not moved)):
                 joint += 1
                 base = solve(p, poses, prune_false_positives(prev, prev_keep), cfg) if moved else sol
-                trial, merged = merge_jointly(p, base, prev, prev_keep, ev, alpha, cfg, log_p0, tr.of,
-                                              None if together else blocked)
+                trial, merged = merge_jointly(p, base, prev, prev_keep, ev, alpha, cfg, log_p0, tr.of, None if together else blocked)
                 if merged:
                     rejoined = _state(assign, keep)
                     assign, settled = trial, False

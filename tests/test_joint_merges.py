@@ -11,7 +11,7 @@ import numpy as np
 from npslam_cli.config import OptimizeConfig, SimulateConfig
 from npslam_cli.core.class_model import dirichlet_prior, label_evidence
 from npslam_cli.core.optimize import np_graph, optimize, prepare
-from npslam_cli.core.optimize.joint_merges import merge_jointly
+from npslam_cli.core.optimize.joint_merges import _given_back, merge_jointly
 from npslam_cli.core.optimize.problem import base_log_density, solve
 from npslam_cli.core.optimize.refine import keep_flags
 from npslam_cli.reporting.metrics import evaluate
@@ -109,3 +109,19 @@ def test_the_true_association_has_nothing_to_merge_jointly():
     out, n = merge_jointly(p, sol, assign, keep, ev, alpha, cfg, base_log_density(w, cfg.base_margin), assign)
     assert n == 0
     np.testing.assert_array_equal(out, assign)
+
+
+def test_a_merged_object_the_release_left_out_of_the_solve_takes_nothing_back():
+    """The release can leave the merged object too few measurements to be kept (or pruned): it is not in the
+    trial's solve, and nothing is given back to it (the group is scored with every released detection new)."""
+    log = _log(preset="paper", seed=0)
+    cfg = OptimizeConfig()
+    p = prepare(log, cfg)
+    gt = p.gt_object.astype(np.int64)
+    assign = np.where(gt >= 0, gt, -1)
+    sol = solve(p, p.odometry, assign, cfg)
+    mine = np.flatnonzero(gt == 0)
+    other = next(j for i in mine for j in np.flatnonzero((p.frame_index == p.frame_index[i]) & (gt > 0)))
+    released = np.sort([next(i for i in mine if p.frame_index[i] == p.frame_index[other]), other])
+    assert _given_back(p, sol, released, 0, -5.0, 1.0).tolist() == [released[gt[released] == 0][0]]  # one per frame
+    assert len(_given_back(p, sol, released, 10**6, -5.0, 1.0)) == 0

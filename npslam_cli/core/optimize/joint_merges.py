@@ -77,7 +77,10 @@ def _merge(assign: np.ndarray, p: Problem, a: int, b: int) -> tuple[np.ndarray, 
 def _given_back(p: Problem, s: Solution, released: np.ndarray, a: int, log_p0: float, beta: float) -> np.ndarray:
     """The released detections the merged object `a` takes back on the solve `s` of the trial: in each frame, the
     one it explains best, when that beats its being a new object, log N(w_i - l_a; 0, R_i) > log beta + log p0
-    (its factor's covariance R_i; the merged object's place now, with the stretch the merge corrected)."""
+    (its factor's covariance R_i; the merged object's place now, with the stretch the merge corrected). None of them when
+    the merged object left the solve (what the release left of it too few measurements, or pruned)."""
+    if a not in s.locations:
+        return released[:0]
     d = p.dim
     w, c = p.world(s.poses, factors=True)
     gain = log_gauss(w[released, :d] - s.locations[a][:d], c[released][:, :d, :d]) - (np.log(beta) + log_p0)

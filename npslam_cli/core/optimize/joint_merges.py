@@ -141,10 +141,11 @@ def merge_jointly(p: Problem, sol: Solution, assign: np.ndarray, keep: dict[int,
     """The settled association with the best group of merges that hold together (module docstring), and how many
     merges it made (0: the association as it was). Given `blocked` (the pairs `merge_duplicates` found blocked on
     this solve), only those are tried: the merges the linearised test takes but for the frames the two share."""
-    if blocked is None:
+    candidates = blocked
+    if candidates is None:  # the pairs the linearised test refused, or that share a frame
         pairs = duplicate_pairs(p, sol, assign, keep, ev, alpha, cfg, log_p0, passes, MAX_SHARED)
-        blocked = [q for q in pairs if q.log_odds <= cfg.closure_log_odds or q.shared]
-    seeds = sorted(blocked, key=lambda q: (-q.reach, q.a, q.b))[:TRIALS]
+        candidates = [q for q in pairs if q.log_odds <= cfg.closure_log_odds or q.shared]
+    seeds = sorted(candidates, key=lambda q: (-q.reach, q.a, q.b))[:TRIALS]
     best: Group | None = None
     for q in seeds:
         g = _try(p, sol, assign, q, ev, alpha, cfg, log_p0, passes)
